@@ -1,0 +1,37 @@
+# Section IV of Yang, Du, Guo, Li, "Trajectory Tracking Control of Nonlinear Full Actuated Ship
+# with Disturbances": CyberShip II tracking an ellipse under time-varying disturbances.
+name: paper
+vessel: ../vessels/cybership2.yaml      # the truth; also the controller's nominal model here
+
+guidance:
+  # nominal_model: {vessel: ../vessels/cybership2_alt.yaml, scale: 1.0}   # to study mismatch
+  gains:
+    C1: [0.05, 0.05, 0.05]              # diagonal [1/s]
+    C2: [120.0, 120.0, 120.0]           # diagonal
+    K0: [2.0, 2.0, 2.0]                 # diagonal [1/s]
+  # Control rate [Hz]. With these gains the sampled loop is unstable below 21.8 Hz under
+  # zero-order hold and below 45.3 Hz when the state is one sample old (computed from the
+  # linearised loop when the file is loaded). 100 Hz keeps a 2.2x margin over the latter.
+  rate: 100.0
+  reference:                            # eq. 38: x_d = 4 sin(0.02 t), y_d = 2.5 (1 - cos(0.02 t)),
+    type: ellipse                       #         psi_d = 0.02 t
+    center: [0.0, 2.5]                  # [m]
+    semi_axes: [4.0, 2.5]               # [m]
+    rate: 0.02                          # [rad/s]
+  # actuator_limits: {surge: 10.0, sway: 10.0, yaw: 5.0}   # [N, N, N m]; off in the paper
+
+simulation:
+  duration: 400.0                       # [s]
+  initial_state:
+    eta: [1.0, 1.0, 0.7853981633974483] # [m, m, rad]: (1 m, 1 m, pi/4)
+    nu: [0.0, 0.0, 0.0]                 # [m/s, m/s, rad/s]
+  initial_b_hat: [0.0, 0.0, 0.0]
+  disturbance:                          # b(t) of Section IV, as printed: A sin(w t + phase)
+    - type: sinusoids
+      bias: [1.3, -0.9, 0.0]            # [N, N, N m]
+      terms:                            # [amplitude, omega [rad/s], phase [rad]]
+        surge: [[2.0, 0.02, 0.0], [1.5, 0.1, 0.0]]
+        sway: [[2.0, 0.02, -0.5235987755982988], [1.5, 0.3, 0.0]]          # phase -pi/6
+        yaw: [[-1.0, 0.09, 1.0471975511965976], [-3.0, 0.01, 0.0], [-1.0, 0.01, 0.0]]  # +pi/3
+  steady_window: [200.0, 400.0]         # [s]
+  observer_after: 50.0                  # [s]

@@ -1,0 +1,120 @@
+"""Scenario files: the vessel truth, the guidance settings and the simulation set-up.
+
+Schema (paths relative to the scenario file)::
+
+    vessel: ../vessels/cybership2.yaml     # the truth the simulator integrates
+    guidance: {...}                         # see service.config
+    simulation:
+      duration: 400.0                       # [s]
+      initial_state: {eta: [x, y, psi], nu: [u, v, r]}
+      initial_b_hat: [0, 0, 0]              # [N, N, N m]
+      disturbance: [ {type: sinusoids, ...}, {type: gauss_markov, ...} ]
+      substeps: 1                           # RK4 steps per control period
+      steady_window: [200, 400]             # [s] for the summary's steady-state RMS
+      observer_after: 50.0                  # [s] for the summary's observer RMS
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from plant_sim.disturbance import Disturbance, disturbance_from_list
+from service import validation as val
+from service.config import TOP_LEVEL_KEYS, GuidanceConfig, doc_vessel, guidance_from_mapping
+from service.model import VesselParameters
+from service.validation import ConfigError
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario."""
+
+    name: str
+    path: Path
+    truth: VesselParameters
+    guidance: GuidanceConfig
+    duration: float  # [s]
+    eta0: tuple[float, float, float]  # [m, m, rad]
+    nu0: tuple[float, float, float]  # [m/s, m/s, rad/s]
+    b_hat0: tuple[float, float, float]  # [N, N, N m]
+    disturbance_spec: Any  # the validated ``simulation.disturbance`` list
+    substeps: int
+    steady_window: tuple[float, float]  # [s]
+    observer_after: float  # [s]
+
+    def disturbance(self, seeds: Sequence[int] | None = None) -> Disturbance:
+        """The true disturbance (a fresh instance; one Gauss-Markov seed per vessel if given)."""
+        return disturbance_from_list(
+            self.disturbance_spec, "simulation.disturbance", self.guidance.period, seeds
+        )
+
+
+def load_scenario(path: Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and the field that is missing or wrong.
+    """
+    doc = val.load_yaml(path)
+    try:
+        return _scenario(doc, path)
+    except ConfigError as exc:
+        raise exc.in_file(path) from None
+
+
+def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
+    base = path.parent
+    val.check_keys(
+        doc, "", ("vessel", "guidance", "simulation"), [k for k in TOP_LEVEL_KEYS]
+    )
+    truth = doc_vessel(doc, base)
+    assert truth is not None  # "vessel" is required above
+    guidance = guidance_from_mapping(doc["guidance"], base, truth)
+    sim = val.mapping(doc["simulation"], "simulation")
+    val.check_keys(
+        sim,
+        "simulation",
+        ("duration", "initial_state"),
+        ("initial_b_hat", "disturbance", "substeps", "steady_window", "observer_after"),
+    )
+    duration = val.number(sim["duration"], "simulation.duration", positive=True)
+    init = val.mapping(sim["initial_state"], "simulation.initial_state")
+    val.check_keys(init, "simulation.initial_state", ("eta",), ("nu",))
+    eta0 = val.vec3(init["eta"], "simulation.initial_state.eta")
+    nu0 = val.vec3(init.get("nu", [0.0, 0.0, 0.0]), "simulation.initial_state.nu")
+    b_hat0 = val.vec3(sim.get("initial_b_hat", [0.0, 0.0, 0.0]), "simulation.initial_b_hat")
+    substeps = val.integer(sim.get("substeps", 1), "simulation.substeps", minimum=1)
+    window = val.vector(
+        sim.get("steady_window", [0.5 * duration, duration]),
+        "simulation.steady_window",
+        2,
+        nonnegative=True,
+    )
+    if window[1] <= window[0]:
+        raise ConfigError("simulation.steady_window", "end must be after start")
+    observer_after = val.number(
+        sim.get("observer_after", 50.0), "simulation.observer_after", nonnegative=True
+    )
+    spec = sim.get("disturbance")
+    # Build once to validate; runs build their own (stateful Gauss-Markov) instances.
+    disturbance_from_list(spec, "simulation.disturbance", guidance.period)
+    name = val.text(doc.get("name", path.stem), "name")
+    return Scenario(
+        name=name,
+        path=path,
+        truth=truth,
+        guidance=guidance,
+        duration=duration,
+        eta0=eta0,
+        nu0=nu0,
+        b_hat0=b_hat0,
+        disturbance_spec=spec,
+        substeps=substeps,
+        steady_window=(window[0], window[1]),
+        observer_after=observer_after,
+    )

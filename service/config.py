@@ -1,0 +1,154 @@
+"""The guidance part of a scenario file: nominal model, gains, rate, reference, limits.
+
+A scenario file (``deploy/scenarios/*.yaml``) holds a top-level ``vessel`` (the simulator's
+truth), a ``guidance`` section (read here) and a ``simulation`` section (read by
+:mod:`plant_sim.scenario`). A guidance-only file for a real vehicle has the same schema without
+``simulation``. Paths inside a file are relative to that file's directory.
+
+The rate is checked against the gains: a rate at which the sampled loop is unstable under
+zero-order hold is refused with the computed limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from service import validation as val
+from service.controller import NO_LIMITS, GuidanceController
+from service.model import VesselParameters, load_vessel
+from service.reference import Reference, reference_from_mapping
+from service.sample_rate import RateLimits, rate_limits
+from service.validation import ConfigError, Mat3
+
+DEFAULT_RATE = 100.0  # [Hz]: 2.2x the 45 Hz one-sample-delay limit of the paper's gains
+RATE_MARGIN = 2.0  # recommended ratio of the rate to the one-sample-delay limit
+TOP_LEVEL_KEYS = ("name", "description", "vessel", "guidance", "simulation")
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """Everything the guidance controller needs, validated."""
+
+    nominal: VesselParameters
+    C1: Mat3  # [1/s]
+    C2: Mat3  # [kg/s ...]
+    K0: Mat3  # [1/s]
+    rate: float  # control rate [Hz]
+    reference: Reference
+    limits: tuple[float, float, float]  # |tau| per axis [N, N, N m]; inf = none
+    rate_limits: RateLimits
+    raw: dict[str, Any]  # the guidance section as written, for reports
+
+    @property
+    def period(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate
+
+    def controller(self) -> GuidanceController:
+        """The controller these settings describe."""
+        return GuidanceController.create(
+            self.nominal, self.C1, self.C2, self.K0, self.period, self.limits
+        )
+
+    def rate_warning(self) -> str | None:
+        """A one-line warning when the rate keeps less than the recommended margin."""
+        limit = self.rate_limits.one_sample_delay
+        if self.rate < RATE_MARGIN * limit:
+            return (
+                f"guidance.rate: {self.rate:g} Hz keeps only {self.rate / limit:.2f}x over the "
+                f"{limit:.1f} Hz one-sample-delay stability limit (recommended >= {RATE_MARGIN:g}x)"
+            )
+        return None
+
+
+def load_guidance(path: Path) -> GuidanceConfig:
+    """Read the guidance part of a scenario or guidance file.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and field.
+    """
+    doc = val.load_yaml(path)
+    try:
+        val.check_keys(doc, "", ("guidance",), [k for k in TOP_LEVEL_KEYS if k != "guidance"])
+        truth = doc_vessel(doc, path.parent)
+        return guidance_from_mapping(doc["guidance"], path.parent, truth)
+    except ConfigError as exc:
+        raise exc.in_file(path) from None
+
+
+def doc_vessel(doc: dict[str, Any], base: Path) -> VesselParameters | None:
+    """The top-level ``vessel`` of a document, if any."""
+    if "vessel" not in doc:
+        return None
+    vessel_path = val.relative_path(doc["vessel"], "vessel", base)
+    try:
+        return load_vessel(vessel_path)
+    except ConfigError as exc:
+        raise ConfigError("vessel", str(exc)) from None
+
+
+def guidance_from_mapping(
+    data: Any, base: Path, truth: VesselParameters | None
+) -> GuidanceConfig:
+    """Validate a ``guidance`` section; ``truth`` is the default nominal model."""
+    path = "guidance"
+    data = val.mapping(data, path)
+    val.check_keys(
+        data, path, ("gains", "reference"), ("nominal_model", "rate", "actuator_limits")
+    )
+    nominal = _nominal(data.get("nominal_model"), base, truth)
+    gains = val.mapping(data["gains"], "guidance.gains")
+    val.check_keys(gains, "guidance.gains", ("C1", "C2", "K0"))
+    C1 = val.spd_matrix(gains["C1"], "guidance.gains.C1")
+    C2 = val.spd_matrix(gains["C2"], "guidance.gains.C2")
+    K0 = val.spd_matrix(gains["K0"], "guidance.gains.K0")
+    rate = val.number(data.get("rate", DEFAULT_RATE), "guidance.rate", positive=True)
+    reference = reference_from_mapping(data["reference"], "guidance.reference")
+    limits = _limits(data.get("actuator_limits"))
+    lim = rate_limits(nominal, C1, C2, K0)
+    if rate <= lim.zoh:
+        raise ConfigError(
+            "guidance.rate",
+            f"{rate:g} Hz is unstable with these gains under zero-order hold: the loop needs "
+            f"more than {lim.zoh:.1f} Hz ({lim.one_sample_delay:.1f} Hz with one sample of delay)",
+        )
+    return GuidanceConfig(nominal, C1, C2, K0, rate, reference, limits, lim, dict(data))
+
+
+def _nominal(data: Any, base: Path, truth: VesselParameters | None) -> VesselParameters:
+    path = "guidance.nominal_model"
+    if data is None:
+        if truth is None:
+            raise ConfigError(path, "missing: give nominal_model.vessel or a top-level vessel")
+        return truth
+    data = val.mapping(data, path)
+    val.check_keys(data, path, (), ("vessel", "scale"))
+    model = truth
+    if "vessel" in data:
+        vessel_path = val.relative_path(data["vessel"], f"{path}.vessel", base)
+        try:
+            model = load_vessel(vessel_path)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}.vessel", str(exc)) from None
+    if model is None:
+        raise ConfigError(f"{path}.vessel", "missing: no top-level vessel to default to")
+    scale = val.number(data.get("scale", 1.0), f"{path}.scale", positive=True)
+    return model if scale == 1.0 else model.scaled(scale)
+
+
+def _limits(data: Any) -> tuple[float, float, float]:
+    path = "guidance.actuator_limits"
+    if data is None:
+        return NO_LIMITS
+    data = val.mapping(data, path)
+    val.check_keys(data, path, (), ("surge", "sway", "yaw"))
+    out = tuple(
+        val.number(data[k], f"{path}.{k}", positive=True) if k in data else math.inf
+        for k in ("surge", "sway", "yaw")
+    )
+    return NO_LIMITS if all(math.isinf(x) for x in out) else (out[0], out[1], out[2])

@@ -1,0 +1,267 @@
+"""Reference trajectories ``eta_d(t)`` with exact first and second derivatives.
+
+Every reference is a callable ``ref(t) -> ReferencePoint`` of the time since the reference
+started [s]. ``psi_d`` is continuous (never wrapped); the law wraps the heading error.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from service import validation as val
+from service.validation import ConfigError
+
+Vec3 = tuple[float, float, float]
+
+
+class ReferencePoint(NamedTuple):
+    """``eta_d``, ``eta_d_dot`` and ``eta_d_ddot`` at one instant (earth frame)."""
+
+    pos: Vec3  # [m, m, rad]
+    vel: Vec3  # [m/s, m/s, rad/s]
+    acc: Vec3  # [m/s^2, m/s^2, rad/s^2]
+
+
+class Reference(Protocol):
+    """A reference trajectory."""
+
+    def __call__(self, t: float) -> ReferencePoint: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Ellipse:
+    """The paper's reference (eq. 38), generalised::
+
+        x_d = cx + ax sin(w t),  y_d = cy - ay cos(w t),  psi_d = psi0 + w t
+
+    The paper's case is ``center = (0, 2.5)``, ``semi_axes = (4, 2.5)``, ``w = 0.02``,
+    ``psi0 = 0``: ``x_d = 4 sin(0.02 t)``, ``y_d = 2.5 (1 - cos(0.02 t))``, ``psi_d = 0.02 t``.
+    """
+
+    center: tuple[float, float]  # [m]
+    semi_axes: tuple[float, float]  # [m]
+    rate: float  # angular rate w [rad/s]
+    heading0: float = 0.0  # psi_d at t = 0 [rad]
+
+    def __call__(self, t: float) -> ReferencePoint:
+        w = self.rate
+        ax, ay = self.semi_axes
+        s, c = math.sin(w * t), math.cos(w * t)
+        return ReferencePoint(
+            (self.center[0] + ax * s, self.center[1] - ay * c, self.heading0 + w * t),
+            (ax * w * c, ay * w * s, w),
+            (-ax * w * w * s, ay * w * w * c, 0.0),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Circle:
+    """A circle at constant speed, heading along the track (counter-clockwise for ``rate > 0``
+    in the x-y plane)::
+
+        x_d = cx + R cos(th),  y_d = cy + R sin(th),  th = th0 + w t,  psi_d = th + sign(w) pi/2
+    """
+
+    center: tuple[float, float]  # [m]
+    radius: float  # [m]
+    rate: float  # angular rate w [rad/s]
+    phase0: float = 0.0  # th0 [rad]
+
+    def __call__(self, t: float) -> ReferencePoint:
+        w, rad = self.rate, self.radius
+        th = self.phase0 + w * t
+        c, s = math.cos(th), math.sin(th)
+        return ReferencePoint(
+            (
+                self.center[0] + rad * c,
+                self.center[1] + rad * s,
+                th + math.copysign(math.pi / 2.0, w),
+            ),
+            (-rad * w * s, rad * w * c, w),
+            (-rad * w * w * c, -rad * w * w * s, 0.0),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class StraightLine:
+    """A straight line at constant speed and constant heading."""
+
+    start: tuple[float, float]  # [m]
+    course: float  # direction of travel [rad]
+    speed: float  # [m/s]
+    heading: float  # [rad]
+
+    def __call__(self, t: float) -> ReferencePoint:
+        vx = self.speed * math.cos(self.course)
+        vy = self.speed * math.sin(self.course)
+        return ReferencePoint(
+            (self.start[0] + vx * t, self.start[1] + vy * t, self.heading),
+            (vx, vy, 0.0),
+            (0.0, 0.0, 0.0),
+        )
+
+
+class WaypointPath:
+    """A smooth path through waypoints, C2 in position (cubic splines in time).
+
+    Knot times come from the chord lengths at the given average ``speed`` (or are given). The
+    spline has natural end conditions (zero acceleration), so continuing in a straight line at
+    the end velocity after the last waypoint (and before the first) keeps the path C2.
+
+    Heading is either fixed or along the path (``atan2(y_dot, x_dot)``, kept continuous); along
+    the path its derivatives follow from the spline's derivatives up to the third, so
+    ``psi_d_ddot`` is piecewise continuous.
+    """
+
+    def __init__(
+        self,
+        waypoints: Sequence[tuple[float, float]],
+        speed: float | None = None,
+        times: Sequence[float] | None = None,
+        heading: float | None = None,
+    ) -> None:
+        pts = np.asarray(waypoints, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+            raise ConfigError("waypoints", "expected a list of at least 2 [x, y] points")
+        if times is None:
+            if speed is None or speed <= 0.0:
+                raise ConfigError("speed", "a positive speed is needed when no times are given")
+            chords = np.hypot(*np.diff(pts, axis=0).T)
+            if np.any(chords <= 0.0):
+                raise ConfigError("waypoints", "consecutive waypoints must differ")
+            knots = np.concatenate(([0.0], np.cumsum(chords) / speed))
+        else:
+            knots = np.asarray(times, dtype=float)
+            if knots.shape != (pts.shape[0],) or np.any(np.diff(knots) <= 0.0):
+                raise ConfigError("times", "expected one strictly increasing time per waypoint")
+            knots = knots - knots[0]
+        self._spline = CubicSpline(knots, pts, bc_type="natural")
+        self._t_end = float(knots[-1])
+        self._end = [self._spline(self._t_end, nu) for nu in range(2)]
+        self._begin = [self._spline(0.0, nu) for nu in range(2)]
+        self._heading = heading
+        self._grid: np.ndarray | None = None
+        self._grid_heading: np.ndarray | None = None
+        if heading is None:
+            grid = np.linspace(0.0, self._t_end, max(200, 20 * pts.shape[0]))
+            vel = self._spline(grid, 1)
+            speed_on_grid = np.hypot(vel[:, 0], vel[:, 1])
+            slow = speed_on_grid < 1e-6 * max(1.0, float(speed_on_grid.max()))
+            if np.any(slow):
+                t_stop = float(grid[np.argmax(slow)])
+                raise ConfigError(
+                    "heading",
+                    f"the path stops near t = {t_stop:.3g} s, so heading along it is undefined;"
+                    " give a fixed heading",
+                )
+            self._grid = grid
+            self._grid_heading = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+
+    @property
+    def duration(self) -> float:
+        """Time at the last waypoint [s]."""
+        return self._t_end
+
+    def _derivatives(self, t: float) -> tuple[np.ndarray, ...]:
+        if t < 0.0 or t > self._t_end:
+            p0, v0 = (self._begin if t < 0.0 else self._end)[:2]
+            t0 = 0.0 if t < 0.0 else self._t_end
+            zero = np.zeros(2)
+            return p0 + v0 * (t - t0), v0, zero, zero
+        s = self._spline
+        return s(t), s(t, 1), s(t, 2), s(t, 3)
+
+    def __call__(self, t: float) -> ReferencePoint:
+        p, v, a, j = self._derivatives(t)
+        if self._heading is not None:
+            psi, dpsi, ddpsi = self._heading, 0.0, 0.0
+        else:
+            assert self._grid is not None and self._grid_heading is not None
+            wrapped = math.atan2(v[1], v[0])
+            near = float(np.interp(t, self._grid, self._grid_heading))
+            psi = wrapped + 2.0 * math.pi * round((near - wrapped) / (2.0 * math.pi))
+            sp2 = v[0] * v[0] + v[1] * v[1]
+            cross = v[0] * a[1] - v[1] * a[0]
+            dpsi = cross / sp2
+            dcross = v[0] * j[1] - v[1] * j[0]
+            dsp2 = 2.0 * (v[0] * a[0] + v[1] * a[1])
+            ddpsi = (dcross * sp2 - cross * dsp2) / (sp2 * sp2)
+        return ReferencePoint(
+            (float(p[0]), float(p[1]), float(psi)),
+            (float(v[0]), float(v[1]), float(dpsi)),
+            (float(a[0]), float(a[1]), float(ddpsi)),
+        )
+
+
+REFERENCE_TYPES = ("ellipse", "circle", "line", "waypoints")
+
+
+def reference_from_mapping(data: Any, path: str) -> Reference:
+    """Build a reference from its scenario section.
+
+    Raises
+    ------
+    ConfigError
+        Naming the field for a missing, unknown or invalid value.
+    """
+    data = val.mapping(data, path)
+    kind = val.text(data.get("type"), val.join(path, "type"), REFERENCE_TYPES)
+    f = val.join
+
+    def pair(key: str, **bounds: Any) -> tuple[float, float]:
+        x = val.vector(data[key], f(path, key), 2, **bounds)
+        return (x[0], x[1])
+
+    if kind == "ellipse":
+        val.check_keys(data, path, ("type", "center", "semi_axes", "rate"), ("heading0",))
+        return Ellipse(
+            center=pair("center"),
+            semi_axes=pair("semi_axes", positive=True),
+            rate=val.number(data["rate"], f(path, "rate")),
+            heading0=val.number(data.get("heading0", 0.0), f(path, "heading0")),
+        )
+    if kind == "circle":
+        val.check_keys(data, path, ("type", "center", "radius", "rate"), ("phase0",))
+        rate = val.number(data["rate"], f(path, "rate"))
+        if rate == 0.0:
+            raise ConfigError(f(path, "rate"), "must not be zero")
+        return Circle(
+            center=pair("center"),
+            radius=val.number(data["radius"], f(path, "radius"), positive=True),
+            rate=rate,
+            phase0=val.number(data.get("phase0", 0.0), f(path, "phase0")),
+        )
+    if kind == "line":
+        val.check_keys(data, path, ("type", "start", "course", "speed"), ("heading",))
+        course = val.number(data["course"], f(path, "course"))
+        return StraightLine(
+            start=pair("start"),
+            course=course,
+            speed=val.number(data["speed"], f(path, "speed"), nonnegative=True),
+            heading=val.number(data.get("heading", course), f(path, "heading")),
+        )
+    val.check_keys(data, path, ("type", "points"), ("speed", "times", "heading"))
+    pts_raw = data["points"]
+    if not isinstance(pts_raw, list) or len(pts_raw) < 2:
+        raise ConfigError(f(path, "points"), "expected a list of at least 2 [x, y] points")
+    points = [val.vector(p, f(path, f"points[{i}]"), 2) for i, p in enumerate(pts_raw)]
+    speed = (
+        val.number(data["speed"], f(path, "speed"), positive=True) if "speed" in data else None
+    )
+    times = None
+    if "times" in data:
+        times = val.vector(data["times"], f(path, "times"), len(points))
+    heading_raw = data.get("heading", "path")
+    heading = None if heading_raw == "path" else val.number(heading_raw, f(path, "heading"))
+    if speed is None and times is None:
+        raise ConfigError(f(path, "speed"), "missing: give speed or times")
+    try:
+        return WaypointPath([(p[0], p[1]) for p in points], speed, times, heading)
+    except ConfigError as exc:
+        raise ConfigError(f(path, exc.path), exc.message) from None

@@ -1,0 +1,122 @@
+"""The slowest control rate at which the sampled closed loop is stable.
+
+With the paper's gains the velocity loop is fast (about ``lambda_max(M^-1 C2) + K0``, some
+46 rad/s for CyberShip II), so zero-order hold at a low rate destabilises it long before the
+slow position loop notices. This module linearises the *implemented* closed loop (the same
+:class:`~service.controller.GuidanceController` and :mod:`service.model` code, nominal model
+as the plant) at rest about a constant reference, discretises the plant exactly with the
+zero-order hold, and finds the rate at which the spectral radius of the one-period map drops
+below one:
+
+* ``zoh``: the state is measured at the tick and the force applied at once (the in-process
+  simulator and the lockstep SITL);
+* ``one_sample_delay``: the state used at a tick is one period old (a real-time link).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from service.controller import GuidanceController
+from service.model import VesselParameters, vessel_derivative
+from service.reference import ReferencePoint
+from service.validation import Mat3
+
+_AT_REST = ReferencePoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+_EPS = 1e-6  # finite-difference step, in the units of each state [m, rad, m/s, N]
+_SCAN = np.geomspace(0.05, 5000.0, 121)  # candidate rates [Hz]
+
+
+@dataclass(frozen=True, slots=True)
+class RateLimits:
+    """Slowest stable control rates [Hz]."""
+
+    zoh: float
+    one_sample_delay: float
+
+
+def _jacobian(f: object, x0: np.ndarray) -> np.ndarray:
+    fun = f  # a callable of a flat vector
+    cols = []
+    for i in range(x0.size):
+        dx = np.zeros_like(x0)
+        dx[i] = _EPS
+        cols.append((np.asarray(fun(x0 + dx)) - np.asarray(fun(x0 - dx))) / (2.0 * _EPS))  # type: ignore[operator]
+    return np.column_stack(cols)
+
+
+def spectral_radius(
+    model: VesselParameters, C1: Mat3, C2: Mat3, K0: Mat3, rate: float, delay: int = 0
+) -> float:
+    """Spectral radius of the linearised sampled closed loop at ``rate`` [Hz].
+
+    ``delay`` is the age of the state used at a tick, in periods (0 or 1).
+    """
+    period = 1.0 / rate
+    ctrl = GuidanceController.create(model, C1, C2, K0, period)
+    zero6 = np.zeros(6)
+
+    def plant(z: np.ndarray) -> tuple[float, ...]:
+        state, tau = z[:6], z[6:]
+        return vessel_derivative(model, tuple(state), (tau[0], tau[1], tau[2]))
+
+    jac = _jacobian(plant, np.zeros(9))
+    a, b = jac[:, :6], jac[:, 6:]
+    # Exact zero-order-hold discretisation of the linearised plant.
+    aug = np.zeros((9, 9))
+    aug[:6, :6], aug[:6, 6:] = a * period, b * period
+    e = scipy.linalg.expm(aug)
+    ad, bd = e[:6, :6], e[:6, 6:]
+
+    def control(z: np.ndarray) -> np.ndarray:
+        x, beta = z[:6], z[6:]
+        out = ctrl.step((beta[0], beta[1], beta[2]), tuple(x[:3]), tuple(x[3:]), _AT_REST)  # type: ignore[arg-type]
+        return np.array([*out.tau, *out.beta])
+
+    g = _jacobian(control, np.zeros(9))
+    kx, kb = g[:3, :6], g[:3, 6:]  # tau = kx x + kb beta
+    bx, bb = g[3:, :6], g[3:, 6:]  # beta' = bx x + bb beta
+    if delay == 0:
+        closed = np.block([[ad + bd @ kx, bd @ kb], [bx, bb]])
+    elif delay == 1:
+        z66, z63, z36 = np.zeros((6, 6)), np.zeros((6, 3)), np.zeros((3, 6))
+        closed = np.block(
+            [[ad, bd @ kx, bd @ kb], [np.eye(6), z66, z63], [z36, bx, bb]]
+        )
+    else:
+        raise ValueError(f"delay must be 0 or 1 periods, got {delay}")
+    del zero6
+    return float(np.max(np.abs(np.linalg.eigvals(closed))))
+
+
+def _slowest_stable_rate(
+    model: VesselParameters, C1: Mat3, C2: Mat3, K0: Mat3, delay: int
+) -> float:
+    stable = [spectral_radius(model, C1, C2, K0, f, delay) < 1.0 for f in _SCAN]
+    if not stable[-1]:
+        return float("inf")
+    # The highest unstable rate on the scan bounds the limit from below.
+    unstable_idx = [i for i, ok in enumerate(stable) if not ok]
+    if not unstable_idx:
+        return float(_SCAN[0])
+    lo, hi = float(_SCAN[unstable_idx[-1]]), float(_SCAN[unstable_idx[-1] + 1])
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if spectral_radius(model, C1, C2, K0, mid, delay) < 1.0:
+            hi = mid
+        else:
+            lo = mid
+        if hi - lo < 1e-4 * hi:
+            break
+    return hi
+
+
+def rate_limits(model: VesselParameters, C1: Mat3, C2: Mat3, K0: Mat3) -> RateLimits:
+    """Slowest stable rates with the state fresh and with it one period old [Hz]."""
+    return RateLimits(
+        zoh=_slowest_stable_rate(model, C1, C2, K0, 0),
+        one_sample_delay=_slowest_stable_rate(model, C1, C2, K0, 1),
+    )

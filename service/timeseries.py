@@ -1,0 +1,175 @@
+"""The run record: one row per control tick, its CSV form and its summary.
+
+Written by the in-process simulator, the SITL vehicle and the telemetry recorder alike, and read
+by the figures and the summary, so all three produce the same outputs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.model import wrap_angle
+
+COLUMNS: tuple[str, ...] = (
+    "t",
+    "x", "y", "psi", "u", "v", "r",
+    "x_d", "y_d", "psi_d",
+    "tau_surge", "tau_sway", "tau_yaw",
+    "b_surge", "b_sway", "b_yaw",
+    "bhat_surge", "bhat_sway", "bhat_yaw",
+)  # fmt: skip
+"""CSV header, SI units: s; m, m, rad (psi not wrapped); m/s, m/s, rad/s; N, N, N m."""
+
+POSITION_TOLERANCE = 0.05  # [m] for the summary's convergence time
+
+
+class TimeseriesError(ValueError):
+    """A recording cannot be read (names the file and what is wrong)."""
+
+
+@dataclass
+class Timeseries:
+    """Rows of :data:`COLUMNS` (plus optional extra columns at the end)."""
+
+    data: np.ndarray  # (n, len(columns))
+    columns: tuple[str, ...] = COLUMNS
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[:, self.columns.index(name)]
+
+    def __len__(self) -> int:
+        return int(self.data.shape[0])
+
+    def write_csv(self, path: Path) -> None:
+        """Write with the exact header and full float precision."""
+        with path.open("w", newline="", encoding="utf-8") as fh:
+            fh.write(",".join(self.columns) + "\n")
+            np.savetxt(fh, self.data, delimiter=",", fmt="%.12g")
+
+    @classmethod
+    def read_csv(cls, path: Path) -> Timeseries:
+        """Read a recording; its first columns must be :data:`COLUMNS`."""
+        try:
+            with path.open(newline="", encoding="utf-8") as fh:
+                header = next(csv.reader(fh), None)
+        except FileNotFoundError:
+            raise TimeseriesError(f"{path}: file not found") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise TimeseriesError(f"{path}: cannot read: {exc}") from None
+        if header is None or tuple(header[: len(COLUMNS)]) != COLUMNS:
+            raise TimeseriesError(
+                f"{path}: header must start with {','.join(COLUMNS[:4])},... (timeseries.csv)"
+            )
+        try:
+            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        except ValueError as exc:
+            raise TimeseriesError(f"{path}: bad row: {exc}") from None
+        if data.size == 0:
+            data = np.empty((0, len(header)))
+        if data.shape[1] != len(header):
+            raise TimeseriesError(f"{path}: rows have {data.shape[1]} values, header {len(header)}")
+        return cls(data, tuple(header))
+
+
+def tracking_errors(ts: Timeseries) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x - x_d``, ``y - y_d`` and the wrapped heading error."""
+    return ts["x"] - ts["x_d"], ts["y"] - ts["y_d"], wrap_angle(ts["psi"] - ts["psi_d"])
+
+
+def settling_time(t: np.ndarray, position_error: np.ndarray, tol: float) -> float | None:
+    """Time after which the position error stays below ``tol`` (None if it never does)."""
+    above = np.nonzero(position_error >= tol)[0]
+    if above.size == 0:
+        return float(t[0]) if t.size else None
+    last = int(above[-1])
+    return None if last + 1 >= t.size else float(t[last + 1])
+
+
+def _rms(x: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def summary(
+    ts: Timeseries,
+    steady_window: Sequence[float] = (200.0, 400.0),
+    observer_after: float = 50.0,
+) -> dict[str, Any]:
+    """Convergence, steady tracking, effort and observer figures of a run."""
+    t = ts["t"]
+    ex, ey, epsi = tracking_errors(ts)
+    pos = np.hypot(ex, ey)
+    lo, hi = steady_window
+    w = (t >= lo) & (t <= hi)
+    obs = t >= observer_after
+    out: dict[str, Any] = {
+        "ticks": len(ts),
+        "duration_s": float(t[-1] - t[0]) if len(ts) else 0.0,
+        "settling_time_5cm_s": settling_time(t, pos, POSITION_TOLERANCE),
+        "steady_window_s": [lo, hi],
+        "steady_rms": {
+            "x_e_m": _rms(ex[w]),
+            "y_e_m": _rms(ey[w]),
+            "psi_e_rad": _rms(epsi[w]),
+            "position_m": _rms(pos[w]),
+        },
+        "steady_max_position_error_m": float(pos[w].max()) if w.any() else None,
+        "max_abs_tau": {
+            axis: float(np.max(np.abs(ts[f"tau_{axis}"]))) if len(ts) else None
+            for axis in ("surge", "sway", "yaw")
+        },
+        "observer_after_s": observer_after,
+        "observer_rms_error": {
+            axis: _rms(ts[f"b_{axis}"][obs] - ts[f"bhat_{axis}"][obs])
+            for axis in ("surge", "sway", "yaw")
+        },
+    }
+    return out
+
+
+def write_summary(summary_: dict[str, Any], path: Path) -> None:
+    """Write the summary as JSON (NaN-free: missing figures are null)."""
+
+    def clean(x: Any) -> Any:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [clean(v) for v in x]
+        return x
+
+    path.write_text(json.dumps(clean(summary_), indent=2) + "\n", encoding="utf-8")
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """A few human-readable lines of a summary."""
+
+    def mm(x: float | None) -> str:
+        return "n/a" if x is None else f"{1000.0 * x:.2f} mm"
+
+    settle = s["settling_time_5cm_s"]
+    rms = s["steady_rms"]
+    tau = s["max_abs_tau"]
+    obs = s["observer_rms_error"]
+    lo, hi = s["steady_window_s"]
+    return "\n".join(
+        [
+            "position error below 5 cm from: "
+            + ("never" if settle is None else f"{settle:.2f} s"),
+            f"steady RMS ({lo:g}-{hi:g} s): x_e {mm(rms['x_e_m'])}, y_e {mm(rms['y_e_m'])}, "
+            f"psi_e {0.0 if rms['psi_e_rad'] is None else rms['psi_e_rad']:.2e} rad, "
+            f"position {mm(rms['position_m'])}",
+            f"max |tau|: surge {tau['surge']:.2f} N, sway {tau['sway']:.2f} N, "
+            f"yaw {tau['yaw']:.2f} N m",
+            f"observer RMS error after {s['observer_after_s']:g} s: surge {obs['surge']:.3f} N, "
+            f"sway {obs['sway']:.3f} N, yaw {obs['yaw']:.3f} N m",
+        ]
+    )
