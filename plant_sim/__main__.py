@@ -39,7 +39,9 @@ def main_simulate(scenario_path: Path, out_dir: Path) -> int:
         bar.close()
     wall = time.perf_counter() - start
     s, notes = write_outputs(ts, out_dir, scenario, {"mode": "in-process", "wall_time_s": wall})
-    print(f"{scenario.name}: {scenario.duration:g} s at {scenario.guidance.rate:g} Hz in {wall:.2f} s")
+    print(
+        f"{scenario.name}: {scenario.duration:g} s at {scenario.guidance.rate:g} Hz in {wall:.2f} s"
+    )
     print(format_summary(s))
     for line in notes:
         print(line)

@@ -24,8 +24,7 @@ def rk4_step(f: Rhs, t: float, x: State, h: float) -> State:
     k4 = f(t + h, tuple(xi + h * ki for xi, ki in zip(x, k3, strict=True)))
     h6 = h / 6.0
     return tuple(
-        xi + h6 * (a + 2.0 * (b + c) + d)
-        for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
+        xi + h6 * (a + 2.0 * (b + c) + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
     )
 
 

@@ -42,7 +42,7 @@ class ProgressBar:
         self._last = now
         frac = min(1.0, max(0.0, done / self.total))
         width = 30
-        filled = int(round(frac * width))
+        filled = round(frac * width)
         bar = "#" * filled + "-" * (width - filled)
         self.stream.write(f"\r{self.label} [{bar}] {100.0 * frac:5.1f}% {now - self.start:6.1f} s")
         self.stream.flush()

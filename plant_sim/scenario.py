@@ -69,9 +69,7 @@ def load_scenario(path: Path) -> Scenario:
 
 def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     base = path.parent
-    val.check_keys(
-        doc, "", ("vessel", "guidance", "simulation"), [k for k in TOP_LEVEL_KEYS]
-    )
+    val.check_keys(doc, "", ("vessel", "guidance", "simulation"), [k for k in TOP_LEVEL_KEYS])
     truth = doc_vessel(doc, base)
     assert truth is not None  # "vessel" is required above
     guidance = guidance_from_mapping(doc["guidance"], base, truth)

@@ -92,15 +92,11 @@ def doc_vessel(doc: dict[str, Any], base: Path) -> VesselParameters | None:
         raise ConfigError("vessel", str(exc)) from None
 
 
-def guidance_from_mapping(
-    data: Any, base: Path, truth: VesselParameters | None
-) -> GuidanceConfig:
+def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None) -> GuidanceConfig:
     """Validate a ``guidance`` section; ``truth`` is the default nominal model."""
     path = "guidance"
     data = val.mapping(data, path)
-    val.check_keys(
-        data, path, ("gains", "reference"), ("nominal_model", "rate", "actuator_limits")
-    )
+    val.check_keys(data, path, ("gains", "reference"), ("nominal_model", "rate", "actuator_limits"))
     nominal = _nominal(data.get("nominal_model"), base, truth)
     gains = val.mapping(data["gains"], "guidance.gains")
     val.check_keys(gains, "guidance.gains", ("C1", "C2", "K0"))

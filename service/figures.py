@@ -27,10 +27,7 @@ def matplotlib_missing() -> str | None:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        return (
-            "figures skipped: matplotlib is not installed "
-            "(pip install 'marine-guidance[plot]')"
-        )
+        return "figures skipped: matplotlib is not installed (pip install 'marine-guidance[plot]')"
     return None
 
 

@@ -152,7 +152,10 @@ class WaypointPath:
             grid = np.linspace(0.0, self._t_end, max(200, 20 * pts.shape[0]))
             vel = self._spline(grid, 1)
             speed_on_grid = np.hypot(vel[:, 0], vel[:, 1])
-            slow = speed_on_grid < 1e-6 * max(1.0, float(speed_on_grid.max()))
+            heading_grid = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+            # A stop (or a cusp between grid points) shows as a tiny speed or a heading jump.
+            slow = speed_on_grid < 1e-3 * float(speed_on_grid.max())
+            slow[1:] |= np.abs(np.diff(heading_grid)) > 0.5 * math.pi
             if np.any(slow):
                 t_stop = float(grid[np.argmax(slow)])
                 raise ConfigError(
@@ -161,7 +164,7 @@ class WaypointPath:
                     " give a fixed heading",
                 )
             self._grid = grid
-            self._grid_heading = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+            self._grid_heading = heading_grid
 
     @property
     def duration(self) -> float:
@@ -251,9 +254,7 @@ def reference_from_mapping(data: Any, path: str) -> Reference:
     if not isinstance(pts_raw, list) or len(pts_raw) < 2:
         raise ConfigError(f(path, "points"), "expected a list of at least 2 [x, y] points")
     points = [val.vector(p, f(path, f"points[{i}]"), 2) for i, p in enumerate(pts_raw)]
-    speed = (
-        val.number(data["speed"], f(path, "speed"), positive=True) if "speed" in data else None
-    )
+    speed = val.number(data["speed"], f(path, "speed"), positive=True) if "speed" in data else None
     times = None
     if "times" in data:
         times = val.vector(data["times"], f(path, "times"), len(points))

@@ -15,7 +15,9 @@ below one:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -38,13 +40,13 @@ class RateLimits:
     one_sample_delay: float
 
 
-def _jacobian(f: object, x0: np.ndarray) -> np.ndarray:
-    fun = f  # a callable of a flat vector
+def _jacobian(f: Callable[[np.ndarray], Any], x0: np.ndarray) -> np.ndarray:
+    """Central-difference Jacobian of ``f`` at ``x0``."""
     cols = []
     for i in range(x0.size):
         dx = np.zeros_like(x0)
         dx[i] = _EPS
-        cols.append((np.asarray(fun(x0 + dx)) - np.asarray(fun(x0 - dx))) / (2.0 * _EPS))  # type: ignore[operator]
+        cols.append((np.asarray(f(x0 + dx)) - np.asarray(f(x0 - dx))) / (2.0 * _EPS))
     return np.column_stack(cols)
 
 
@@ -57,7 +59,6 @@ def spectral_radius(
     """
     period = 1.0 / rate
     ctrl = GuidanceController.create(model, C1, C2, K0, period)
-    zero6 = np.zeros(6)
 
     def plant(z: np.ndarray) -> tuple[float, ...]:
         state, tau = z[:6], z[6:]
@@ -73,7 +74,9 @@ def spectral_radius(
 
     def control(z: np.ndarray) -> np.ndarray:
         x, beta = z[:6], z[6:]
-        out = ctrl.step((beta[0], beta[1], beta[2]), tuple(x[:3]), tuple(x[3:]), _AT_REST)  # type: ignore[arg-type]
+        eta = (x[0], x[1], x[2])
+        nu = (x[3], x[4], x[5])
+        out = ctrl.step((beta[0], beta[1], beta[2]), eta, nu, _AT_REST)
         return np.array([*out.tau, *out.beta])
 
     g = _jacobian(control, np.zeros(9))
@@ -83,12 +86,9 @@ def spectral_radius(
         closed = np.block([[ad + bd @ kx, bd @ kb], [bx, bb]])
     elif delay == 1:
         z66, z63, z36 = np.zeros((6, 6)), np.zeros((6, 3)), np.zeros((3, 6))
-        closed = np.block(
-            [[ad, bd @ kx, bd @ kb], [np.eye(6), z66, z63], [z36, bx, bb]]
-        )
+        closed = np.block([[ad, bd @ kx, bd @ kb], [np.eye(6), z66, z63], [z36, bx, bb]])
     else:
         raise ValueError(f"delay must be 0 or 1 periods, got {delay}")
-    del zero6
     return float(np.max(np.abs(np.linalg.eigvals(closed))))
 
 

@@ -150,10 +150,10 @@ def write_summary(summary_: dict[str, Any], path: Path) -> None:
 
 
 def format_summary(s: dict[str, Any]) -> str:
-    """A few human-readable lines of a summary."""
+    """A few human-readable lines of a summary (missing figures read ``n/a``)."""
 
-    def mm(x: float | None) -> str:
-        return "n/a" if x is None else f"{1000.0 * x:.2f} mm"
+    def f(x: float | None, spec: str, unit: str, scale: float = 1.0) -> str:
+        return "n/a" if x is None else f"{scale * x:{spec}} {unit}"
 
     settle = s["settling_time_5cm_s"]
     rms = s["steady_rms"]
@@ -163,13 +163,14 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(
         [
             "position error below 5 cm from: "
-            + ("never" if settle is None else f"{settle:.2f} s"),
-            f"steady RMS ({lo:g}-{hi:g} s): x_e {mm(rms['x_e_m'])}, y_e {mm(rms['y_e_m'])}, "
-            f"psi_e {0.0 if rms['psi_e_rad'] is None else rms['psi_e_rad']:.2e} rad, "
-            f"position {mm(rms['position_m'])}",
-            f"max |tau|: surge {tau['surge']:.2f} N, sway {tau['sway']:.2f} N, "
-            f"yaw {tau['yaw']:.2f} N m",
-            f"observer RMS error after {s['observer_after_s']:g} s: surge {obs['surge']:.3f} N, "
-            f"sway {obs['sway']:.3f} N, yaw {obs['yaw']:.3f} N m",
+            + ("never" if settle is None else f(settle, ".2f", "s")),
+            f"steady RMS ({lo:g}-{hi:g} s): x_e {f(rms['x_e_m'], '.2f', 'mm', 1e3)}, "
+            f"y_e {f(rms['y_e_m'], '.2f', 'mm', 1e3)}, psi_e {f(rms['psi_e_rad'], '.2e', 'rad')}, "
+            f"position {f(rms['position_m'], '.2f', 'mm', 1e3)}",
+            f"max |tau|: surge {f(tau['surge'], '.2f', 'N')}, sway {f(tau['sway'], '.2f', 'N')}, "
+            f"yaw {f(tau['yaw'], '.2f', 'N m')}",
+            f"observer RMS error after {s['observer_after_s']:g} s: "
+            f"surge {f(obs['surge'], '.3f', 'N')}, sway {f(obs['sway'], '.3f', 'N')}, "
+            f"yaw {f(obs['yaw'], '.3f', 'N m')}",
         ]
     )

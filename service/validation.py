@@ -180,9 +180,7 @@ def spd_matrix(value: Any, path: str) -> Mat3:
         raise ConfigError(path, "must be symmetric")
     eig = np.linalg.eigvalsh(a)
     if eig[0] <= 0.0:
-        raise ConfigError(
-            path, f"must be positive definite (smallest eigenvalue {eig[0]:.6g})"
-        )
+        raise ConfigError(path, f"must be positive definite (smallest eigenvalue {eig[0]:.6g})")
     return as_mat3(a)
 
 

@@ -1,0 +1,222 @@
+"""Tests that would catch a wrong controller: observer, law, Lyapunov function, sampling."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.backstepping import BacksteppingLaw, backstepping, stabilising_function
+from service.controller import GuidanceController, saturate
+from service.model import (
+    body_acceleration,
+    mass_matrix,
+    rotation,
+    wrap_angle,
+)
+from service.observer import DisturbanceObserver
+from service.reference import Ellipse, ReferencePoint
+from service.sample_rate import rate_limits, spectral_radius
+from tests.conftest import CYBERSHIP2
+
+DIAG = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def diag(a: float, b: float, c: float):
+    return ((a, 0.0, 0.0), (0.0, b, 0.0), (0.0, 0.0, c))
+
+
+C1 = diag(0.05, 0.05, 0.05)
+C2 = diag(120.0, 120.0, 120.0)
+K0 = diag(2.0, 2.0, 2.0)
+# A full (non-diagonal) SPD gain, to exercise the off-diagonal terms.
+C1_FULL = ((0.08, 0.01, 0.0), (0.01, 0.05, 0.005), (0.0, 0.005, 0.06))
+K0_FULL = ((2.0, 0.3, 0.1), (0.3, 1.5, 0.0), (0.1, 0.0, 2.5))
+PAPER_REF = Ellipse(center=(0.0, 2.5), semi_axes=(4.0, 2.5), rate=0.02)
+
+pos = st.floats(-20.0, 20.0, allow_nan=False)
+ang = st.floats(-10.0, 10.0, allow_nan=False)
+vel = st.floats(-1.0, 1.0, allow_nan=False)
+yaw_rate = st.floats(-0.5, 0.5, allow_nan=False)
+force = st.floats(-10.0, 10.0, allow_nan=False)
+times = st.floats(0.0, 1000.0, allow_nan=False)
+states = st.tuples(pos, pos, ang, vel, vel, yaw_rate)
+forces = st.tuples(force, force, force)
+
+
+def _model():
+    from service.model import load_vessel
+
+    return load_vessel(CYBERSHIP2)
+
+
+MODEL = _model()
+
+
+@settings(max_examples=200)
+@given(states, times, st.sampled_from([C1, C1_FULL]))
+def test_chi1_dot_matches_finite_difference(x, t, c1):
+    """chi1_dot (analytic, no acceleration needed) against a central difference along the
+    motion eta_dot = R(psi) nu, with the reference moving in time."""
+    eta, nu = np.array(x[:3]), np.array(x[3:])
+    eta_dot = rotation(eta[2]) @ nu
+    h = 1e-5  # [s]
+
+    def chi1_at(dt: float) -> np.ndarray:
+        e = eta + dt * eta_dot
+        chi1, _, _, _, _ = stabilising_function(c1, tuple(e), tuple(nu), PAPER_REF(t + dt))
+        return np.array(chi1)
+
+    numeric = (chi1_at(h) - chi1_at(-h)) / (2 * h)
+    _, analytic, _, _, _ = stabilising_function(c1, tuple(eta), tuple(nu), PAPER_REF(t))
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-6, atol=1e-8)
+
+
+@settings(max_examples=200)
+@given(states, forces, forces, forces, st.sampled_from([K0, K0_FULL]))
+def test_observer_identity(x, beta, tau, b, k0):
+    """b_hat_dot = K0 (b - b_hat) (eq. 10) with the true acceleration, no acceleration measured."""
+    obs = DisturbanceObserver.create(MODEL, k0, 0.01)
+    nu = x[3:]
+    b_hat = np.array(obs.estimate(beta, nu))
+    nu_dot = np.array(body_acceleration(MODEL, *nu, *(np.array(tau) + np.array(b))))
+    beta_dot = np.array(obs.beta_derivative(beta, nu, tau))
+    b_hat_dot = beta_dot + np.array(k0) @ mass_matrix(MODEL) @ nu_dot
+    expected = np.array(k0) @ (np.array(b) - b_hat)
+    np.testing.assert_allclose(b_hat_dot, expected, rtol=1e-9, atol=1e-9)
+
+
+def test_sampled_observer_integrates_eq8_exactly():
+    """With nu and tau held, propagate() equals eq. 8 integrated by a tight ODE solver."""
+    from scipy.integrate import solve_ivp
+
+    obs = DisturbanceObserver.create(MODEL, K0_FULL, 0.05)
+    beta0, nu, tau = (0.3, -0.2, 0.1), (0.2, 0.05, -0.03), (1.0, -2.0, 0.5)
+    sol = solve_ivp(
+        lambda t, b: obs.beta_derivative(tuple(b), nu, tau),
+        (0.0, 0.05),
+        beta0,
+        rtol=1e-12,
+        atol=1e-14,
+    )
+    np.testing.assert_allclose(obs.propagate(beta0, nu, tau), sol.y[:, -1], atol=1e-11)
+
+
+def _v2_and_derivative(x, b_hat, t, c1=C1, k0=K0):
+    """V2 = 1/2 eta_e' eta_e + 1/2 chi_e' M chi_e + 1/2 b~' b~ (eq. 24) and its time
+    derivative along the continuous closed loop with b = 0 (so b~ = -b_hat)."""
+    eta, nu = np.array(x[:3]), np.array(x[3:])
+    ref = PAPER_REF(t)
+    law = BacksteppingLaw(MODEL, c1, C2)
+    out = backstepping(law, tuple(eta), tuple(nu), ref, b_hat)
+    m = mass_matrix(MODEL)
+    _chi1, chi1_dot, eta_e, _, _ = stabilising_function(c1, tuple(eta), tuple(nu), ref)
+    eta_e, chi_e = np.array(eta_e), np.array(out.chi_e)
+    bt = -np.array(b_hat)
+    v2 = 0.5 * eta_e @ eta_e + 0.5 * chi_e @ m @ chi_e + 0.5 * bt @ bt
+    nu_dot = np.array(body_acceleration(MODEL, *nu, *out.tau))  # b = 0
+    eta_e_dot = rotation(eta[2]) @ nu - np.array(ref.vel)
+    chi_e_dot = nu_dot - np.array(chi1_dot)
+    bt_dot = -np.array(k0) @ bt  # eq. 11 with b_dot = 0
+    v2_dot = eta_e @ eta_e_dot + chi_e @ m @ chi_e_dot + bt @ bt_dot
+    return v2, v2_dot
+
+
+@settings(max_examples=300)
+@given(states, forces, times, st.sampled_from([C1, C1_FULL]))
+def test_lyapunov_v2_decreases_without_disturbance(x, b_hat, t, c1):
+    """With b = 0, dV2/dt < 0 away from the origin (eq. 27 with b_dot = 0)."""
+    v2, v2_dot = _v2_and_derivative(x, b_hat, t, c1)
+    assert v2_dot <= 1e-9 * max(1.0, v2)
+    if v2 > 1e-6:
+        assert v2_dot < 0.0
+
+
+def test_lyapunov_v2_decreases_along_sampled_run():
+    """The implemented sampled loop at the paper's gains and 100 Hz, b = 0: V2 decreases."""
+    from plant_sim.closed_loop import run_closed_loop
+    from plant_sim.disturbance import NoDisturbance
+
+    ctrl = GuidanceController.create(MODEL, C1, C2, K0, 0.01)
+    v2s: list[float] = []
+
+    def record(k, t, x, ref, out, b):
+        v2, _ = _v2_and_derivative(x, out.b_hat, t)
+        v2s.append(v2)
+
+    run_closed_loop(
+        ctrl,
+        PAPER_REF,
+        MODEL,
+        NoDisturbance(),
+        (1.0, 1.0, math.pi / 4, 0.0, 0.0, 0.0),
+        (0.5, -0.5, 0.2),
+        2000,
+        record,
+    )
+    v = np.array(v2s)
+    assert v[-1] < 0.2 * v[0]
+    # Sampling adds a small O(T) perturbation; allow 1e-6 relative wiggle, no growth.
+    assert np.all(np.diff(v) <= 1e-6 * v[:-1])
+
+
+def test_yaw_error_is_wrapped():
+    law = BacksteppingLaw(MODEL, C1, C2)
+    ref = ReferencePoint((0.0, 0.0, 0.02 * 320.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    psi_measured = wrap_angle(0.02 * 320.0) % (2 * math.pi)  # same heading, other branch
+    out = backstepping(law, (0.0, 0.0, psi_measured), (0.0, 0.0, 0.0), ref, (0.0, 0.0, 0.0))
+    assert abs(out.eta_e[2]) < 1e-9
+    assert abs(out.tau[2]) < 1e-6
+
+
+def test_saturation_clips_and_observer_sees_applied_force():
+    limits = (1.0, 2.0, 0.5)
+    ctrl = GuidanceController.create(MODEL, C1, C2, K0, 0.01, limits)
+    beta = ctrl.initial_beta((0.0, 0.0, 0.0))
+    out = ctrl.step(beta, (1.0, 1.0, math.pi / 4), (0.0, 0.0, 0.0), PAPER_REF(0.0))
+    assert all(abs(a) <= lim for a, lim in zip(out.tau, limits, strict=True))
+    assert any(abs(a) > lim for a, lim in zip(out.tau_requested, limits, strict=True))
+    expected = ctrl.observer.propagate(beta, (0.0, 0.0, 0.0), out.tau)
+    assert out.beta == pytest.approx(expected)
+    assert saturate((5.0, -5.0, 0.1), limits) == (1.0, -2.0, 0.1)
+
+
+def test_rate_limits_of_paper_gains():
+    """control.md: unstable below about 22 Hz (ZOH) and 44 Hz (one sample of delay)."""
+    lim = rate_limits(MODEL, C1, C2, K0)
+    assert 20.0 < lim.zoh < 24.0
+    assert 42.0 < lim.one_sample_delay < 48.0
+    assert spectral_radius(MODEL, C1, C2, K0, 0.9 * lim.zoh) > 1.0
+    assert spectral_radius(MODEL, C1, C2, K0, 1.1 * lim.zoh) < 1.0
+    assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=1) < 1.0
+    # The default 100 Hz keeps at least 2x over the one-sample-delay limit.
+    assert 2.0 * lim.one_sample_delay <= 100.0
+
+
+def test_rate_limit_predicts_divergence_of_the_nonlinear_loop():
+    """Below the computed limit the real sampled loop blows up; above it, it converges."""
+    from plant_sim.closed_loop import run_closed_loop
+    from plant_sim.disturbance import NoDisturbance
+
+    lim = rate_limits(MODEL, C1, C2, K0).zoh
+    finals = {}
+    for rate in (0.85 * lim, 1.2 * lim):
+        ctrl = GuidanceController.create(MODEL, C1, C2, K0, 1.0 / rate)
+        errs: list[float] = []
+        run_closed_loop(
+            ctrl,
+            PAPER_REF,
+            MODEL,
+            NoDisturbance(),
+            (0.0, 2.5 - 2.5, 0.0, 0.01, 0.0, 0.0),
+            (0.0, 0.0, 0.0),
+            int(5 * rate),
+            lambda k, t, x, ref, out, b, errs=errs: errs.append(abs(x[5]) + abs(x[4])),
+        )
+        finals[rate] = errs[-1]
+    slow, fast = sorted(finals)
+    assert finals[slow] > 1.0 or not math.isfinite(finals[slow])
+    assert finals[fast] < 0.05
