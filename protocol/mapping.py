@@ -1,0 +1,605 @@
+"""The one mapping between MAVLink messages and the protocol types.
+
+Frames
+------
+Local NED frame (``MAV_FRAME_LOCAL_NED``)
+    Earth-fixed, origin at a fixed point on the sea surface (the
+    `GeodeticOrigin` when one is given); x north, y east, z down. Positions
+    are in metres. Heading psi is the rotation about z from north towards
+    east.
+Body frame (``MAV_FRAME_BODY_FRD``)
+    x forward (surge u, force "surge"), y starboard (sway v, force "sway"),
+    z down (yaw rate r, moment "yaw"; positive turns the bow to starboard).
+
+Messages
+--------
+`VesselState` <-> ODOMETRY (id 331, common.xml)
+    ``frame_id = MAV_FRAME_LOCAL_NED`` (pose), ``child_frame_id =
+    MAV_FRAME_BODY_FRD`` (twist, so vx, vy are body velocities). Fields:
+    ``time_usec`` = time_s [us]; ``x, y`` = x, y [m], ``z = 0``; ``q`` =
+    (w, x, y, z) = (cos(psi/2), 0, 0, sin(psi/2)), i.e. roll = pitch = 0;
+    ``vx, vy`` = u, v [m/s], ``vz = 0``; ``rollspeed = pitchspeed = 0``,
+    ``yawspeed`` = r [rad/s]; both covariances "unknown" (first element NaN,
+    the rest 0); ``reset_counter`` (incremented by the sender when the state
+    jumps, e.g. a simulator reset), ``estimator_type``
+    (``MAV_ESTIMATOR_TYPE_NAIVE`` by default: common.xml has no "simulation"
+    type, and a simulator's truth carries no covariance) and ``quality``
+    (100 % by default). Decoding checks both frames, that the quaternion is
+    finite and of unit norm within `QUATERNION_NORM_TOLERANCE`, that quality
+    is not -1 ("failed") and that every used value is finite and within the
+    `protocol.types` limits; roll and pitch are discarded; ``z``, ``vz``,
+    ``rollspeed``, ``pitchspeed`` and the covariances are ignored. The decoded
+    heading lies in (-pi, pi].
+`ForceSetpoint` <-> GUIDANCE_FORCE_SETPOINT (id 52100, this dialect)
+    Times in us; ``flags`` bit ``GUIDANCE_SETPOINT_FLAGS_FAILSAFE`` = failsafe.
+    When that bit is set the force fields are ignored and decode as 0.
+`GuidanceStatus` <-> GUIDANCE_STATUS (id 52101, this dialect)
+    One field per message field; NaN floats mean "not available".
+
+Ground-station telemetry (encode only; a simulator sends these so that a
+ground station draws the vessel): ATTITUDE, LOCAL_POSITION_NED (NED
+velocities, i.e. the body velocities rotated by psi) and GLOBAL_POSITION_INT
+(see `local_to_geodetic` for the map projection).
+
+Precision
+---------
+Floats are float32 on the wire. Encoders round every float to float32 before
+building the message, so the returned message holds exactly what the receiver
+decodes. A round trip keeps each float to within half a float32 unit in the
+last place, a relative error of at most 2**-24 (about 6e-8): 6 um at 100 m,
+0.03 m at 5e5 m. The heading passes through the float32 quaternion and comes
+back to within about 1e-7 rad (modulo 2 pi). Times are integers in
+microseconds: a time in seconds is rounded to the nearest microsecond, and an
+integer number of microseconds below 2**50 (about 35 years) survives
+``usec -> s -> usec`` exactly.
+
+Every encoder validates its input (raising `MessageRejected` naming the field
+of the type, e.g. ``VesselState.x``) and then decodes its own output, so it
+never produces a message the receiver would reject. Decoders raise
+`MessageRejected` naming the message field, e.g. ``ODOMETRY.frame_id``. This
+module opens no sockets.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import replace
+from typing import Any
+
+from protocol.mavlink import dialect
+from protocol.types import (
+    ANGLE_WRAP_TOLERANCE,
+    FORCE_LIMIT,
+    MOMENT_LIMIT,
+    POSITION_LIMIT,
+    SPEED_LIMIT,
+    TIME_LIMIT,
+    YAW_RATE_LIMIT,
+    ForceSetpoint,
+    GeodeticOrigin,
+    GuidanceContext,
+    GuidanceSetpointFlags,
+    GuidanceStatus,
+    GuidanceStatusFlags,
+    MessageRejected,
+    VesselState,
+    check_finite,
+    check_flags,
+    check_magnitude,
+    check_magnitude_or_nan,
+    check_mode,
+    check_time,
+    check_uint32,
+)
+
+ODOMETRY_FRAME_ID = dialect.MAV_FRAME_LOCAL_NED  # [-] frame of ODOMETRY pose
+ODOMETRY_CHILD_FRAME_ID = dialect.MAV_FRAME_BODY_FRD  # [-] frame of ODOMETRY twist
+ODOMETRY_ESTIMATOR_TYPE = dialect.MAV_ESTIMATOR_TYPE_NAIVE  # [-] default estimator_type
+ODOMETRY_QUALITY_BEST = 100  # [%] default quality (simulator truth)
+ODOMETRY_QUALITY_FAILED = -1  # [%] quality value meaning "odometry has failed"
+QUATERNION_NORM_TOLERANCE = 1.0e-3  # [-] largest accepted |norm(q) - 1|
+HEADING_MIN_COS_PITCH = 1.0e-3  # [-] below this cos(pitch) the heading is undefined
+COVARIANCE_UNKNOWN = (math.nan,) + (0.0,) * 20  # [-] MAVLink "unknown" 21-element covariance
+
+WGS84_SEMI_MAJOR_AXIS = 6378137.0  # [m]
+WGS84_FLATTENING = 1.0 / 298.257223563  # [-]
+WGS84_ECCENTRICITY_SQUARED = WGS84_FLATTENING * (2.0 - WGS84_FLATTENING)  # [-]
+
+DEGE7_PER_DEG = 1.0e7  # [degE7/deg] GLOBAL_POSITION_INT lat, lon scale
+MM_PER_M = 1000.0  # [mm/m] GLOBAL_POSITION_INT alt scale
+CM_PER_M = 100.0  # [cm/m] GLOBAL_POSITION_INT velocity scale
+CDEG_PER_DEG = 100.0  # [cdeg/deg] GLOBAL_POSITION_INT hdg scale
+US_PER_S = 1_000_000  # [us/s]
+MS_PER_S = 1000.0  # [ms/s]
+BOOT_MS_MODULUS = 2**32  # [ms] time_boot_ms (uint32) wraps after about 49.7 days
+
+_FLOAT32 = struct.Struct("<f")
+
+
+def float32(value: float) -> float:
+    """Return *value* rounded to the nearest IEEE-754 float32, as a Python float.
+
+    NaN and infinities pass through; a finite value beyond the float32 range
+    (about 3.4e38) raises `OverflowError`, so validate before rounding.
+    """
+    result: float = _FLOAT32.unpack(_FLOAT32.pack(value))[0]
+    return result
+
+
+def usec_from_seconds(time_s: float) -> int:
+    """Return *time_s* [s] rounded to the nearest integer microsecond [us]."""
+    return round(time_s * US_PER_S)
+
+
+def seconds_from_usec(time_usec: int) -> float:
+    """Return *time_usec* [us] in seconds [s]."""
+    return time_usec / US_PER_S
+
+
+def boot_ms_from_seconds(time_s: float) -> int:
+    """Return *time_s* [s] as a ``time_boot_ms`` value [ms], wrapped to uint32."""
+    return round(time_s * MS_PER_S) % BOOT_MS_MODULUS
+
+
+def wrap_angle(angle: float) -> float:
+    """Return *angle* [rad] wrapped to (-pi, pi]."""
+    wrapped = math.remainder(angle, 2.0 * math.pi)
+    if wrapped <= -math.pi:
+        wrapped += 2.0 * math.pi
+    return wrapped
+
+
+def quaternion_from_heading(psi: float) -> tuple[float, float, float, float]:
+    """Return the unit quaternion (w, x, y, z) of heading *psi* [rad], roll = pitch = 0."""
+    half = 0.5 * psi
+    return (math.cos(half), 0.0, 0.0, math.sin(half))
+
+
+def heading_from_quaternion(q: tuple[float, float, float, float] | list[float]) -> float:
+    """Return the heading (ZYX Euler yaw) [rad] in (-pi, pi] of quaternion (w, x, y, z).
+
+    The formula is invariant to the sign and the scale of *q*; roll and pitch
+    are discarded. *q* is not checked here: see `decode_odometry`.
+    """
+    w, x, y, z = q
+    return wrap_angle(math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
+
+
+def body_to_ned_velocity(psi: float, u: float, v: float) -> tuple[float, float]:
+    """Return the (north, east) velocity [m/s] of body velocity (u, v) [m/s] at heading psi."""
+    c, s = math.cos(psi), math.sin(psi)
+    return (u * c - v * s, u * s + v * c)
+
+
+def _earth_radii(lat0_deg: float) -> tuple[float, float]:
+    """Return the WGS-84 (meridional, prime-vertical) radii of curvature [m] at lat0."""
+    s = math.sin(math.radians(lat0_deg))
+    w2 = 1.0 - WGS84_ECCENTRICITY_SQUARED * s * s
+    meridional = WGS84_SEMI_MAJOR_AXIS * (1.0 - WGS84_ECCENTRICITY_SQUARED) / w2**1.5
+    prime_vertical = WGS84_SEMI_MAJOR_AXIS / math.sqrt(w2)
+    return meridional, prime_vertical
+
+
+def _wrap_longitude(lon_deg: float) -> float:
+    """Return *lon_deg* [deg] wrapped to [-180, 180)."""
+    return (lon_deg + 180.0) % 360.0 - 180.0
+
+
+def local_to_geodetic(origin: GeodeticOrigin, x: float, y: float) -> tuple[float, float]:
+    """Return (latitude, longitude) [deg] of local NED point (x north, y east) [m].
+
+    Flat-earth (local tangent plane) approximation on the WGS-84 ellipsoid:
+    ``lat = lat0 + x / M(lat0)`` and ``lon = lon0 + y / (N(lat0) cos lat0)``,
+    with M and N the meridional and prime-vertical radii of curvature at the
+    origin. The error is second order in the distance; the dominant term,
+    from ignoring the convergence of meridians, is about ``x * y * tan(lat0) /
+    R`` east-west: about 0.16 m for x = y = 1 km at 45 deg latitude and 16 m
+    for x = y = 10 km. Good for drawing a vessel on a ground-station map, not
+    for navigation. The longitude is wrapped to [-180, 180); the latitude is
+    not clamped (see `encode_global_position_int`).
+    """
+    meridional, prime_vertical = _earth_radii(origin.lat_deg)
+    lat = origin.lat_deg + math.degrees(x / meridional)
+    cos_lat0 = math.cos(math.radians(origin.lat_deg))
+    lon = origin.lon_deg + math.degrees(y / (prime_vertical * cos_lat0))
+    return lat, _wrap_longitude(lon)
+
+
+def geodetic_to_local(
+    origin: GeodeticOrigin, lat_deg: float, lon_deg: float
+) -> tuple[float, float]:
+    """Return the local NED (x north, y east) [m] of (lat_deg, lon_deg) [deg].
+
+    Inverse of `local_to_geodetic` (same flat-earth approximation).
+    """
+    meridional, prime_vertical = _earth_radii(origin.lat_deg)
+    x = math.radians(lat_deg - origin.lat_deg) * meridional
+    cos_lat0 = math.cos(math.radians(origin.lat_deg))
+    y = math.radians(_wrap_longitude(lon_deg - origin.lon_deg)) * prime_vertical * cos_lat0
+    return x, y
+
+
+def _check_type(msg: Any, expected: str) -> None:
+    msg_type = msg.get_type()
+    if msg_type != expected:
+        raise MessageRejected(expected, f"expected a {expected} message, got {msg_type}")
+
+
+def _check_int_range(field: str, value: int, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise MessageRejected(field, f"expected an integer in [{low}, {high}], got {value!r}")
+    return value
+
+
+def _enum_name(enum: str, value: int) -> str:
+    entry = dialect.enums.get(enum, {}).get(value)
+    return f"{entry.name} ({value})" if entry is not None else str(value)
+
+
+def _check_frame(field: str, value: int, expected: int) -> None:
+    if value != expected:
+        raise MessageRejected(
+            field,
+            f"expected {_enum_name('MAV_FRAME', expected)}, got {_enum_name('MAV_FRAME', value)}",
+        )
+
+
+def _time_from_usec(field: str, time_usec: int) -> float:
+    """Return wire time *time_usec* [us] in seconds, or raise if out of range."""
+    _check_int_range(field, time_usec, 0, 2**64 - 1)
+    time_s = seconds_from_usec(time_usec)
+    if not time_s < TIME_LIMIT:
+        raise MessageRejected(field, f"expected a time below {TIME_LIMIT:g} s, got {time_usec} us")
+    return time_s
+
+
+def encode_odometry(
+    mav: Any,
+    state: VesselState,
+    *,
+    reset_counter: int = 0,
+    estimator_type: int = ODOMETRY_ESTIMATOR_TYPE,
+    quality: int = ODOMETRY_QUALITY_BEST,
+) -> Any:
+    """Return the ODOMETRY message of *state* (see the module docstring).
+
+    Parameters
+    ----------
+    mav : dialect.MAVLink
+        Packer of this dialect, e.g. ``link.mav`` or `protocol.mavlink.new_mav`.
+    state : VesselState
+        The state; validated first.
+    reset_counter : int, optional
+        Estimate reset counter in [0, 255]; increment (mod 256) when the state
+        jumps.
+    estimator_type : int, optional
+        A ``MAV_ESTIMATOR_TYPE`` value.
+    quality : int, optional
+        Quality [%] in [-1, 100] (-1 failed, 0 unknown).
+
+    Returns
+    -------
+    dialect.MAVLink_odometry_message
+
+    Raises
+    ------
+    MessageRejected
+        If *state* or an option is invalid.
+    """
+    state.validate()
+    _check_int_range("ODOMETRY.reset_counter", reset_counter, 0, 255)
+    _check_int_range("ODOMETRY.estimator_type", estimator_type, 0, 255)
+    _check_int_range("ODOMETRY.quality", quality, ODOMETRY_QUALITY_FAILED, 100)
+    msg = mav.odometry_encode(
+        usec_from_seconds(state.time_s),
+        ODOMETRY_FRAME_ID,
+        ODOMETRY_CHILD_FRAME_ID,
+        float32(state.x),
+        float32(state.y),
+        0.0,
+        [float32(c) for c in quaternion_from_heading(state.psi)],
+        float32(state.u),
+        float32(state.v),
+        0.0,
+        0.0,
+        0.0,
+        float32(state.r),
+        list(COVARIANCE_UNKNOWN),
+        list(COVARIANCE_UNKNOWN),
+        reset_counter,
+        estimator_type,
+        quality,
+    )
+    decode_odometry(msg)
+    return msg
+
+
+def decode_odometry(msg: Any) -> VesselState:
+    """Return the `VesselState` of an ODOMETRY message, or raise `MessageRejected`.
+
+    Checks, in order: message type; ``time_usec`` below `TIME_LIMIT`;
+    ``frame_id`` is ``MAV_FRAME_LOCAL_NED``; ``child_frame_id`` is
+    ``MAV_FRAME_BODY_FRD``; ``quality`` is not -1; ``x``, ``y``, ``q``, ``vx``,
+    ``vy``, ``yawspeed`` finite and within limits; ``q`` of unit norm and not
+    pitched to +-90 deg (where the heading is undefined). The returned ``psi``
+    lies in (-pi, pi].
+    """
+    _check_type(msg, "ODOMETRY")
+    time_s = _time_from_usec("ODOMETRY.time_usec", msg.time_usec)
+    _check_frame("ODOMETRY.frame_id", msg.frame_id, ODOMETRY_FRAME_ID)
+    _check_frame("ODOMETRY.child_frame_id", msg.child_frame_id, ODOMETRY_CHILD_FRAME_ID)
+    if msg.quality == ODOMETRY_QUALITY_FAILED:
+        raise MessageRejected(
+            "ODOMETRY.quality", "expected quality in [0, 100] %, got -1 (odometry has failed)"
+        )
+    x = check_magnitude("ODOMETRY.x", msg.x, POSITION_LIMIT, "m")
+    y = check_magnitude("ODOMETRY.y", msg.y, POSITION_LIMIT, "m")
+    q = [check_finite(f"ODOMETRY.q[{i}]", c, "-") for i, c in enumerate(msg.q)]
+    norm = math.sqrt(sum(c * c for c in q))
+    if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:
+        raise MessageRejected(
+            "ODOMETRY.q",
+            f"expected a unit quaternion (norm within {QUATERNION_NORM_TOLERANCE:g} of 1), "
+            f"got norm {norm!r}",
+        )
+    w, qx, qy, qz = (c / norm for c in q)
+    cos_pitch = math.hypot(2.0 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
+    if cos_pitch < HEADING_MIN_COS_PITCH:
+        raise MessageRejected(
+            "ODOMETRY.q", "heading undefined: the attitude is pitched to +-90 deg"
+        )
+    u = check_magnitude("ODOMETRY.vx", msg.vx, SPEED_LIMIT, "m/s")
+    v = check_magnitude("ODOMETRY.vy", msg.vy, SPEED_LIMIT, "m/s")
+    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, YAW_RATE_LIMIT, "rad/s")
+    return VesselState(time_s=time_s, x=x, y=y, psi=heading_from_quaternion(q), u=u, v=v, r=r)
+
+
+def encode_force_setpoint(
+    mav: Any, setpoint: ForceSetpoint, *, target_system: int, target_component: int
+) -> Any:
+    """Return the GUIDANCE_FORCE_SETPOINT message of *setpoint*.
+
+    Parameters
+    ----------
+    mav : dialect.MAVLink
+        Packer of this dialect.
+    setpoint : ForceSetpoint
+        The setpoint; validated first.
+    target_system : int
+        System id of the vehicle, in [1, 255] (no broadcast).
+    target_component : int
+        Component id of the vehicle, in [0, 255] (0 = all components).
+
+    Returns
+    -------
+    dialect.MAVLink_guidance_force_setpoint_message
+    """
+    setpoint.validate()
+    _check_int_range("GUIDANCE_FORCE_SETPOINT.target_system", target_system, 1, 255)
+    _check_int_range("GUIDANCE_FORCE_SETPOINT.target_component", target_component, 0, 255)
+    flags = GuidanceSetpointFlags.FAILSAFE if setpoint.failsafe else GuidanceSetpointFlags(0)
+    if setpoint.context is not None:
+        flags |= GuidanceSetpointFlags.CONTEXT
+    msg = mav.guidance_force_setpoint_encode(
+        usec_from_seconds(setpoint.time_s),
+        usec_from_seconds(setpoint.state_time_s),
+        target_system,
+        target_component,
+        setpoint.seq,
+        float32(setpoint.surge),
+        float32(setpoint.sway),
+        float32(setpoint.yaw),
+        int(flags),
+        *_context_fields(setpoint.context),
+    )
+    decode_force_setpoint(msg)
+    return msg
+
+
+def decode_force_setpoint(
+    msg: Any, *, own_system: int | None = None, own_component: int | None = None
+) -> ForceSetpoint:
+    """Return the `ForceSetpoint` of a GUIDANCE_FORCE_SETPOINT message, or raise.
+
+    Parameters
+    ----------
+    msg : MAVLink_message
+        The received message.
+    own_system : int, optional
+        If given, reject a setpoint whose ``target_system`` differs.
+    own_component : int, optional
+        If given, reject a setpoint whose ``target_component`` is neither 0
+        (all components) nor this.
+
+    Raises
+    ------
+    MessageRejected
+        Wrong type or target, a time beyond `TIME_LIMIT`, unknown flag bits,
+        or (without the failsafe bit) a non-finite or too large force. With
+        the failsafe bit the force fields are ignored and decode as 0.
+
+    Notes
+    -----
+    Rejecting stale, duplicated or out-of-order setpoints (``seq`` not greater
+    than the last accepted one) is the receiver's job: it owns that state.
+    """
+    name = "GUIDANCE_FORCE_SETPOINT"
+    _check_type(msg, name)
+    if own_system is not None and msg.target_system != own_system:
+        raise MessageRejected(
+            f"{name}.target_system", f"expected {own_system}, got {msg.target_system}"
+        )
+    if own_component is not None and msg.target_component not in (0, own_component):
+        raise MessageRejected(
+            f"{name}.target_component",
+            f"expected 0 or {own_component}, got {msg.target_component}",
+        )
+    time_s = _time_from_usec(f"{name}.time_usec", msg.time_usec)
+    state_time_s = _time_from_usec(f"{name}.state_time_usec", msg.state_time_usec)
+    seq = check_uint32(f"{name}.seq", msg.seq)
+    flags = GuidanceSetpointFlags(check_flags(f"{name}.flags", msg.flags, GuidanceSetpointFlags))
+    context = _decode_context(msg) if GuidanceSetpointFlags.CONTEXT in flags else None
+    if GuidanceSetpointFlags.FAILSAFE in flags:
+        return replace(ForceSetpoint.zero_failsafe(time_s, state_time_s, seq), context=context)
+    return ForceSetpoint(
+        time_s=time_s,
+        state_time_s=state_time_s,
+        seq=seq,
+        surge=check_magnitude(f"{name}.surge", msg.surge, FORCE_LIMIT, "N"),
+        sway=check_magnitude(f"{name}.sway", msg.sway, FORCE_LIMIT, "N"),
+        yaw=check_magnitude(f"{name}.yaw", msg.yaw, MOMENT_LIMIT, "N.m"),
+        failsafe=False,
+        context=context,
+    )
+
+
+_CONTEXT_FIELDS = ("ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw")
+
+
+def _context_fields(context: GuidanceContext | None) -> tuple[float, ...]:
+    if context is None:
+        return (math.nan,) * len(_CONTEXT_FIELDS)
+    return tuple(float32(getattr(context, f)) for f in _CONTEXT_FIELDS)
+
+
+def _decode_context(msg: Any) -> GuidanceContext:
+    """The context extension, present when the CONTEXT flag is set: all six fields valid."""
+    values = [getattr(msg, f) for f in _CONTEXT_FIELDS]
+    context = GuidanceContext(*values)
+    try:
+        context.validate()
+    except MessageRejected as exc:
+        field = exc.field.replace("GuidanceContext", "GUIDANCE_FORCE_SETPOINT")
+        raise MessageRejected(field, exc.problem) from None
+    return context
+
+
+def encode_guidance_status(mav: Any, status: GuidanceStatus) -> Any:
+    """Return the GUIDANCE_STATUS message of *status* (validated first).
+
+    Returns
+    -------
+    dialect.MAVLink_guidance_status_message
+    """
+    status.validate()
+    msg = mav.guidance_status_encode(
+        usec_from_seconds(status.time_s),
+        int(status.mode),
+        int(status.flags),
+        float32(status.err_x),
+        float32(status.err_y),
+        float32(status.err_psi),
+        float32(status.bhat_surge),
+        float32(status.bhat_sway),
+        float32(status.bhat_yaw),
+        status.overruns,
+        float32(status.state_age),
+        status.ticks,
+        status.rejected,
+    )
+    decode_guidance_status(msg)
+    return msg
+
+
+def decode_guidance_status(msg: Any) -> GuidanceStatus:
+    """Return the `GuidanceStatus` of a GUIDANCE_STATUS message, or raise.
+
+    NaN floats ("not available") are accepted; infinities, out-of-range
+    values, unknown modes and unknown flag bits are rejected.
+    """
+    name = "GUIDANCE_STATUS"
+    _check_type(msg, name)
+    state_age = msg.state_age
+    if not math.isnan(state_age):
+        check_time(f"{name}.state_age", state_age)
+    return GuidanceStatus(
+        time_s=_time_from_usec(f"{name}.time_usec", msg.time_usec),
+        mode=check_mode(f"{name}.mode", msg.mode),
+        flags=GuidanceStatusFlags(check_flags(f"{name}.flags", msg.flags, GuidanceStatusFlags)),
+        err_x=check_magnitude_or_nan(f"{name}.err_x", msg.err_x, POSITION_LIMIT, "m"),
+        err_y=check_magnitude_or_nan(f"{name}.err_y", msg.err_y, POSITION_LIMIT, "m"),
+        err_psi=check_magnitude_or_nan(
+            f"{name}.err_psi", msg.err_psi, math.pi + ANGLE_WRAP_TOLERANCE, "rad"
+        ),
+        bhat_surge=check_magnitude_or_nan(f"{name}.bhat_surge", msg.bhat_surge, FORCE_LIMIT, "N"),
+        bhat_sway=check_magnitude_or_nan(f"{name}.bhat_sway", msg.bhat_sway, FORCE_LIMIT, "N"),
+        bhat_yaw=check_magnitude_or_nan(f"{name}.bhat_yaw", msg.bhat_yaw, MOMENT_LIMIT, "N.m"),
+        overruns=check_uint32(f"{name}.overruns", msg.overruns),
+        state_age=state_age,
+        ticks=check_uint32(f"{name}.ticks", msg.ticks),
+        rejected=check_uint32(f"{name}.rejected", msg.rejected),
+    )
+
+
+def encode_attitude(mav: Any, state: VesselState) -> Any:
+    """Return the ATTITUDE message of *state*: roll = pitch = 0, yaw = psi in (-pi, pi].
+
+    ``time_boot_ms`` is ``time_s`` in milliseconds, wrapped to uint32.
+    """
+    state.validate()
+    return mav.attitude_encode(
+        boot_ms_from_seconds(state.time_s),
+        0.0,
+        0.0,
+        float32(wrap_angle(state.psi)),
+        0.0,
+        0.0,
+        float32(state.r),
+    )
+
+
+def encode_local_position_ned(mav: Any, state: VesselState) -> Any:
+    """Return the LOCAL_POSITION_NED message of *state*.
+
+    ``x, y`` are the local NED position [m] (``z = 0``); ``vx, vy`` are the
+    north and east velocities [m/s] (`body_to_ned_velocity`), ``vz = 0``.
+    """
+    state.validate()
+    v_north, v_east = body_to_ned_velocity(state.psi, state.u, state.v)
+    return mav.local_position_ned_encode(
+        boot_ms_from_seconds(state.time_s),
+        float32(state.x),
+        float32(state.y),
+        0.0,
+        float32(v_north),
+        float32(v_east),
+        0.0,
+    )
+
+
+def encode_global_position_int(mav: Any, state: VesselState, origin: GeodeticOrigin) -> Any:
+    """Return the GLOBAL_POSITION_INT message of *state* around *origin*.
+
+    ``lat, lon`` [degE7] from `local_to_geodetic`; ``alt`` [mm] is the
+    origin's altitude above mean sea level and ``relative_alt`` [mm] is 0 (the
+    vessel is on the surface); ``vx, vy`` [cm/s] are the north and east
+    velocities, ``vz = 0``; ``hdg`` [cdeg] is psi in [0, 36000).
+
+    Raises
+    ------
+    MessageRejected
+        If *state* or *origin* is invalid, or the position maps beyond a pole.
+    """
+    state.validate()
+    origin.validate()
+    lat, lon = local_to_geodetic(origin, state.x, state.y)
+    if not -90.0 <= lat <= 90.0:
+        raise MessageRejected(
+            "GLOBAL_POSITION_INT.lat",
+            f"expected a latitude in [-90, 90] deg, got {lat!r} deg "
+            f"(x = {state.x!r} m from lat0 = {origin.lat_deg!r} deg)",
+        )
+    v_north, v_east = body_to_ned_velocity(state.psi, state.u, state.v)
+    heading_deg = math.degrees(state.psi % (2.0 * math.pi))
+    return mav.global_position_int_encode(
+        boot_ms_from_seconds(state.time_s),
+        round(lat * DEGE7_PER_DEG),
+        round(lon * DEGE7_PER_DEG),
+        round(origin.alt_m * MM_PER_M),
+        0,
+        round(v_north * CM_PER_M),
+        round(v_east * CM_PER_M),
+        0,
+        round(heading_deg * CDEG_PER_DEG) % 36000,
+    )

@@ -1,0 +1,433 @@
+"""Value types of the wire contract, their validity limits and `MessageRejected`.
+
+Frames
+------
+Local earth-fixed frame ("local NED")
+    Origin at a fixed point on the sea surface; x points north, y east, z down
+    (z is not used: the vessel moves on the surface). Headings are measured in
+    this frame, from north towards east.
+Body frame (FRD)
+    Origin at the vessel's reference point; x forward (surge), y starboard
+    (sway), z down. A positive yaw rate or yaw moment turns the bow to
+    starboard.
+
+Limits
+------
+Every limit below is an exclusive bound on a magnitude: a value is accepted
+only if it is finite and ``abs(value) < LIMIT``. So a 1e6 N force setpoint and a
+1e30 m position are both rejected. The limits catch corrupted or absurd data;
+they are not the vessel's physical limits.
+
+This module has no dependency on pymavlink: `protocol.mapping` converts these
+types to and from MAVLink messages.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+
+POSITION_LIMIT = 1.0e6  # [m] bound on |x|, |y| and on tracking errors |err_x|, |err_y|
+SPEED_LIMIT = 100.0  # [m/s] bound on each body velocity component |u|, |v|
+YAW_RATE_LIMIT = 50.0  # [rad/s] bound on |r|
+HEADING_LIMIT = 1.0e6  # [rad] bound on |psi| before wrapping (an unwrapped heading is fine)
+FORCE_LIMIT = 1.0e6  # [N] bound on surge and sway forces, setpoints and bias estimates
+MOMENT_LIMIT = 1.0e6  # [N.m] bound on yaw moments, setpoints and bias estimates
+TIME_LIMIT = 4.0e9  # [s] bound on timestamps (about year 2096 as UNIX time) and ages
+ANGLE_WRAP_TOLERANCE = 1.0e-6  # [rad] slack on |err_psi| <= pi for float32 rounding of pi
+UINT32_MAX = 2**32 - 1  # [-] largest sequence number or counter on the wire
+ORIGIN_LATITUDE_LIMIT = 85.0  # [deg] bound on |lat0|; the flat-earth map degrades at the poles
+ALTITUDE_LIMIT = 1.0e4  # [m] bound on |alt0| of a geodetic origin
+
+
+class MessageRejected(ValueError):
+    """A message or value violates the wire contract.
+
+    Parameters
+    ----------
+    field : str
+        Qualified name of the offending field, e.g. ``"ODOMETRY.x"`` or
+        ``"VesselState.u"``.
+    problem : str
+        What was expected and what was found.
+
+    Attributes
+    ----------
+    field : str
+        As given.
+    problem : str
+        As given.
+    """
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"{field}: {problem}")
+        self.field = field
+        self.problem = problem
+
+    def __reduce__(self) -> tuple[type[MessageRejected], tuple[str, str]]:
+        return (type(self), (self.field, self.problem))
+
+
+def check_finite(field: str, value: float, unit: str) -> float:
+    """Return *value* if it is a finite float, else raise `MessageRejected`.
+
+    Parameters
+    ----------
+    field : str
+        Qualified field name used in the error message.
+    value : float
+        The value to check.
+    unit : str
+        Unit of *value*, for the error message (e.g. ``"m"``).
+    """
+    if not math.isfinite(value):
+        raise MessageRejected(field, f"expected a finite value [{unit}], got {value!r}")
+    return value
+
+
+def check_magnitude(field: str, value: float, limit: float, unit: str) -> float:
+    """Return *value* if it is finite with ``abs(value) < limit``, else raise.
+
+    Parameters
+    ----------
+    field : str
+        Qualified field name used in the error message.
+    value : float
+        The value to check.
+    limit : float
+        Exclusive bound on the magnitude, in *unit*.
+    unit : str
+        Unit of *value* and *limit*.
+
+    Raises
+    ------
+    MessageRejected
+        If *value* is NaN, infinite, or too large in magnitude.
+    """
+    check_finite(field, value, unit)
+    if not abs(value) < limit:
+        raise MessageRejected(
+            field, f"expected a magnitude below {limit:g} {unit}, got {value!r} {unit}"
+        )
+    return value
+
+
+def check_magnitude_or_nan(field: str, value: float, limit: float, unit: str) -> float:
+    """Like `check_magnitude`, but NaN ("not available") is accepted."""
+    if math.isnan(value):
+        return value
+    return check_magnitude(field, value, limit, unit)
+
+
+def check_time(field: str, value: float) -> float:
+    """Return a timestamp or age *value* [s] if ``0 <= value < TIME_LIMIT``, else raise."""
+    check_finite(field, value, "s")
+    if not 0.0 <= value < TIME_LIMIT:
+        raise MessageRejected(field, f"expected a time in [0, {TIME_LIMIT:g}) s, got {value!r} s")
+    return value
+
+
+def check_uint32(field: str, value: int) -> int:
+    """Return *value* if it is an integer in ``[0, UINT32_MAX]``, else raise."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MessageRejected(field, f"expected an integer, got {value!r}")
+    if not 0 <= value <= UINT32_MAX:
+        raise MessageRejected(field, f"expected an integer in [0, {UINT32_MAX}], got {value}")
+    return value
+
+
+class GuidanceMode(IntEnum):
+    """Operating mode of the guidance service (XML enum ``GUIDANCE_MODE``)."""
+
+    WAITING_FOR_VEHICLE = 0
+    """Idle: no HEARTBEAT from the target vehicle yet; no setpoints are sent."""
+    WAITING_FOR_STATE = 1
+    """Vehicle present, no valid ODOMETRY yet; no setpoints are sent."""
+    TRACKING = 2
+    """Setpoints are computed from valid, fresh states."""
+    FAILSAFE = 3
+    """State invalid or stale, or guidance faulted; failsafe setpoints are sent."""
+
+
+class GuidanceSetpointFlags(IntFlag):
+    """Bits of ``GUIDANCE_FORCE_SETPOINT.flags`` (XML enum ``GUIDANCE_SETPOINT_FLAGS``)."""
+
+    FAILSAFE = 1
+    """The receiver applies zero force and moment, whatever the force fields hold."""
+    CONTEXT = 2
+    """The extension fields hold the tick's `GuidanceContext`."""
+
+
+class GuidanceStatusFlags(IntFlag):
+    """Bits of ``GUIDANCE_STATUS.flags`` (XML enum ``GUIDANCE_STATUS_FLAGS``)."""
+
+    ARMED = 1
+    """Guidance is permitted to command non-zero force."""
+    STATE_VALID = 2
+    """The latest state passed validation and is younger than the staleness limit."""
+    VEHICLE_CONNECTED = 4
+    """A HEARTBEAT from the target vehicle was received within the link timeout."""
+    SATURATED = 8
+    """The latest setpoint was clipped to the actuator limits."""
+
+
+def known_bits(flags: type[IntFlag]) -> int:
+    """Return the union of all bits defined by an `enum.IntFlag` class."""
+    mask = 0
+    for member in flags:
+        mask |= int(member)
+    return mask
+
+
+def check_flags(field: str, value: int, flags: type[IntFlag]) -> int:
+    """Return *value* if it sets no bit outside those *flags* defines, else raise."""
+    unknown = value & ~known_bits(flags)
+    if value < 0 or unknown:
+        raise MessageRejected(
+            field,
+            f"expected only the {flags.__name__} bits 0x{known_bits(flags):x}, got 0x{value:x}",
+        )
+    return value
+
+
+def check_mode(field: str, value: int) -> GuidanceMode:
+    """Return *value* as a `GuidanceMode`, or raise if it is not one."""
+    try:
+        return GuidanceMode(value)
+    except ValueError:
+        raise MessageRejected(
+            field, f"expected a GuidanceMode in {[int(m) for m in GuidanceMode]}, got {value!r}"
+        ) from None
+
+
+@dataclass(frozen=True, slots=True)
+class VesselState:
+    """Planar (3-DOF) state of the vessel.
+
+    Parameters
+    ----------
+    time_s : float
+        Time of validity on the vehicle's clock [s].
+    x : float
+        North position in the local NED frame [m].
+    y : float
+        East position in the local NED frame [m].
+    psi : float
+        Heading from north towards east [rad]; any finite value, wrapped on
+        the wire to (-pi, pi].
+    u : float
+        Surge speed, body x [m/s].
+    v : float
+        Sway speed, body y [m/s].
+    r : float
+        Yaw rate about body z (down) [rad/s].
+    """
+
+    time_s: float
+    x: float
+    y: float
+    psi: float
+    u: float
+    v: float
+    r: float
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
+        check_time("VesselState.time_s", self.time_s)
+        check_magnitude("VesselState.x", self.x, POSITION_LIMIT, "m")
+        check_magnitude("VesselState.y", self.y, POSITION_LIMIT, "m")
+        check_magnitude("VesselState.psi", self.psi, HEADING_LIMIT, "rad")
+        check_magnitude("VesselState.u", self.u, SPEED_LIMIT, "m/s")
+        check_magnitude("VesselState.v", self.v, SPEED_LIMIT, "m/s")
+        check_magnitude("VesselState.r", self.r, YAW_RATE_LIMIT, "rad/s")
+
+
+@dataclass(frozen=True, slots=True)
+class GuidanceContext:
+    """What the guidance used and estimated at a tick, carried with its setpoint for logging.
+
+    Parameters
+    ----------
+    ref_x, ref_y : float
+        Reference position, north and east in the local NED frame [m].
+    ref_psi : float
+        Reference heading, continuous (not wrapped) [rad].
+    bhat_surge, bhat_sway : float
+        Disturbance estimate along body x and y [N].
+    bhat_yaw : float
+        Disturbance estimate about body z [N.m].
+    """
+
+    ref_x: float
+    ref_y: float
+    ref_psi: float
+    bhat_surge: float
+    bhat_sway: float
+    bhat_yaw: float
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
+        check_magnitude("GuidanceContext.ref_x", self.ref_x, POSITION_LIMIT, "m")
+        check_magnitude("GuidanceContext.ref_y", self.ref_y, POSITION_LIMIT, "m")
+        check_magnitude("GuidanceContext.ref_psi", self.ref_psi, HEADING_LIMIT, "rad")
+        check_magnitude("GuidanceContext.bhat_surge", self.bhat_surge, FORCE_LIMIT, "N")
+        check_magnitude("GuidanceContext.bhat_sway", self.bhat_sway, FORCE_LIMIT, "N")
+        check_magnitude("GuidanceContext.bhat_yaw", self.bhat_yaw, MOMENT_LIMIT, "N.m")
+
+
+@dataclass(frozen=True, slots=True)
+class ForceSetpoint:
+    """Body-frame force and moment setpoint from guidance to the vehicle.
+
+    Parameters
+    ----------
+    time_s : float
+        Time the setpoint was computed, on the sender's clock [s].
+    state_time_s : float
+        ``VesselState.time_s`` of the state it was computed from [s].
+    seq : int
+        Sequence number, strictly increasing per sender, in [0, 2**32 - 1].
+    surge : float
+        Force along body x [N].
+    sway : float
+        Force along body y [N].
+    yaw : float
+        Moment about body z [N.m].
+    failsafe : bool
+        If true the receiver applies zero force and moment; surge, sway and
+        yaw must then be 0 (see `zero_failsafe`).
+    context : GuidanceContext, optional
+        Reference and disturbance estimate of the tick, for the receiver's log.
+    """
+
+    time_s: float
+    state_time_s: float
+    seq: int
+    surge: float
+    sway: float
+    yaw: float
+    failsafe: bool
+    context: GuidanceContext | None = None
+
+    @classmethod
+    def zero_failsafe(cls, time_s: float, state_time_s: float, seq: int) -> ForceSetpoint:
+        """Return a failsafe setpoint: zero force and moment, failsafe flag set."""
+        return cls(time_s, state_time_s, seq, 0.0, 0.0, 0.0, failsafe=True)
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
+        check_time("ForceSetpoint.time_s", self.time_s)
+        check_time("ForceSetpoint.state_time_s", self.state_time_s)
+        check_uint32("ForceSetpoint.seq", self.seq)
+        check_magnitude("ForceSetpoint.surge", self.surge, FORCE_LIMIT, "N")
+        check_magnitude("ForceSetpoint.sway", self.sway, FORCE_LIMIT, "N")
+        check_magnitude("ForceSetpoint.yaw", self.yaw, MOMENT_LIMIT, "N.m")
+        if self.context is not None:
+            self.context.validate()
+        if self.failsafe:
+            for name in ("surge", "sway", "yaw"):
+                if getattr(self, name) != 0.0:
+                    raise MessageRejected(
+                        f"ForceSetpoint.{name}",
+                        f"expected 0 when failsafe is set, got {getattr(self, name)!r}",
+                    )
+
+
+@dataclass(frozen=True, slots=True)
+class GuidanceStatus:
+    """Health and tracking status of the guidance service.
+
+    Float fields other than ``time_s`` may be NaN, meaning "not available"
+    (e.g. tracking errors before the first valid state).
+
+    Parameters
+    ----------
+    time_s : float
+        Time on the sender's clock [s].
+    mode : GuidanceMode
+        Operating mode.
+    flags : GuidanceStatusFlags
+        Status flags.
+    err_x, err_y : float
+        Tracking error in the local NED frame, measured minus reference,
+        north and east [m].
+    err_psi : float
+        Heading error, measured minus reference, wrapped to (-pi, pi] [rad].
+    bhat_surge, bhat_sway : float
+        Estimated disturbance (bias) force along body x and y [N].
+    bhat_yaw : float
+        Estimated disturbance (bias) moment about body z [N.m].
+    overruns : int
+        Control ticks since start that missed their deadline.
+    state_age : float
+        Age of the most recent valid state when the status was sent [s];
+        NaN if none has been received.
+    ticks : int
+        Control ticks since start.
+    rejected : int
+        Received messages rejected since start.
+    """
+
+    time_s: float
+    mode: GuidanceMode
+    flags: GuidanceStatusFlags
+    err_x: float
+    err_y: float
+    err_psi: float
+    bhat_surge: float
+    bhat_sway: float
+    bhat_yaw: float
+    overruns: int
+    state_age: float
+    ticks: int
+    rejected: int
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field that is invalid."""
+        check_time("GuidanceStatus.time_s", self.time_s)
+        check_mode("GuidanceStatus.mode", int(self.mode))
+        check_flags("GuidanceStatus.flags", int(self.flags), GuidanceStatusFlags)
+        check_magnitude_or_nan("GuidanceStatus.err_x", self.err_x, POSITION_LIMIT, "m")
+        check_magnitude_or_nan("GuidanceStatus.err_y", self.err_y, POSITION_LIMIT, "m")
+        check_magnitude_or_nan(
+            "GuidanceStatus.err_psi", self.err_psi, math.pi + ANGLE_WRAP_TOLERANCE, "rad"
+        )
+        check_magnitude_or_nan("GuidanceStatus.bhat_surge", self.bhat_surge, FORCE_LIMIT, "N")
+        check_magnitude_or_nan("GuidanceStatus.bhat_sway", self.bhat_sway, FORCE_LIMIT, "N")
+        check_magnitude_or_nan("GuidanceStatus.bhat_yaw", self.bhat_yaw, MOMENT_LIMIT, "N.m")
+        check_uint32("GuidanceStatus.overruns", self.overruns)
+        if not math.isnan(self.state_age):
+            check_time("GuidanceStatus.state_age", self.state_age)
+        check_uint32("GuidanceStatus.ticks", self.ticks)
+        check_uint32("GuidanceStatus.rejected", self.rejected)
+
+
+@dataclass(frozen=True, slots=True)
+class GeodeticOrigin:
+    """WGS-84 position of the local NED frame's origin, for map display.
+
+    Parameters
+    ----------
+    lat_deg : float
+        Latitude [deg], ``|lat_deg| < ORIGIN_LATITUDE_LIMIT``.
+    lon_deg : float
+        Longitude [deg], in [-180, 180].
+    alt_m : float, optional
+        Altitude of the sea surface above mean sea level [m]; default 0.
+    """
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float = 0.0
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field that is invalid."""
+        check_magnitude("GeodeticOrigin.lat_deg", self.lat_deg, ORIGIN_LATITUDE_LIMIT, "deg")
+        check_finite("GeodeticOrigin.lon_deg", self.lon_deg, "deg")
+        if not -180.0 <= self.lon_deg <= 180.0:
+            raise MessageRejected(
+                "GeodeticOrigin.lon_deg",
+                f"expected a value in [-180, 180] deg, got {self.lon_deg!r}",
+            )
+        check_magnitude("GeodeticOrigin.alt_m", self.alt_m, ALTITUDE_LIMIT, "m")

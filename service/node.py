@@ -1,0 +1,208 @@
+"""The guidance service's behaviour, free of sockets and clocks.
+
+:class:`GuidanceNode` decides, at each control tick, what to send the vehicle: nothing while it
+waits for the vehicle and its first valid state, a force setpoint while tracking, a zero-force
+failsafe setpoint when the state has gone stale. Times are passed in (the service's monotonic
+clock in real time, the vehicle's clock in lockstep), so the same logic is tested without a
+network and runs unchanged in both modes.
+
+Failsafe and resume: with no new valid state for ``state_timeout_ticks`` ticks the node
+commands zero force and stops updating the observer (it would integrate against a state it does
+not have). When fresh state returns, the observer is restarted from the estimate it held, at
+the new velocity (``beta = b_hat - K0 M nu``), so the force does not jump by ``K0 M`` times the
+velocity change that happened during the outage.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from protocol.types import (
+    ForceSetpoint,
+    GuidanceMode,
+    GuidanceStatus,
+    GuidanceStatusFlags,
+    VesselState,
+)
+from service.config import GuidanceConfig
+from service.controller import GuidanceController, StepOutput
+from service.reference import ReferencePoint
+
+Vec3 = tuple[float, float, float]
+DEFAULT_STATE_TIMEOUT_TICKS = 10  # ticks without a new valid state before failsafe
+
+
+@dataclass(frozen=True, slots=True)
+class TickOutput:
+    """What a tick produced: the setpoint to send and, while tracking, the controller's step."""
+
+    setpoint: ForceSetpoint
+    step: StepOutput | None  # None for a failsafe setpoint
+    reference: ReferencePoint | None
+    reference_time: float  # time since the reference started [s]
+    state: VesselState
+
+
+class GuidanceNode:
+    """Mode logic, observer bookkeeping and setpoint sequencing of the guidance service.
+
+    Parameters
+    ----------
+    config : GuidanceConfig
+        Nominal model, gains, rate, reference and limits.
+    state_timeout_ticks : int
+        Ticks without a new valid state after which the node fails safe.
+    b_hat0 : (3,)
+        Initial disturbance estimate [N, N, N m].
+    """
+
+    def __init__(
+        self,
+        config: GuidanceConfig,
+        state_timeout_ticks: int = DEFAULT_STATE_TIMEOUT_TICKS,
+        b_hat0: Vec3 = (0.0, 0.0, 0.0),
+    ) -> None:
+        if state_timeout_ticks < 1:
+            raise ValueError(f"state_timeout_ticks must be at least 1, got {state_timeout_ticks}")
+        self.config = config
+        self.controller: GuidanceController = config.controller()
+        self.state_timeout_ticks = state_timeout_ticks
+        self.mode = GuidanceMode.WAITING_FOR_VEHICLE
+        self.vehicle_armed = False
+        self.vehicle_connected = False
+        self._b_hat0 = b_hat0
+        self._state: VesselState | None = None
+        self._state_received = math.nan  # node clock when the latest state arrived [s]
+        self._used_state_time = -math.inf  # time_s of the last state a tick consumed
+        self._ticks_without_state = 0
+        self._beta: Vec3 | None = None
+        self._b_hat: Vec3 = b_hat0
+        self._eta_e: Vec3 = (math.nan, math.nan, math.nan)
+        self._t0: float | None = None  # node clock when the reference started [s]
+        self._saturated = False
+        self.seq = 0
+        self.ticks = 0
+        self.overruns = 0
+        self.rejected = 0
+        self.failsafe_events = 0
+
+    # Inputs -------------------------------------------------------------------------------
+
+    def on_vehicle_heartbeat(self, armed: bool) -> None:
+        """The target vehicle's HEARTBEAT arrived (``armed`` from its base mode)."""
+        self.vehicle_connected = True
+        self.vehicle_armed = armed
+        if self.mode == GuidanceMode.WAITING_FOR_VEHICLE:
+            self.mode = GuidanceMode.WAITING_FOR_STATE
+
+    def on_vehicle_lost(self) -> None:
+        """No HEARTBEAT from the vehicle within the link timeout."""
+        self.vehicle_connected = False
+
+    def on_state(self, state: VesselState, now: float) -> bool:
+        """A decoded, validated state arrived at node time ``now``.
+
+        Returns False (and counts it) for a state older than the latest one: out of order or
+        duplicated on the link.
+        """
+        if self._state is not None and state.time_s <= self._state.time_s:
+            self.rejected += 1
+            return False
+        self._state = state
+        self._state_received = now
+        return True
+
+    def on_rejected(self) -> None:
+        """A message failed decoding or validation."""
+        self.rejected += 1
+
+    def on_overrun(self, missed: int = 1) -> None:
+        """The caller missed ``missed`` tick deadlines."""
+        self.overruns += missed
+
+    # The tick ------------------------------------------------------------------------------
+
+    @property
+    def started(self) -> bool:
+        """True once the reference has started (at the first valid state)."""
+        return self._t0 is not None
+
+    def tick(self, now: float) -> TickOutput | None:
+        """Run one control tick at node time ``now`` [s]; None when nothing is to be sent."""
+        state = self._state
+        if self.mode == GuidanceMode.WAITING_FOR_VEHICLE or state is None:
+            return None
+        self.ticks += 1
+        fresh = state.time_s > self._used_state_time
+        self._ticks_without_state = 0 if fresh else self._ticks_without_state + 1
+        if self._t0 is None:
+            self._t0 = now
+            self._beta = self.controller.initial_beta((state.u, state.v, state.r), self._b_hat0)
+        if self._ticks_without_state >= self.state_timeout_ticks:
+            if self.mode != GuidanceMode.FAILSAFE:
+                self.failsafe_events += 1
+            self.mode = GuidanceMode.FAILSAFE
+            self.seq += 1
+            return TickOutput(
+                ForceSetpoint.zero_failsafe(now, state.time_s, self.seq),
+                None,
+                None,
+                now - self._t0,
+                state,
+            )
+        nu = (state.u, state.v, state.r)
+        if self.mode == GuidanceMode.FAILSAFE or self._beta is None:
+            # Resume: keep the estimate, restart the observer at the new velocity.
+            self._beta = self.controller.initial_beta(nu, self._b_hat)
+        self.mode = GuidanceMode.TRACKING
+        self._used_state_time = state.time_s
+        t_ref = now - self._t0
+        ref = self.config.reference(t_ref)
+        out = self.controller.step(self._beta, (state.x, state.y, state.psi), nu, ref)
+        tau = out.tau
+        if not self.vehicle_armed:
+            # A disarmed vehicle applies no force; the observer must see what is applied.
+            tau = (0.0, 0.0, 0.0)
+            out = out._replace(beta=self.controller.observer.propagate(self._beta, nu, tau))
+        self._beta = out.beta
+        self._b_hat = out.b_hat
+        self._eta_e = out.eta_e
+        self._saturated = out.tau != out.tau_requested
+        self.seq += 1
+        sp = ForceSetpoint(now, state.time_s, self.seq, tau[0], tau[1], tau[2], failsafe=False)
+        return TickOutput(sp, out, ref, t_ref, state)
+
+    # Reporting -----------------------------------------------------------------------------
+
+    def state_age(self, now: float) -> float:
+        """Age of the latest state on the node clock [s] (NaN before the first)."""
+        return now - self._state_received if self._state is not None else math.nan
+
+    def status(self, now: float) -> GuidanceStatus:
+        """The GUIDANCE_STATUS to report at node time ``now``."""
+        flags = GuidanceStatusFlags(0)
+        if self.vehicle_armed:
+            flags |= GuidanceStatusFlags.ARMED
+        if self.vehicle_connected:
+            flags |= GuidanceStatusFlags.VEHICLE_CONNECTED
+        if self._state is not None and self.mode == GuidanceMode.TRACKING:
+            flags |= GuidanceStatusFlags.STATE_VALID
+        if self._saturated:
+            flags |= GuidanceStatusFlags.SATURATED
+        age = self.state_age(now)
+        return GuidanceStatus(
+            time_s=now,
+            mode=self.mode,
+            flags=flags,
+            err_x=self._eta_e[0],
+            err_y=self._eta_e[1],
+            err_psi=self._eta_e[2],
+            bhat_surge=self._b_hat[0],
+            bhat_sway=self._b_hat[1],
+            bhat_yaw=self._b_hat[2],
+            overruns=self.overruns,
+            state_age=max(age, 0.0) if not math.isnan(age) else age,
+            ticks=self.ticks,
+            rejected=self.rejected,
+        )
