@@ -1,8 +1,17 @@
-"""``python -m plant_sim``: simulate a scenario in process (and, later, serve it over MAVLink)."""
+"""``python -m plant_sim``: the vessel simulator.
+
+simulate  run a scenario in one process
+serve     be a MAVLink vehicle (autopilot-like) on a link
+sitl      run the vehicle and the guidance service as two processes over MAVLink/UDP
+"""
 
 from __future__ import annotations
 
+import argparse
+import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,16 +20,39 @@ from plant_sim.outputs import write_outputs
 from plant_sim.progress import ProgressBar
 from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate, tick_count
-from service.cli import ArgumentParser, run
+from protocol.mavlink import LinkError
+from service.cli import ArgumentParser, UsageError, run
 from service.timeseries import format_summary
 
 
 def _parser() -> ArgumentParser:
-    p = ArgumentParser(prog="python -m plant_sim", description=__doc__)
+    p = ArgumentParser(
+        prog="python -m plant_sim",
+        description="CyberShip II simulator: in process, as a MAVLink vehicle, or the whole SITL.",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     s = sub.add_parser("simulate", help="run a scenario in one process")
     s.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     s.add_argument("--out", required=True, type=Path, help="output directory")
+
+    v = sub.add_parser("serve", help="be a MAVLink vehicle on a link")
+    v.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
+    v.add_argument(
+        "--mavlink", required=True, metavar="CONN",
+        help="pymavlink connection string, e.g. udpin:0.0.0.0:14550, udpout:HOST:PORT, "
+        "tcpin:0.0.0.0:5760, /dev/ttyUSB0,57600",
+    )  # fmt: skip
+    v.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    v.add_argument("--lockstep", action="store_true", help="advance one period per setpoint")
+    v.add_argument("--out", type=Path, help="write timeseries.csv and vehicle.tlog here")
+    v.add_argument(
+        "--duration", type=float, help="simulated seconds to run (default: the scenario's; inf)"
+    )
+
+    t = sub.add_parser("sitl", help="vehicle + guidance service over MAVLink on 127.0.0.1")
+    t.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
+    t.add_argument("--out", required=True, type=Path, help="output directory")
+    t.add_argument("--realtime", action="store_true", help="run on the wall clock")
     return p
 
 
@@ -48,11 +80,87 @@ def main_simulate(scenario_path: Path, out_dir: Path) -> int:
     return 0
 
 
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def main_serve(a: argparse.Namespace) -> int:
+    """Be a MAVLink vehicle until the scenario ends or a signal arrives."""
+    from plant_sim.serve import ServeSettings, VehicleServer
+
+    scenario = load_scenario(a.scenario)
+    sysid = a.sysid
+    if not 1 <= sysid <= 255:
+        raise UsageError(f"--sysid: expected 1..255, got {sysid}")
+    duration = a.duration
+    if duration is not None and not (duration > 0 or math.isinf(duration)):
+        raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
+    settings = ServeSettings(
+        connection=a.mavlink,
+        sysid=sysid,
+        lockstep=a.lockstep,
+        out_dir=a.out,
+        duration=duration,
+    )
+    stop = _stop_on_signals()
+    try:
+        server = VehicleServer(scenario, settings)
+    except LinkError as exc:
+        raise UsageError(str(exc)) from None
+    mode = "lockstep" if settings.lockstep else "real time"
+    print(f"plant_sim: vehicle {sysid} on {settings.connection} ({mode})", file=sys.stderr)
+    server.run(stop)
+    c = server.vessel.counters
+    print(
+        f"plant_sim: stopped at t={server.vessel.t:.2f} s; setpoints accepted "
+        f"{c.setpoints_accepted}, stale {c.setpoints_stale_seq}, rejected "
+        f"{c.setpoints_rejected}, timeouts {c.timeouts}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def main_sitl(scenario_path: Path, out_dir: Path, realtime: bool) -> int:
+    """Run the two-process SITL and print its summary."""
+    from plant_sim.sitl import SitlError, run_sitl
+
+    scenario = load_scenario(scenario_path)
+    warning = scenario.guidance.rate_warning()
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    mode = "real time" if realtime else "lockstep"
+    print(
+        f"{scenario.name}: vehicle and guidance service over MAVLink/UDP on 127.0.0.1 ({mode})",
+        flush=True,
+    )
+    try:
+        s, notes = run_sitl(scenario, out_dir, realtime=realtime)
+    except SitlError as exc:
+        print(f"error: sitl: {exc}", file=sys.stderr)
+        return 1
+    print(f"{scenario.duration:g} s at {scenario.guidance.rate:g} Hz in {s['wall_time_s']:.2f} s")
+    print(format_summary(s))
+    for line in notes:
+        print(line)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     args = _parser().parse_args(argv)
     if args.command == "simulate":
         return main_simulate(args.scenario, args.out)
+    if args.command == "serve":
+        return main_serve(args)
+    if args.command == "sitl":
+        return main_sitl(args.scenario, args.out, args.realtime)
     return 2
 
 

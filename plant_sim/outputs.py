@@ -12,9 +12,15 @@ from service.timeseries import Timeseries, summary, write_summary
 
 
 def write_outputs(
-    ts: Timeseries, out_dir: Path, scenario: Scenario, extra: dict[str, Any] | None = None
+    ts: Timeseries,
+    out_dir: Path,
+    scenario: Scenario,
+    extra: dict[str, Any] | None = None,
+    *,
+    write_csv: bool = True,
 ) -> tuple[dict[str, Any], list[str]]:
-    """Write the outputs of a run into ``out_dir``.
+    """Write the outputs of a run into ``out_dir`` (``write_csv=False`` when the timeseries is
+    already there, as the SITL vehicle streams it).
 
     Returns
     -------
@@ -24,7 +30,8 @@ def write_outputs(
         Lines for the user (what was written, or why figures were skipped).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    ts.write_csv(out_dir / "timeseries.csv")
+    if write_csv:
+        ts.write_csv(out_dir / "timeseries.csv")
     s = summary(ts, scenario.steady_window, scenario.observer_after)
     s = {
         "scenario": scenario.name,

@@ -12,6 +12,10 @@ Schema (paths relative to the scenario file)::
       substeps: 1                           # RK4 steps per control period
       steady_window: [200, 400]             # [s] for the summary's steady-state RMS
       observer_after: 50.0                  # [s] for the summary's observer RMS
+      state_rate: 200.0                     # [Hz] ODOMETRY rate of the SITL vehicle (real time)
+      gcs_rate: 4.0                         # [Hz] ATTITUDE, positions, SYS_STATUS for a GCS
+      setpoint_timeout: 0.5                 # [s] older setpoints give zero force
+      origin: [63.4389, 10.3990]            # [deg] lat, lon of the local frame's origin
 """
 
 from __future__ import annotations
@@ -44,6 +48,10 @@ class Scenario:
     substeps: int
     steady_window: tuple[float, float]  # [s]
     observer_after: float  # [s]
+    state_rate: float = 200.0  # [Hz]
+    gcs_rate: float = 4.0  # [Hz]
+    setpoint_timeout: float = 0.5  # [s]
+    origin: tuple[float, float] = (63.4389, 10.3990)  # [deg] latitude, longitude
 
     def disturbance(self, seeds: Sequence[int] | None = None) -> Disturbance:
         """The true disturbance (a fresh instance; one Gauss-Markov seed per vessel if given)."""
@@ -78,7 +86,17 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
         sim,
         "simulation",
         ("duration", "initial_state"),
-        ("initial_b_hat", "disturbance", "substeps", "steady_window", "observer_after"),
+        (
+            "initial_b_hat",
+            "disturbance",
+            "substeps",
+            "steady_window",
+            "observer_after",
+            "state_rate",
+            "gcs_rate",
+            "setpoint_timeout",
+            "origin",
+        ),
     )
     duration = val.number(sim["duration"], "simulation.duration", positive=True)
     init = val.mapping(sim["initial_state"], "simulation.initial_state")
@@ -98,6 +116,22 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     observer_after = val.number(
         sim.get("observer_after", 50.0), "simulation.observer_after", nonnegative=True
     )
+    state_rate = val.number(
+        sim.get("state_rate", 2.0 * guidance.rate), "simulation.state_rate", positive=True
+    )
+    gcs_rate = val.number(sim.get("gcs_rate", 4.0), "simulation.gcs_rate", positive=True)
+    timeout = val.number(
+        sim.get("setpoint_timeout", 0.5), "simulation.setpoint_timeout", positive=True
+    )
+    origin = val.vector(sim.get("origin", [63.4389, 10.3990]), "simulation.origin", 2)
+    if not -85.0 < origin[0] < 85.0:
+        raise ConfigError(
+            "simulation.origin[0]", f"latitude must be within +-85 deg, got {origin[0]:g}"
+        )
+    if not -180.0 <= origin[1] <= 180.0:
+        raise ConfigError(
+            "simulation.origin[1]", f"longitude must be within +-180 deg, got {origin[1]:g}"
+        )
     spec = sim.get("disturbance")
     # Build once to validate; runs build their own (stateful Gauss-Markov) instances.
     disturbance_from_list(spec, "simulation.disturbance", guidance.period)
@@ -115,4 +149,8 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
         substeps=substeps,
         steady_window=(window[0], window[1]),
         observer_after=observer_after,
+        state_rate=state_rate,
+        gcs_rate=gcs_rate,
+        setpoint_timeout=timeout,
+        origin=(origin[0], origin[1]),
     )

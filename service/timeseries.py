@@ -79,6 +79,53 @@ class Timeseries:
         return cls(data, tuple(header))
 
 
+class TimeseriesWriter:
+    """Append rows to a timeseries CSV as they happen, so a stop at any moment leaves a file
+    that parses: the header is written at once, each row is one complete line, and the buffer
+    is flushed every ``flush_every`` rows and on :meth:`flush` / :meth:`close`.
+    """
+
+    def __init__(
+        self, path: Path, columns: Sequence[str] = COLUMNS, flush_every: int = 200
+    ) -> None:
+        self.path = path
+        self.columns = tuple(columns)
+        self._fh = path.open("w", encoding="utf-8", newline="")
+        self._fh.write(",".join(self.columns) + "\n")
+        self._fh.flush()
+        self._pending = 0
+        self._flush_every = flush_every
+        self.rows = 0
+
+    def write_row(self, values: Sequence[float]) -> None:
+        """Write one row (as many values as columns)."""
+        if len(values) != len(self.columns):
+            raise ValueError(f"row has {len(values)} values, expected {len(self.columns)}")
+        self._fh.write(",".join(f"{float(v):.12g}" for v in values) + "\n")
+        self.rows += 1
+        self._pending += 1
+        if self._pending >= self._flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        """Push buffered rows to the file."""
+        if not self._fh.closed:
+            self._fh.flush()
+        self._pending = 0
+
+    def close(self) -> None:
+        """Flush and close (idempotent)."""
+        if not self._fh.closed:
+            self._fh.flush()
+            self._fh.close()
+
+    def __enter__(self) -> TimeseriesWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def tracking_errors(ts: Timeseries) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``x - x_d``, ``y - y_d`` and the wrapped heading error."""
     return ts["x"] - ts["x_d"], ts["y"] - ts["y_d"], wrap_angle(ts["psi"] - ts["psi_d"])

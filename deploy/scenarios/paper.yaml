@@ -35,3 +35,8 @@ simulation:
         yaw: [[-1.0, 0.09, 1.0471975511965976], [-3.0, 0.01, 0.0], [-1.0, 0.01, 0.0]]  # +pi/3
   steady_window: [200.0, 400.0]         # [s]
   observer_after: 50.0                  # [s]
+  # The SITL vehicle (python -m plant_sim serve / sitl):
+  state_rate: 200.0                     # [Hz] ODOMETRY in real time (lockstep: one per tick)
+  gcs_rate: 4.0                         # [Hz] ATTITUDE, LOCAL/GLOBAL_POSITION, SYS_STATUS
+  setpoint_timeout: 0.5                 # [s] a setpoint older than this gives zero force
+  origin: [63.4389, 10.3990]            # [deg] lat, lon of x = y = 0 (Trondheim fjord)

@@ -1,0 +1,311 @@
+"""The SITL vehicle on a MAVLink link: it looks like an autopilot to the guidance service and to
+any ground station.
+
+It sends HEARTBEAT (MAV_TYPE_SURFACE_BOAT) at 1 Hz, ODOMETRY at the scenario's state rate, and
+ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT and SYS_STATUS at the ground-station rate. It
+arms and disarms on COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (answering COMMAND_ACK) and applies
+GUIDANCE_FORCE_SETPOINTs addressed to it (see :mod:`plant_sim.vehicle` for the rules).
+
+Two clocks:
+
+* real time (default): simulated time is the monotonic clock since start; the plant is
+  integrated up to the arrival of each setpoint, so a setpoint acts from the moment it arrives;
+* lockstep: simulated time advances one control period per setpoint computed from the current
+  state (``state_time_usec`` equal to the current time), so a run goes as fast as the loop turns
+  and is deterministic. The current ODOMETRY is re-sent every 50 ms of wall time while no such
+  setpoint arrives, so a lost packet costs a little time, not the run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import select
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from plant_sim.scenario import Scenario
+from plant_sim.vehicle import SimulatedVessel
+from protocol import mapping
+from protocol.mavlink import dialect, open_link
+from protocol.tlog import TlogWriter
+from protocol.types import GeodeticOrigin, MessageRejected
+from service.timeseries import TimeseriesWriter
+
+AUTOPILOT_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1
+LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
+HEARTBEAT_PERIOD = 1.0  # [s]
+
+
+@dataclass(frozen=True)
+class ServeSettings:
+    """How the vehicle runs."""
+
+    connection: str
+    sysid: int = 1
+    lockstep: bool = False
+    out_dir: Path | None = None
+    duration: float | None = None  # [s] simulated; None = the scenario's
+
+
+class VehicleServer:
+    """The SITL vehicle's MAVLink loop around a :class:`SimulatedVessel`."""
+
+    def __init__(self, scenario: Scenario, settings: ServeSettings) -> None:
+        self.scenario = scenario
+        self.settings = settings
+        self.sysid = settings.sysid
+        self.duration = scenario.duration if settings.duration is None else settings.duration
+        self.origin = GeodeticOrigin(*scenario.origin)
+        self.origin.validate()
+        self.writer: TimeseriesWriter | None = None
+        self.tlog: TlogWriter | None = None
+        if settings.out_dir is not None:
+            settings.out_dir.mkdir(parents=True, exist_ok=True)
+            self.writer = TimeseriesWriter(settings.out_dir / "timeseries.csv")
+            self.tlog = TlogWriter(settings.out_dir / "vehicle.tlog")
+        self.vessel = SimulatedVessel(
+            scenario, row_sink=self.writer.write_row if self.writer else None
+        )
+        self.link = open_link(
+            settings.connection, source_system=self.sysid, source_component=AUTOPILOT_COMPONENT
+        )
+        self._send_errors = 0
+        self._reported: set[str] = set()
+        self.round_trips: list[float] = []  # [s] ODOMETRY sent -> setpoint on that state received
+        self._sent_at: dict[int, float] = {}  # state usec -> wall time sent
+        self.ticks = 0
+
+    # Link -------------------------------------------------------------------------------
+
+    def _report_once(self, key: str, text: str) -> None:
+        if key not in self._reported:
+            self._reported.add(key)
+            print(f"plant_sim: {text}", file=sys.stderr)
+
+    def send(self, msg: Any) -> None:
+        """Send a message; socket errors are counted and reported once, never raised."""
+        try:
+            self.link.mav.send(msg)
+        except OSError as exc:
+            self._send_errors += 1
+            self._report_once(f"send:{exc.errno}", f"send failed ({exc}); continuing")
+            return
+        if self.tlog is not None:
+            self.tlog.write_message(msg)
+
+    def _receive(self) -> list[Any]:
+        out = []
+        while True:
+            try:
+                msg = self.link.recv_msg()
+            except OSError as exc:
+                self._report_once(f"recv:{exc.errno}", f"receive failed ({exc}); continuing")
+                break
+            if msg is None:
+                break
+            if self.tlog is not None:
+                self.tlog.write_message(msg)
+            out.append(msg)
+        return out
+
+    def _wait(self, timeout: float) -> None:
+        fd = getattr(self.link, "fd", None)
+        if fd is None:
+            time.sleep(max(0.0, min(timeout, 0.01)))
+            return
+        try:
+            select.select([fd], [], [], max(0.0, timeout))
+        except (OSError, ValueError):
+            time.sleep(max(0.0, min(timeout, 0.01)))
+
+    # Messages ---------------------------------------------------------------------------
+
+    def send_heartbeat(self) -> None:
+        """HEARTBEAT as a surface boat, armed flag from the vessel."""
+        base = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.vessel.armed:
+            base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
+        state = dialect.MAV_STATE_ACTIVE if self.vessel.armed else dialect.MAV_STATE_STANDBY
+        self.send(
+            self.link.mav.heartbeat_encode(
+                dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, base, 0, state
+            )
+        )
+
+    def send_state(self) -> None:
+        """ODOMETRY of the true state."""
+        st = self.vessel.state()
+        self.send(mapping.encode_odometry(self.link.mav, st))
+        self._sent_at[mapping.usec_from_seconds(st.time_s)] = time.perf_counter()
+        if len(self._sent_at) > 256:
+            for key in sorted(self._sent_at)[:-128]:
+                del self._sent_at[key]
+
+    def send_gcs(self) -> None:
+        """The messages a ground station needs to show the vessel on its map."""
+        st = self.vessel.state()
+        mav = self.link.mav
+        self.send(mapping.encode_attitude(mav, st))
+        self.send(mapping.encode_local_position_ned(mav, st))
+        self.send(mapping.encode_global_position_int(mav, st, self.origin))
+        c = self.vessel.counters
+        sensors = 0
+        self.send(
+            mav.sys_status_encode(
+                sensors, sensors, sensors, 0, 0, -1, -1, 0,
+                min(65535, c.setpoints_rejected + c.messages_rejected), 0, 0, 0, 0,
+            )
+        )  # fmt: skip
+
+    def send_events(self) -> None:
+        """Vessel events as STATUSTEXT (and on stderr)."""
+        for text in self.vessel.take_events():
+            severity = (
+                dialect.MAV_SEVERITY_WARNING if "timeout" in text else dialect.MAV_SEVERITY_INFO
+            )
+            print(f"plant_sim: t={self.vessel.t:.2f} s: {text}", file=sys.stderr)
+            self.send(self.link.mav.statustext_encode(severity, text[:50].encode()))
+
+    def handle(self, msg: Any, now: float) -> bool:
+        """Handle one received message at simulated time ``now``; True if it was a setpoint
+        accepted for the current state (what lockstep waits for)."""
+        kind = msg.get_type()
+        if kind == "GUIDANCE_FORCE_SETPOINT":
+            try:
+                sp = mapping.decode_force_setpoint(
+                    msg, own_system=self.sysid, own_component=AUTOPILOT_COMPONENT
+                )
+            except MessageRejected as exc:
+                self.vessel.counters.setpoints_rejected += 1
+                self._report_once(f"sp:{exc.field}", f"setpoint rejected: {exc}")
+                return False
+            usec = mapping.usec_from_seconds(sp.state_time_s)
+            sent = self._sent_at.pop(usec, None)
+            if sent is not None:
+                self.round_trips.append(time.perf_counter() - sent)
+            current = usec == mapping.usec_from_seconds(self.vessel.t)
+            if self.settings.lockstep and not current:
+                self.vessel.counters.setpoints_stale_seq += 1
+                return False
+            return self.vessel.on_setpoint(sp, now) and current
+        if kind == "COMMAND_LONG":
+            self._command(msg)
+        elif kind == "BAD_DATA":
+            self.vessel.counters.messages_rejected += 1
+        return False
+
+    def _command(self, msg: Any) -> None:
+        if msg.target_system != self.sysid or msg.target_component not in (
+            0,
+            AUTOPILOT_COMPONENT,
+        ):
+            return
+        result = dialect.MAV_RESULT_UNSUPPORTED
+        if msg.command == dialect.MAV_CMD_COMPONENT_ARM_DISARM:
+            if msg.param1 in (0.0, 1.0):
+                self.vessel.set_armed(msg.param1 == 1.0)
+                result = dialect.MAV_RESULT_ACCEPTED
+            else:
+                result = dialect.MAV_RESULT_DENIED
+        self.send(
+            self.link.mav.command_ack_encode(
+                msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+        self.send_heartbeat()
+
+    # Loops ------------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        """Run until the scenario's duration or ``stop``; outputs are flushed on every exit."""
+        try:
+            if self.settings.lockstep:
+                self._run_lockstep(stop)
+            else:
+                self._run_realtime(stop)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Flush and close outputs and the link."""
+        if self.writer is not None:
+            self.writer.close()
+        if self.tlog is not None:
+            self.tlog.close()
+        with contextlib.suppress(OSError):
+            self.link.close()
+
+    def _run_lockstep(self, stop: threading.Event) -> None:
+        period = self.scenario.guidance.period
+        last_ticks = round(self.duration / period)
+        k = 0
+        next_hb = time.monotonic()
+        gcs_every = max(1, round(1.0 / (self.scenario.gcs_rate * period)))
+        last_sent = -math.inf
+        while not stop.is_set():
+            wall = time.monotonic()
+            if wall >= next_hb:
+                self.send_heartbeat()
+                next_hb = wall + HEARTBEAT_PERIOD
+            if wall - last_sent >= LOCKSTEP_RESEND:
+                self.send_state()
+                last_sent = wall
+            self._wait(min(next_hb, last_sent + LOCKSTEP_RESEND) - time.monotonic())
+            advanced = False
+            for msg in self._receive():
+                if advanced:
+                    self.handle(msg, self.vessel.t)  # counts it; time moves once per wait
+                    continue
+                if self.handle(msg, self.vessel.t):
+                    advanced = True
+            if not advanced:
+                continue
+            self.ticks += 1
+            if k >= last_ticks:
+                self.vessel.finish()
+                self.send_events()
+                return
+            k += 1
+            self.vessel.advance(k * period)
+            self.send_events()
+            if k % gcs_every == 0:
+                self.send_gcs()
+            self.send_state()
+            last_sent = time.monotonic()
+
+    def _run_realtime(self, stop: threading.Event) -> None:
+        start = time.monotonic()
+        state_period = 1.0 / self.scenario.state_rate
+        gcs_period = 1.0 / self.scenario.gcs_rate
+        next_state = next_gcs = next_hb = 0.0
+        while not stop.is_set():
+            now = time.monotonic() - start
+            if now >= self.duration:
+                self.vessel.advance(self.duration)
+                self.vessel.finish()
+                return
+            self._wait(min(next_state, next_gcs, next_hb, self.duration) - now)
+            for msg in self._receive():
+                t_msg = min(time.monotonic() - start, self.duration)
+                self.vessel.advance(t_msg)
+                self.handle(msg, t_msg)
+            now = min(time.monotonic() - start, self.duration)
+            self.vessel.advance(now)
+            if now >= next_state:
+                self.send_state()
+                self.ticks += 1
+                next_state += state_period
+                if next_state < now:  # fell behind: skip, do not burst
+                    next_state = now + state_period
+            if now >= next_gcs:
+                self.send_gcs()
+                next_gcs = max(next_gcs + gcs_period, now)
+            if now >= next_hb:
+                self.send_heartbeat()
+                next_hb = max(next_hb + HEARTBEAT_PERIOD, now)
+            self.send_events()

@@ -1,0 +1,162 @@
+"""The whole SITL in one command: the vehicle and the guidance service as separate processes
+talking MAVLink over UDP on 127.0.0.1.
+
+The vehicle listens (``udpin``) on a free port, the service sends to it (``udpout``). Lockstep
+is the default; ``realtime=True`` runs both on the wall clock. When the vehicle reaches the end
+of the scenario it writes its record and exits; the service is then stopped with SIGINT (SIGTERM
+and SIGKILL after grace periods), and the run's summary and figures are written as ``simulate``
+writes them.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from plant_sim.outputs import write_outputs
+from plant_sim.progress import ProgressBar
+from plant_sim.scenario import Scenario
+from plant_sim.simulate import tick_count
+from service.timeseries import Timeseries
+
+STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL
+
+
+class SitlError(RuntimeError):
+    """A SITL process failed (the message says which and how)."""
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port that is free on ``host`` now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class SitlRun:
+    """Commands and processes of one SITL run."""
+
+    vehicle_cmd: list[str]
+    service_cmd: list[str]
+    processes: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+
+def commands(
+    scenario_path: Path, out_dir: Path, port: int, realtime: bool, extra_service: list[str]
+) -> SitlRun:
+    """The two processes' command lines."""
+    py = sys.executable
+    mode = [] if realtime else ["--lockstep"]
+    vehicle = [
+        py, "-m", "plant_sim", "serve", "--scenario", str(scenario_path),
+        "--mavlink", f"udpin:127.0.0.1:{port}", "--out", str(out_dir), *mode,
+    ]  # fmt: skip
+    service = [
+        py, "-m", "service", "--config", str(scenario_path),
+        "--mavlink", f"udpout:127.0.0.1:{port}", *mode, *extra_service,
+    ]  # fmt: skip
+    return SitlRun(vehicle, service)
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> int:
+    if proc.poll() is not None:
+        return proc.returncode
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        proc.send_signal(sig)
+        try:
+            return proc.wait(STOP_GRACE)
+        except subprocess.TimeoutExpired:
+            continue
+    proc.kill()
+    return proc.wait()
+
+
+def _count_rows(path: Path, state: dict[str, Any]) -> int:
+    try:
+        with path.open("rb") as fh:
+            fh.seek(state.get("offset", 0))
+            chunk = fh.read()
+    except OSError:
+        return state.get("rows", 0)
+    state["offset"] = state.get("offset", 0) + len(chunk)
+    state["rows"] = state.get("rows", 0) + chunk.count(b"\n")
+    return max(0, state["rows"] - 1)
+
+
+def run_sitl(
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    realtime: bool = False,
+    extra_service: list[str] | None = None,
+    timeout: float | None = None,
+) -> tuple[dict[str, Any], list[str]]:
+    """Run the SITL and write its outputs; returns the summary and notes to print.
+
+    Raises
+    ------
+    SitlError
+        If a process fails or the run does not finish within ``timeout`` [s].
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    port = free_udp_port()
+    run = commands(scenario.path, out_dir, port, realtime, extra_service or [])
+    ticks = tick_count(scenario.duration, scenario.guidance.period)
+    limit = (
+        timeout
+        if timeout is not None
+        else (scenario.duration + 60.0 if realtime else 60.0 + ticks * 2e-3)
+    )
+    bar = ProgressBar(ticks, f"sitl {scenario.name}" + (" (real time)" if realtime else ""))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    start = time.perf_counter()
+    logs = {name: open(out_dir / f"{name}.log", "wb") for name in ("vehicle", "service")}  # noqa: SIM115
+    try:
+        run.processes["vehicle"] = subprocess.Popen(
+            run.vehicle_cmd, stdout=logs["vehicle"], stderr=subprocess.STDOUT, env=env
+        )
+        run.processes["service"] = subprocess.Popen(
+            run.service_cmd, stdout=logs["service"], stderr=subprocess.STDOUT, env=env
+        )
+        vehicle, service = run.processes["vehicle"], run.processes["service"]
+        rows: dict[str, Any] = {}
+        while vehicle.poll() is None:
+            if time.perf_counter() - start > limit:
+                raise SitlError(f"the run did not finish within {limit:.0f} s")
+            if service.poll() is not None:
+                raise SitlError(
+                    f"the guidance service exited early with status {service.returncode} "
+                    f"(see {out_dir / 'service.log'})"
+                )
+            bar.update(_count_rows(out_dir / "timeseries.csv", rows))
+            time.sleep(0.1)
+        if vehicle.returncode != 0:
+            raise SitlError(
+                f"the vehicle exited with status {vehicle.returncode} "
+                f"(see {out_dir / 'vehicle.log'})"
+            )
+    finally:
+        bar.close()
+        for proc in run.processes.values():
+            _stop(proc)
+        for fh in logs.values():
+            fh.close()
+    wall = time.perf_counter() - start
+    ts = Timeseries.read_csv(out_dir / "timeseries.csv")
+    extra = {
+        "mode": "sitl-realtime" if realtime else "sitl-lockstep",
+        "wall_time_s": wall,
+        "mavlink": f"udp 127.0.0.1:{port}",
+    }
+    s, notes = write_outputs(ts, out_dir, scenario, extra, write_csv=False)
+    notes.insert(0, f"logs: {out_dir / 'vehicle.log'}, {out_dir / 'service.log'}, "
+                    f"tlog: {out_dir / 'vehicle.tlog'}")  # fmt: skip
+    return s, notes

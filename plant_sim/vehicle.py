@@ -1,0 +1,181 @@
+"""The SITL vehicle's physics and rules, free of sockets and clocks.
+
+:class:`SimulatedVessel` holds the true vessel state and applies force setpoints the way an
+autopilot would:
+
+* disarmed, it applies no force;
+* armed, it holds the latest accepted setpoint (zero-order hold) until a newer one arrives;
+* a setpoint older than ``setpoint_timeout`` gives zero force (and one event to report);
+* a setpoint whose ``seq`` is not newer than the last accepted one is rejected (stale,
+  duplicated or reordered on the link);
+* a failsafe setpoint gives zero force.
+
+:meth:`SimulatedVessel.advance` integrates the true plant up to a time, splitting the interval
+at every event that changes the applied force (a timeout expiring) and at every control tick
+``t_k = k T`` of the scenario, where it emits one record row: the same rows as the in-process
+simulator, so the SITL writes the same ``timeseries.csv``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from plant_sim.closed_loop import plant_rhs
+from plant_sim.disturbance import Disturbance
+from plant_sim.integrator import rk4_step
+from plant_sim.scenario import Scenario
+from protocol.types import ForceSetpoint, GuidanceContext, VesselState
+
+Vec3 = tuple[float, float, float]
+ZERO: Vec3 = (0.0, 0.0, 0.0)
+NAN3: Vec3 = (math.nan, math.nan, math.nan)
+RowSink = Callable[[Sequence[float]], None]
+
+
+@dataclass
+class VehicleCounters:
+    """What the vehicle accepted and rejected."""
+
+    setpoints_accepted: int = 0
+    setpoints_stale_seq: int = 0  # seq not newer than the last accepted
+    setpoints_rejected: int = 0  # failed decoding/validation or addressed elsewhere
+    timeouts: int = 0  # setpoint-timeout events (zero force applied)
+    arm_changes: int = 0
+    messages_rejected: int = 0
+    events: list[str] = field(default_factory=list)
+
+
+class SimulatedVessel:
+    """True plant plus autopilot rules of the SITL vehicle.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Truth vessel, disturbance, initial state and control period.
+    setpoint_timeout : float
+        Age [s, simulated time] after which a held setpoint gives zero force.
+    row_sink : callable, optional
+        Receives one row of :data:`service.timeseries.COLUMNS` per control tick.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        setpoint_timeout: float | None = None,
+        row_sink: RowSink | None = None,
+        disturbance: Disturbance | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.period = scenario.guidance.period  # [s] record interval
+        self.max_step = self.period / scenario.substeps  # [s] RK4 step bound
+        self.timeout = scenario.setpoint_timeout if setpoint_timeout is None else setpoint_timeout
+        self.disturbance = disturbance if disturbance is not None else scenario.disturbance()
+        self.row_sink = row_sink
+        self.t = 0.0  # simulated time [s]
+        self.x: tuple[float, ...] = (*scenario.eta0, *scenario.nu0)
+        self.armed = False
+        self.counters = VehicleCounters()
+        self._tau_cmd: Vec3 = ZERO
+        self._failsafe_cmd = True
+        self._sp_time = -math.inf  # simulated time the held setpoint was accepted [s]
+        self._last_seq = -1
+        self._timed_out = False
+        self._context: GuidanceContext | None = None
+        self._next_row = 0  # index k of the next control tick to record
+
+    # Commands ---------------------------------------------------------------------------
+
+    def set_armed(self, armed: bool) -> None:
+        """Arm or disarm (MAV_CMD_COMPONENT_ARM_DISARM)."""
+        if armed != self.armed:
+            self.counters.arm_changes += 1
+            self.counters.events.append("armed" if armed else "disarmed")
+        self.armed = armed
+
+    def on_setpoint(self, sp: ForceSetpoint, now: float) -> bool:
+        """Accept a decoded setpoint at simulated time ``now``; False if rejected as stale."""
+        if sp.seq <= self._last_seq:
+            self.counters.setpoints_stale_seq += 1
+            return False
+        self._last_seq = sp.seq
+        self._tau_cmd = (sp.surge, sp.sway, sp.yaw)
+        self._failsafe_cmd = sp.failsafe
+        self._sp_time = now
+        if sp.context is not None:
+            self._context = sp.context
+        if self._timed_out:
+            self._timed_out = False
+            self.counters.events.append("setpoints resumed")
+        self.counters.setpoints_accepted += 1
+        return True
+
+    # Physics ----------------------------------------------------------------------------
+
+    def applied_force(self, now: float) -> Vec3:
+        """The force the actuators produce at simulated time ``now``."""
+        if not self.armed or self._failsafe_cmd or now - self._sp_time > self.timeout:
+            return ZERO
+        return self._tau_cmd
+
+    def state(self) -> VesselState:
+        """The true state now (psi continuous)."""
+        x = self.x
+        return VesselState(self.t, x[0], x[1], x[2], x[3], x[4], x[5])
+
+    def advance(self, until: float) -> None:
+        """Integrate the true plant from the current time to ``until`` [s]."""
+        while self.t < until - 1e-12:
+            t = self.t
+            next_row = self._next_row * self.period
+            if next_row <= t + 1e-12:
+                self._record(t)
+                self._next_row += 1
+                continue
+            end = min(until, next_row, t + self.max_step)
+            expiry = self._sp_time + self.timeout
+            if t < expiry < end and self.armed and not self._failsafe_cmd:
+                end = expiry
+            tau = self.applied_force(t)
+            self.x = rk4_step(
+                plant_rhs(self.scenario.truth, self.disturbance, tau), t, self.x, end - t
+            )
+            self.t = end
+            self._check_timeout(end)
+
+    def finish(self) -> None:
+        """Record the row of the current tick if time stands on one not yet recorded (the last
+        row of a run, after its setpoint has been applied)."""
+        if self._next_row * self.period <= self.t + 1e-12:
+            self._record(self.t)
+            self._next_row += 1
+
+    def _check_timeout(self, now: float) -> None:
+        if (
+            self.armed
+            and not self._timed_out
+            and self._sp_time > -math.inf
+            and now - self._sp_time > self.timeout
+        ):
+            self._timed_out = True
+            self.counters.timeouts += 1
+            self.counters.events.append(
+                f"setpoint timeout: no setpoint for {self.timeout:g} s, applying zero force"
+            )
+
+    def _record(self, t: float) -> None:
+        if self.row_sink is None:
+            return
+        self._check_timeout(t)
+        tau = self.applied_force(t)
+        b = self.disturbance(t)
+        c = self._context
+        ref = (c.ref_x, c.ref_y, c.ref_psi) if c else NAN3
+        b_hat = (c.bhat_surge, c.bhat_sway, c.bhat_yaw) if c else NAN3
+        self.row_sink((t, *self.x, *ref, *tau, *b, *b_hat))
+
+    def take_events(self) -> list[str]:
+        """Events since the last call (for STATUSTEXT and the log)."""
+        events, self.counters.events = self.counters.events, []
+        return events

@@ -1,0 +1,102 @@
+"""Helpers for tests that talk MAVLink over real UDP sockets on 127.0.0.1."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from protocol.mavlink import open_link
+from tests.conftest import CYBERSHIP2, PAPER, ROOT
+
+
+def scenario_file(tmp_path: Path, name: str = "s.yaml", **changes: Any) -> Path:
+    """The paper's scenario with the vessel path made absolute and ``simulation`` overrides."""
+    doc = yaml.safe_load(PAPER.read_text())
+    doc["vessel"] = str(CYBERSHIP2)
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        if value is None:
+            doc[section].pop(field, None)
+        else:
+            doc[section][field] = value
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    """Start ``python -m ...`` with output to ``log``."""
+    fh = log.open("wb")
+    return subprocess.Popen(
+        [sys.executable, "-m", *args], stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT
+    )
+
+
+def stop(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> int:
+    """SIGTERM then SIGKILL; return the exit status."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+class Peer:
+    """The test's end of a MAVLink link (sends to the process under test)."""
+
+    def __init__(self, connection: str, system: int = 1, component: int = 191) -> None:
+        self.link = open_link(connection, source_system=system, source_component=component)
+        self.mav = self.link.mav
+
+    def send(self, msg: Any) -> None:
+        self.mav.send(msg)
+
+    def heartbeat(self) -> None:
+        from protocol.mavlink import dialect
+
+        self.send(
+            self.mav.heartbeat_encode(
+                dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0
+            )
+        )
+
+    def wait_for(
+        self,
+        kind: str,
+        timeout: float = 5.0,
+        where: Callable[[Any], bool] | None = None,
+        poke: Callable[[], None] | None = None,
+    ) -> Any:
+        """The next message of ``kind`` (matching ``where``) within ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        next_poke = 0.0
+        while time.monotonic() < deadline:
+            if poke is not None and time.monotonic() >= next_poke:
+                poke()
+                next_poke = time.monotonic() + 0.2
+            msg = self.link.recv_match(blocking=True, timeout=0.05)
+            if msg is not None and msg.get_type() == kind and (where is None or where(msg)):
+                return msg
+        raise AssertionError(f"no {kind} within {timeout} s")
+
+    def collect(self, seconds: float) -> list[Any]:
+        """Everything received during ``seconds``."""
+        out = []
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            msg = self.link.recv_match(blocking=True, timeout=0.02)
+            if msg is not None:
+                out.append(msg)
+        return out
+
+    def close(self) -> None:
+        self.link.close()
