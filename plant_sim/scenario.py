@@ -7,7 +7,6 @@ Schema (paths relative to the scenario file)::
     simulation:
       duration: 400.0                       # [s]
       initial_state: {eta: [x, y, psi], nu: [u, v, r]}
-      initial_b_hat: [0, 0, 0]              # [N, N, N m]
       disturbance: [ {type: sinusoids, ...}, {type: gauss_markov, ...} ]
       substeps: 1                           # RK4 steps per control period
       steady_window: [200, 400]             # [s] for the summary's steady-state RMS
@@ -87,7 +86,6 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
         "simulation",
         ("duration", "initial_state"),
         (
-            "initial_b_hat",
             "disturbance",
             "substeps",
             "steady_window",
@@ -103,7 +101,7 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     val.check_keys(init, "simulation.initial_state", ("eta",), ("nu",))
     eta0 = val.vec3(init["eta"], "simulation.initial_state.eta")
     nu0 = val.vec3(init.get("nu", [0.0, 0.0, 0.0]), "simulation.initial_state.nu")
-    b_hat0 = val.vec3(sim.get("initial_b_hat", [0.0, 0.0, 0.0]), "simulation.initial_b_hat")
+    b_hat0 = guidance.b_hat0
     substeps = val.integer(sim.get("substeps", 1), "simulation.substeps", minimum=1)
     window = val.vector(
         sim.get("steady_window", [0.5 * duration, duration]),

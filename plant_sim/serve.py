@@ -79,6 +79,7 @@ class VehicleServer:
         self.round_trips: list[float] = []  # [s] ODOMETRY sent -> setpoint on that state received
         self._sent_at: dict[int, float] = {}  # state usec -> wall time sent
         self.ticks = 0
+        self._peers: set[int] = set()  # system ids heard from
 
     # Link -------------------------------------------------------------------------------
 
@@ -193,7 +194,12 @@ class VehicleServer:
                 self.vessel.counters.setpoints_stale_seq += 1
                 return False
             return self.vessel.on_setpoint(sp, now) and current
-        if kind == "COMMAND_LONG":
+        if kind == "HEARTBEAT" and msg.get_srcSystem() not in self._peers:
+            # A new peer: answer at once rather than at the next 1 Hz beat (a udpin link
+            # can send only after it has heard from someone).
+            self._peers.add(msg.get_srcSystem())
+            self.send_heartbeat()
+        elif kind == "COMMAND_LONG":
             self._command(msg)
         elif kind == "BAD_DATA":
             self.vessel.counters.messages_rejected += 1
@@ -233,6 +239,7 @@ class VehicleServer:
 
     def close(self) -> None:
         """Flush and close outputs and the link."""
+        self.vessel.flush_rows()
         if self.writer is not None:
             self.writer.close()
         if self.tlog is not None:
@@ -272,11 +279,12 @@ class VehicleServer:
                 return
             k += 1
             self.vessel.advance(k * period)
+            self.send_state()  # first: the controller works while we do the bookkeeping
+            last_sent = time.monotonic()
+            self.vessel.flush_rows()
             self.send_events()
             if k % gcs_every == 0:
                 self.send_gcs()
-            self.send_state()
-            last_sent = time.monotonic()
 
     def _run_realtime(self, stop: threading.Event) -> None:
         start = time.monotonic()
@@ -296,6 +304,7 @@ class VehicleServer:
                 self.handle(msg, t_msg)
             now = min(time.monotonic() - start, self.duration)
             self.vessel.advance(now)
+            self.vessel.flush_rows()
             if now >= next_state:
                 self.send_state()
                 self.ticks += 1

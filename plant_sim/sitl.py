@@ -40,6 +40,24 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def share_one_cpu(pids: list[int]) -> None:
+    """Pin lockstep processes to one CPU (Linux only; a no-op elsewhere).
+
+    In lockstep only one of the two processes works at any moment: each waits for the other's
+    message. Waking a process on another core costs an inter-processor wake-up (about 80 us a
+    UDP round trip on this project's 2-core machines, against 10 us on one core), which is a
+    third of a lockstep tick.
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        for pid in pids:
+            os.sched_setaffinity(pid, {cpu})
+    except OSError:
+        pass  # not permitted here: run unpinned
+
+
 @dataclass
 class SitlRun:
     """Commands and processes of one SITL run."""
@@ -127,6 +145,8 @@ def run_sitl(
             run.service_cmd, stdout=logs["service"], stderr=subprocess.STDOUT, env=env
         )
         vehicle, service = run.processes["vehicle"], run.processes["service"]
+        if not realtime:
+            share_one_cpu([vehicle.pid, service.pid])
         rows: dict[str, Any] = {}
         while vehicle.poll() is None:
             if time.perf_counter() - start > limit:

@@ -73,6 +73,7 @@ class SimulatedVessel:
         self.timeout = scenario.setpoint_timeout if setpoint_timeout is None else setpoint_timeout
         self.disturbance = disturbance if disturbance is not None else scenario.disturbance()
         self.row_sink = row_sink
+        self._rows: list[tuple[float, ...]] = []  # recorded, not yet handed to the sink
         self.t = 0.0  # simulated time [s]
         self.x: tuple[float, ...] = (*scenario.eta0, *scenario.nu0)
         self.armed = False
@@ -173,7 +174,15 @@ class SimulatedVessel:
         c = self._context
         ref = (c.ref_x, c.ref_y, c.ref_psi) if c else NAN3
         b_hat = (c.bhat_surge, c.bhat_sway, c.bhat_yaw) if c else NAN3
-        self.row_sink((t, *self.x, *ref, *tau, *b, *b_hat))
+        self._rows.append((t, *self.x, *ref, *tau, *b, *b_hat))
+
+    def flush_rows(self) -> None:
+        """Hand recorded rows to the sink. Kept apart from :meth:`advance` so a lockstep vehicle
+        can send its next state first and format rows while the controller computes."""
+        if self.row_sink is not None:
+            for row in self._rows:
+                self.row_sink(row)
+        self._rows.clear()
 
     def take_events(self) -> list[str]:
         """Events since the last call (for STATUSTEXT and the log)."""

@@ -54,7 +54,7 @@ integer number of microseconds below 2**50 (about 35 years) survives
 ``usec -> s -> usec`` exactly.
 
 Every encoder validates its input (raising `MessageRejected` naming the field
-of the type, e.g. ``VesselState.x``) and then decodes its own output, so it
+of the type, e.g. ``VesselState.x``) and then validates the float32-rounded values, so it
 never produces a message the receiver would reject. Decoders raise
 `MessageRejected` naming the message field, e.g. ``ODOMETRY.frame_id``. This
 module opens no sockets.
@@ -288,6 +288,12 @@ def encode_odometry(
         If *state* or an option is invalid.
     """
     state.validate()
+    # And what goes on the wire: float32 may round a value just inside a limit onto it.
+    state = VesselState(
+        state.time_s, float32(state.x), float32(state.y), state.psi,
+        float32(state.u), float32(state.v), float32(state.r),
+    )  # fmt: skip
+    state.validate()
     _check_int_range("ODOMETRY.reset_counter", reset_counter, 0, 255)
     _check_int_range("ODOMETRY.estimator_type", estimator_type, 0, 255)
     _check_int_range("ODOMETRY.quality", quality, ODOMETRY_QUALITY_FAILED, 100)
@@ -311,7 +317,6 @@ def encode_odometry(
         estimator_type,
         quality,
     )
-    decode_odometry(msg)
     return msg
 
 
@@ -376,6 +381,19 @@ def encode_force_setpoint(
     dialect.MAVLink_guidance_force_setpoint_message
     """
     setpoint.validate()
+    # And what goes on the wire: float32 may round a value just inside a limit onto it.
+    ctx = setpoint.context
+    setpoint = ForceSetpoint(
+        setpoint.time_s,
+        setpoint.state_time_s,
+        setpoint.seq,
+        float32(setpoint.surge),
+        float32(setpoint.sway),
+        float32(setpoint.yaw),
+        setpoint.failsafe,
+        None if ctx is None else GuidanceContext(*_context_fields(ctx)),
+    )
+    setpoint.validate()
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_system", target_system, 1, 255)
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_component", target_component, 0, 255)
     flags = GuidanceSetpointFlags.FAILSAFE if setpoint.failsafe else GuidanceSetpointFlags(0)
@@ -393,7 +411,6 @@ def encode_force_setpoint(
         int(flags),
         *_context_fields(setpoint.context),
     )
-    decode_force_setpoint(msg)
     return msg
 
 

@@ -41,6 +41,7 @@ class GuidanceConfig:
     limits: tuple[float, float, float]  # |tau| per axis [N, N, N m]; inf = none
     rate_limits: RateLimits
     raw: dict[str, Any]  # the guidance section as written, for reports
+    b_hat0: tuple[float, float, float] = (0.0, 0.0, 0.0)  # initial estimate [N, N, N m]
 
     @property
     def period(self) -> float:
@@ -96,7 +97,8 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     """Validate a ``guidance`` section; ``truth`` is the default nominal model."""
     path = "guidance"
     data = val.mapping(data, path)
-    val.check_keys(data, path, ("gains", "reference"), ("nominal_model", "rate", "actuator_limits"))
+    optional = ("nominal_model", "rate", "actuator_limits", "initial_b_hat")
+    val.check_keys(data, path, ("gains", "reference"), optional)
     nominal = _nominal(data.get("nominal_model"), base, truth)
     gains = val.mapping(data["gains"], "guidance.gains")
     val.check_keys(gains, "guidance.gains", ("C1", "C2", "K0"))
@@ -106,6 +108,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     rate = val.number(data.get("rate", DEFAULT_RATE), "guidance.rate", positive=True)
     reference = reference_from_mapping(data["reference"], "guidance.reference")
     limits = _limits(data.get("actuator_limits"))
+    b_hat0 = val.vec3(data.get("initial_b_hat", [0.0, 0.0, 0.0]), "guidance.initial_b_hat")
     lim = rate_limits(nominal, C1, C2, K0)
     if rate <= lim.zoh:
         raise ConfigError(
@@ -113,7 +116,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
             f"{rate:g} Hz is unstable with these gains under zero-order hold: the loop needs "
             f"more than {lim.zoh:.1f} Hz ({lim.one_sample_delay:.1f} Hz with one sample of delay)",
         )
-    return GuidanceConfig(nominal, C1, C2, K0, rate, reference, limits, lim, dict(data))
+    return GuidanceConfig(nominal, C1, C2, K0, rate, reference, limits, lim, dict(data), b_hat0)
 
 
 def _nominal(data: Any, base: Path, truth: VesselParameters | None) -> VesselParameters:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 from protocol.types import (
     ForceSetpoint,
+    GuidanceContext,
     GuidanceMode,
     GuidanceStatus,
     GuidanceStatusFlags,
@@ -53,31 +54,36 @@ class GuidanceNode:
         Nominal model, gains, rate, reference and limits.
     state_timeout_ticks : int
         Ticks without a new valid state after which the node fails safe.
-    b_hat0 : (3,)
-        Initial disturbance estimate [N, N, N m].
+    b_hat0 : (3,), optional
+        Initial disturbance estimate [N, N, N m]; default the configuration's.
+    wait_for_armed : bool
+        Start the reference only once the vehicle reports itself armed (when the service arms
+        it), so the first ticks are not spent commanding a vehicle that ignores them.
     """
 
     def __init__(
         self,
         config: GuidanceConfig,
         state_timeout_ticks: int = DEFAULT_STATE_TIMEOUT_TICKS,
-        b_hat0: Vec3 = (0.0, 0.0, 0.0),
+        b_hat0: Vec3 | None = None,
+        wait_for_armed: bool = False,
     ) -> None:
         if state_timeout_ticks < 1:
             raise ValueError(f"state_timeout_ticks must be at least 1, got {state_timeout_ticks}")
         self.config = config
         self.controller: GuidanceController = config.controller()
         self.state_timeout_ticks = state_timeout_ticks
+        self.wait_for_armed = wait_for_armed
         self.mode = GuidanceMode.WAITING_FOR_VEHICLE
         self.vehicle_armed = False
         self.vehicle_connected = False
-        self._b_hat0 = b_hat0
+        self._b_hat0: Vec3 = config.b_hat0 if b_hat0 is None else b_hat0
         self._state: VesselState | None = None
         self._state_received = math.nan  # node clock when the latest state arrived [s]
         self._used_state_time = -math.inf  # time_s of the last state a tick consumed
         self._ticks_without_state = 0
         self._beta: Vec3 | None = None
-        self._b_hat: Vec3 = b_hat0
+        self._b_hat: Vec3 = self._b_hat0
         self._eta_e: Vec3 = (math.nan, math.nan, math.nan)
         self._t0: float | None = None  # node clock when the reference started [s]
         self._saturated = False
@@ -133,6 +139,8 @@ class GuidanceNode:
         state = self._state
         if self.mode == GuidanceMode.WAITING_FOR_VEHICLE or state is None:
             return None
+        if self._t0 is None and self.wait_for_armed and not self.vehicle_armed:
+            return None
         self.ticks += 1
         fresh = state.time_s > self._used_state_time
         self._ticks_without_state = 0 if fresh else self._ticks_without_state + 1
@@ -170,8 +178,20 @@ class GuidanceNode:
         self._eta_e = out.eta_e
         self._saturated = out.tau != out.tau_requested
         self.seq += 1
-        sp = ForceSetpoint(now, state.time_s, self.seq, tau[0], tau[1], tau[2], failsafe=False)
+        (rx, ry, rpsi), b_hat = ref.pos, out.b_hat
+        context = GuidanceContext(rx, ry, rpsi, b_hat[0], b_hat[1], b_hat[2])
+        sp = ForceSetpoint(now, state.time_s, self.seq, tau[0], tau[1], tau[2], False, context)
         return TickOutput(sp, out, ref, t_ref, state)
+
+    def failsafe_setpoint(self, now: float) -> ForceSetpoint:
+        """A zero-force failsafe setpoint with the next ``seq``, outside the tick (e.g. on stop).
+
+        Its ``state_time_s`` is that of the latest state (0 before the first); the mode, the
+        observer and the tick count are left as they are.
+        """
+        self.seq += 1
+        state_time = self._state.time_s if self._state is not None else 0.0
+        return ForceSetpoint.zero_failsafe(now, state_time, self.seq)
 
     # Reporting -----------------------------------------------------------------------------
 

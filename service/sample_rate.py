@@ -29,7 +29,8 @@ from service.validation import Mat3
 
 _AT_REST = ReferencePoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 _EPS = 1e-6  # finite-difference step, in the units of each state [m, rad, m/s, N]
-_SCAN = np.geomspace(0.05, 5000.0, 121)  # candidate rates [Hz]
+_SCAN = np.geomspace(0.05, 5000.0, 41)  # candidate rates [Hz], 1.33x apart
+_REL_TOL = 1e-3  # relative precision of a computed limit
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,14 +104,12 @@ def _slowest_stable_rate(
     if not unstable_idx:
         return float(_SCAN[0])
     lo, hi = float(_SCAN[unstable_idx[-1]]), float(_SCAN[unstable_idx[-1] + 1])
-    for _ in range(40):
+    while hi - lo > _REL_TOL * hi:
         mid = 0.5 * (lo + hi)
         if spectral_radius(model, C1, C2, K0, mid, delay) < 1.0:
             hi = mid
         else:
             lo = mid
-        if hi - lo < 1e-4 * hi:
-            break
     return hi
 
 

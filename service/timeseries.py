@@ -95,13 +95,14 @@ class TimeseriesWriter:
         self._fh.flush()
         self._pending = 0
         self._flush_every = flush_every
+        self._format = ",".join(["%.12g"] * len(self.columns)) + "\n"
         self.rows = 0
 
     def write_row(self, values: Sequence[float]) -> None:
         """Write one row (as many values as columns)."""
         if len(values) != len(self.columns):
             raise ValueError(f"row has {len(values)} values, expected {len(self.columns)}")
-        self._fh.write(",".join(f"{float(v):.12g}" for v in values) + "\n")
+        self._fh.write(self._format % tuple(values))
         self.rows += 1
         self._pending += 1
         if self._pending >= self._flush_every:

@@ -18,6 +18,7 @@ guidance:
     center: [0.0, 2.5]                  # [m]
     semi_axes: [4.0, 2.5]               # [m]
     rate: 0.02                          # [rad/s]
+  initial_b_hat: [0.0, 0.0, 0.0]        # observer estimate at the start [N, N, N m]
   # actuator_limits: {surge: 10.0, sway: 10.0, yaw: 5.0}   # [N, N, N m]; off in the paper
 
 simulation:
@@ -25,7 +26,6 @@ simulation:
   initial_state:
     eta: [1.0, 1.0, 0.7853981633974483] # [m, m, rad]: (1 m, 1 m, pi/4)
     nu: [0.0, 0.0, 0.0]                 # [m/s, m/s, rad/s]
-  initial_b_hat: [0.0, 0.0, 0.0]
   disturbance:                          # b(t) of Section IV, as printed: A sin(w t + phase)
     - type: sinusoids
       bias: [1.3, -0.9, 0.0]            # [N, N, N m]

@@ -1,0 +1,153 @@
+"""``python -m service``: serve guidance to a vehicle over MAVLink.
+
+Sends GUIDANCE_FORCE_SETPOINT at the config's rate (or, with --lockstep, once per new
+ODOMETRY), GUIDANCE_STATUS and HEARTBEAT; arms the vehicle unless --no-arm; stops on SIGINT or
+SIGTERM after one failsafe setpoint. Bad options, config or connection string: one line on
+stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from protocol.mavlink import LinkError
+from service import runtime
+from service.cli import ArgumentParser, UsageError, run
+from service.config import load_guidance
+from service.node import DEFAULT_STATE_TIMEOUT_TICKS
+
+MAX_STATE_TIMEOUT_TICKS = 10**6  # [ticks] a sanity bound for --state-timeout-ticks
+
+
+def _integer(low: int, high: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected an integer in [{low}, {high}], got {value}")
+        return value
+
+    return parse
+
+
+def _number(*, allow_zero: bool) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(value) or value < 0.0 or (value == 0.0 and not allow_zero):
+            bound = ">= 0" if allow_zero else "> 0"
+            raise argparse.ArgumentTypeError(f"expected a finite number {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _parser() -> ArgumentParser:
+    p = ArgumentParser(prog="python -m service", description=__doc__)
+    p.add_argument("--config", required=True, type=Path, help="scenario or guidance YAML file")
+    p.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="CONN",
+        help="pymavlink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+        "tcpin:HOST:PORT or a serial device",
+    )
+    p.add_argument(
+        "--target-system",
+        type=_integer(1, 255),
+        default=runtime.DEFAULT_TARGET_SYSTEM,
+        metavar="N",
+        help="vehicle system id (default %(default)s)",
+    )
+    p.add_argument(
+        "--target-component",
+        type=_integer(0, 255),
+        default=runtime.DEFAULT_TARGET_COMPONENT,
+        metavar="N",
+        help="vehicle component id (default %(default)s, the autopilot)",
+    )
+    p.add_argument(
+        "--system-id",
+        type=_integer(1, 255),
+        default=None,
+        metavar="N",
+        help="our system id (default: the target system's)",
+    )
+    p.add_argument(
+        "--component-id",
+        type=_integer(0, 255),
+        default=runtime.DEFAULT_COMPONENT_ID,
+        metavar="N",
+        help="our component id (default %(default)s, MAV_COMP_ID_ONBOARD_COMPUTER)",
+    )
+    p.add_argument("--no-arm", action="store_true", help="do not arm the vehicle")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="tick once per new ODOMETRY on the vehicle's clock (SITL), not on a timer",
+    )
+    p.add_argument(
+        "--state-timeout-ticks",
+        type=_integer(1, MAX_STATE_TIMEOUT_TICKS),
+        default=DEFAULT_STATE_TIMEOUT_TICKS,
+        metavar="N",
+        help="ticks without a new state before failsafe (default %(default)s)",
+    )
+    p.add_argument(
+        "--status-rate",
+        type=_number(allow_zero=True),
+        default=runtime.DEFAULT_STATUS_RATE,
+        metavar="HZ",
+        help="GUIDANCE_STATUS rate [Hz], 0 for none (default %(default)s)",
+    )
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=_number(allow_zero=False),
+        default=runtime.DEFAULT_HEARTBEAT_TIMEOUT,
+        metavar="S",
+        help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
+    )
+    return p
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = _parser().parse_args(argv)
+    config = load_guidance(args.config)
+    warning = config.rate_warning()
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    link = runtime.LinkSettings(
+        connection=args.mavlink,
+        target_system=args.target_system,
+        target_component=args.target_component,
+        system_id=args.system_id,
+        component_id=args.component_id,
+    )
+    options = runtime.ServiceOptions(
+        arm=not args.no_arm,
+        lockstep=args.lockstep,
+        state_timeout_ticks=args.state_timeout_ticks,
+        status_rate=args.status_rate,
+        heartbeat_timeout=args.heartbeat_timeout,
+    )
+    try:
+        return runtime.main(config, link, options)
+    except LinkError as exc:
+        raise UsageError(f"--mavlink: {exc}") from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: one line and exit status 2 for bad input."""
+    return run(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,811 @@
+"""The guidance service's I/O loop: a :class:`~service.node.GuidanceNode` on a MAVLink link.
+
+:class:`GuidanceService` owns the link and the node. It sends HEARTBEAT at 1 Hz, waits for the
+target vehicle's HEARTBEAT, arms the vehicle, feeds decoded ODOMETRY to the node, ticks it and
+sends the GUIDANCE_FORCE_SETPOINT it returns, reports GUIDANCE_STATUS and STATUSTEXT, and stops
+with one failsafe setpoint.
+
+Clocks and modes
+----------------
+Real time (default)
+    The node clock is ``time.monotonic()`` [s]. Tick ``k`` is due at ``start + k T``; between
+    deadlines the loop waits on the link's file descriptor with ``select()`` and drains every
+    pending message, so a tick uses the freshest state. A tick that wakes more than one period
+    late counts the deadlines it skipped (``GuidanceNode.on_overrun``) and the schedule jumps to
+    the next future deadline: no burst of catch-up ticks, no drift.
+Lockstep (``lockstep=True``)
+    The node clock is the vehicle's (``VesselState.time_s``). There is no timer: each new
+    ODOMETRY is ticked at once and answered with one setpoint. A repeat of the state already
+    answered is ignored, unless it comes more than `LOCKSTEP_RESEND_AFTER` after the answer
+    (the answer may have been lost); then the same setpoint (same ``seq``) is sent again and
+    the controller is not ticked twice.
+
+Heartbeats, status and arming always run on the monotonic (wall) clock.
+
+Hooks
+-----
+``service.on_tick`` holds callables ``hook(tick_output, now, timing)`` run after each setpoint
+is sent (``now`` on the node clock [s], ``timing`` a `TickTiming`); ``service.on_status`` holds
+callables ``hook(status)`` run after each GUIDANCE_STATUS is sent. Hooks run in the control
+loop, so they must be quick (a publisher should hand the data to its own thread). An exception
+from a hook is counted and reported once per hook; it never stops control.
+
+Errors
+------
+Nothing that arrives on the link stops the loop: a message that fails decoding counts as
+rejected (``GuidanceStatus.rejected``), and socket errors on send and receive are counted per
+kind (`GuidanceService.errors`) and reported once per kind on the log (stderr by default).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import select
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from protocol.mapping import (
+    decode_odometry,
+    encode_force_setpoint,
+    encode_guidance_status,
+)
+from protocol.mavlink import dialect, open_link
+from protocol.types import (
+    ForceSetpoint,
+    GuidanceMode,
+    GuidanceStatus,
+    MessageRejected,
+    VesselState,
+)
+from service.config import GuidanceConfig
+from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
+
+__all__ = [
+    "DEFAULT_COMPONENT_ID",
+    "DEFAULT_HEARTBEAT_TIMEOUT",
+    "DEFAULT_STATUS_RATE",
+    "DEFAULT_TARGET_COMPONENT",
+    "DEFAULT_TARGET_SYSTEM",
+    "GuidanceService",
+    "LinkSettings",
+    "ServiceOptions",
+    "StatusHook",
+    "TickHook",
+    "TickTiming",
+    "TimingLog",
+    "main",
+]
+
+DEFAULT_TARGET_SYSTEM = 1  # [-] the vehicle's MAVLink system id
+DEFAULT_TARGET_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1  # [-] the vehicle's autopilot
+DEFAULT_COMPONENT_ID = dialect.MAV_COMP_ID_ONBOARD_COMPUTER  # [-] our component id (191)
+DEFAULT_STATUS_RATE = 2.0  # [Hz] GUIDANCE_STATUS rate, wall clock
+DEFAULT_HEARTBEAT_TIMEOUT = 3.0  # [s] vehicle lost after this long without its HEARTBEAT
+HEARTBEAT_PERIOD = 1.0  # [s] our HEARTBEAT interval
+ARM_RETRY_PERIOD = 0.5  # [s] interval between ARM commands until acknowledged
+LOCKSTEP_RESEND_AFTER = 0.04  # [s] wall: a repeated, answered state older than this is re-answered
+MAX_WAIT = 0.05  # [s] longest single wait, so a stop request is seen promptly
+MAX_DRAIN = 1000  # [-] messages handled per wake-up before the schedule is checked again
+EMPTY_WAKEUPS_BEFORE_BACKOFF = 8  # [-] readable-but-empty wake-ups in a row before backing off
+BACKOFF = 1.0e-3  # [s] pause after that many (e.g. a closed TCP peer), to avoid spinning
+NO_FD_POLL = 1.0e-3  # [s] polling interval on a link without a file descriptor
+DEFAULT_TIMING_CAPACITY = 2**17  # [ticks] timing figures kept: about 22 min at 100 Hz
+STATUSTEXT_LENGTH = 50  # [chars] STATUSTEXT.text size
+MS_PER_S = 1000.0  # [ms/s]
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True, slots=True)
+class TickTiming:
+    """Timing of one tick that produced a setpoint, on the service's monotonic clock.
+
+    Attributes
+    ----------
+    wake : float
+        When the tick ran [s].
+    deadline : float
+        When it was due [s]; in lockstep, when its state arrived.
+    lateness : float
+        ``wake - deadline`` [s]: the tick's scheduling jitter (lockstep: receive-to-tick delay).
+    jitter : float
+        Interval since the previous tick minus the control period [s]; NaN for the first tick
+        and in lockstep (the vehicle sets the pace).
+    state_age : float
+        Time since the state the tick used arrived [s].
+    missed : int
+        Deadlines skipped just before this tick (a late wake-up).
+    overruns : int
+        Deadlines skipped since start.
+    """
+
+    wake: float
+    deadline: float
+    lateness: float
+    jitter: float
+    state_age: float
+    missed: int
+    overruns: int
+
+
+TickHook = Callable[[TickOutput, float, TickTiming], None]
+StatusHook = Callable[[GuidanceStatus], None]
+
+
+class TimingLog:
+    """The latest ``capacity`` ticks' lateness, jitter and state age, for benchmarks.
+
+    Parameters
+    ----------
+    capacity : int
+        Ticks kept (a ring buffer: older ones are overwritten).
+    """
+
+    def __init__(self, capacity: int = DEFAULT_TIMING_CAPACITY) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
+        self.capacity = capacity
+        self.count = 0  # ticks recorded since start
+        self._data = np.full((3, capacity), np.nan)  # rows: lateness, jitter, state age [s]
+
+    def record(self, timing: TickTiming) -> None:
+        """Add one tick."""
+        i = self.count % self.capacity
+        self._data[0, i] = timing.lateness
+        self._data[1, i] = timing.jitter
+        self._data[2, i] = timing.state_age
+        self.count += 1
+
+    def _column(self, row: int) -> np.ndarray:
+        n = min(self.count, self.capacity)
+        if self.count <= self.capacity:
+            return self._data[row, :n].copy()
+        i = self.count % self.capacity
+        return np.concatenate((self._data[row, i:], self._data[row, :i]))
+
+    def lateness(self) -> np.ndarray:
+        """Lateness of the kept ticks, oldest first [s]."""
+        return self._column(0)
+
+    def jitter(self) -> np.ndarray:
+        """Interval minus period of the kept ticks, oldest first [s] (NaN where undefined)."""
+        return self._column(1)
+
+    def state_age(self) -> np.ndarray:
+        """State age at use of the kept ticks, oldest first [s]."""
+        return self._column(2)
+
+    def summary(self) -> str:
+        """One line: percentiles of lateness and state age [ms]."""
+        if self.count == 0:
+            return "no ticks"
+
+        def stats(values: np.ndarray) -> str:
+            values = values[np.isfinite(values)]
+            if values.size == 0:
+                return "n/a"
+            p50, p99 = np.percentile(values, [50.0, 99.0]) * MS_PER_S
+            return f"p50 {p50:.2f} / p99 {p99:.2f} / max {values.max() * MS_PER_S:.2f} ms"
+
+        return (
+            f"{self.count} ticks; lateness {stats(self.lateness())}; "
+            f"state age {stats(self.state_age())}"
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSettings:
+    """Where and as whom the service talks MAVLink.
+
+    Attributes
+    ----------
+    connection : str
+        A pymavlink connection string (see `protocol.mavlink.open_link`).
+    target_system, target_component : int
+        The vehicle's system and component ids.
+    system_id : int or None
+        Our system id; None: the target's (a companion computer shares its vehicle's id).
+    component_id : int
+        Our component id.
+    baud : int
+        Serial baud rate [bit/s]; ignored for network links.
+    """
+
+    connection: str
+    target_system: int = DEFAULT_TARGET_SYSTEM
+    target_component: int = DEFAULT_TARGET_COMPONENT
+    system_id: int | None = None
+    component_id: int = DEFAULT_COMPONENT_ID
+    baud: int = 115200
+
+    @property
+    def own_system(self) -> int:
+        """Our system id."""
+        return self.target_system if self.system_id is None else self.system_id
+
+    def open(self) -> Any:
+        """Open the link (raises `protocol.mavlink.LinkError` naming the connection)."""
+        return open_link(
+            self.connection,
+            source_system=self.own_system,
+            source_component=self.component_id,
+            baud=self.baud,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceOptions:
+    """Behaviour of the service.
+
+    Attributes
+    ----------
+    arm : bool
+        Arm the vehicle after its first HEARTBEAT.
+    lockstep : bool
+        Tick once per new ODOMETRY on the vehicle's clock instead of on a timer.
+    state_timeout_ticks : int
+        Ticks without a new valid state before the node fails safe.
+    status_rate : float
+        GUIDANCE_STATUS rate [Hz, wall clock]; 0 sends none.
+    heartbeat_timeout : float
+        Time without the vehicle's HEARTBEAT after which it counts as lost [s].
+    timing_capacity : int
+        Ticks of timing figures kept in `GuidanceService.timing`.
+    """
+
+    arm: bool = True
+    lockstep: bool = False
+    state_timeout_ticks: int = DEFAULT_STATE_TIMEOUT_TICKS
+    status_rate: float = DEFAULT_STATUS_RATE
+    heartbeat_timeout: float = DEFAULT_HEARTBEAT_TIMEOUT
+    timing_capacity: int = DEFAULT_TIMING_CAPACITY
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first invalid option."""
+        if self.state_timeout_ticks < 1:
+            raise ValueError(f"state_timeout_ticks must be >= 1, got {self.state_timeout_ticks}")
+        if not (math.isfinite(self.status_rate) and self.status_rate >= 0.0):
+            raise ValueError(f"status_rate must be finite and >= 0 Hz, got {self.status_rate}")
+        if not (math.isfinite(self.heartbeat_timeout) and self.heartbeat_timeout > 0.0):
+            raise ValueError(
+                f"heartbeat_timeout must be finite and > 0 s, got {self.heartbeat_timeout}"
+            )
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+class _Reports:
+    """Counts problems per kind and logs the first of each kind."""
+
+    def __init__(self, log: Log) -> None:
+        self.counts: dict[str, int] = {}
+        self._log = log
+
+    def add(self, kind: str, detail: object) -> None:
+        n = self.counts.get(kind, 0)
+        self.counts[kind] = n + 1
+        if n == 0:
+            self._log(f"guidance: {kind}: {detail} (reported once; further ones are counted)")
+
+
+class GuidanceService:
+    """A guidance node served on a MAVLink link.
+
+    Parameters
+    ----------
+    config : GuidanceConfig
+        The guidance settings (model, gains, rate, reference, limits).
+    link : LinkSettings
+        Connection string and MAVLink ids; the link is opened here.
+    options : ServiceOptions, optional
+        Arming, lockstep, timeouts and rates.
+    log : callable, optional
+        Receives each report line; default: print to stderr.
+
+    Attributes
+    ----------
+    node : GuidanceNode
+        The socket-free logic (mode, observer, setpoint sequence, counters).
+    link : pymavlink.mavutil.mavfile
+        The open link.
+    on_tick : list of TickHook
+        ``hook(tick_output, now, timing)`` after each setpoint is sent.
+    on_status : list of StatusHook
+        ``hook(status)`` after each GUIDANCE_STATUS is sent.
+    timing : TimingLog
+        Per-tick lateness, jitter and state age.
+    resends : int
+        Lockstep answers sent again for a repeated state.
+
+    Raises
+    ------
+    protocol.mavlink.LinkError
+        If the link cannot be opened.
+    ValueError
+        If an option or id is out of range.
+    """
+
+    def __init__(
+        self,
+        config: GuidanceConfig,
+        link: LinkSettings,
+        options: ServiceOptions | None = None,
+        *,
+        log: Log | None = None,
+    ) -> None:
+        self.options = options if options is not None else ServiceOptions()
+        self.options.validate()
+        self.config = config
+        self.settings = link
+        self._log: Log = log if log is not None else _stderr
+        self._reports = _Reports(self._log)
+        self.node = GuidanceNode(
+            config, self.options.state_timeout_ticks, wait_for_armed=self.options.arm
+        )
+        self.on_tick: list[TickHook] = []
+        self.on_status: list[StatusHook] = []
+        self.timing = TimingLog(self.options.timing_capacity)
+        self.resends = 0
+        self.link: Any = link.open()
+        self._closed = False
+        self._fd: int | None = getattr(self.link, "fd", None)
+        self._target = (link.target_system, link.target_component)
+        self._period = config.period  # [s]
+        # Real-time schedule (monotonic clock) [s]
+        self._start = math.nan
+        self._k = 0  # index of the next deadline
+        self._last_wake = math.nan
+        # Wall-clock timers (monotonic) [s]
+        self._next_heartbeat = -math.inf
+        self._next_status = -math.inf
+        self._next_arm = -math.inf
+        self._last_vehicle_heartbeat = -math.inf
+        self._arm_pending = self.options.arm
+        self._arm_attempts = 0
+        self._vehicle_armed_seen: bool | None = None
+        # Lockstep bookkeeping
+        self._vehicle_time = 0.0  # latest state time seen, vehicle clock [s]
+        self._latest_time: float | None = None  # time_s of the latest accepted state [s]
+        self._latest_receipt = math.nan  # monotonic time it arrived [s]
+        self._answer: Any = None  # the GUIDANCE_FORCE_SETPOINT that answered it
+        self._answer_sent = -math.inf  # monotonic time the answer was (re)sent [s]
+        self._empty_wakeups = 0
+
+    # Public API -----------------------------------------------------------------------------
+
+    @property
+    def errors(self) -> dict[str, int]:
+        """Problems counted so far, per kind (socket errors, rejected fields, hook failures)."""
+        return dict(self._reports.counts)
+
+    def run(self, stop: threading.Event, duration: float | None = None) -> None:
+        """Serve until ``stop`` is set or ``duration`` [s, wall] has passed.
+
+        Ends, however it ends, by sending one failsafe (zero-force) setpoint. The link stays
+        open (see `close`).
+        """
+        start = time.monotonic()
+        end = math.inf if duration is None else start + duration
+        self._start = start
+        self._k = 0
+        self._last_wake = math.nan
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if now >= end:
+                    break
+                self._housekeeping(now)
+                wake = min(end, now + MAX_WAIT, self._next_timer())
+                if not self.options.lockstep:
+                    wake = min(wake, self._deadline(self._k))
+                self._wait(wake)
+                now = time.monotonic()
+                if not self.options.lockstep and now >= self._deadline(self._k):
+                    self._realtime_tick(now)
+        finally:
+            self._stop_setpoint()
+
+    def close(self) -> None:
+        """Close the link (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(OSError):
+                self.link.close()
+
+    def __enter__(self) -> GuidanceService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # Scheduling -----------------------------------------------------------------------------
+
+    def _deadline(self, k: int) -> float:
+        return self._start + k * self._period
+
+    def _next_timer(self) -> float:
+        t = min(self._next_heartbeat, self._next_status)
+        if self._arm_pending and self.node.vehicle_connected:
+            t = min(t, self._next_arm)
+        if self.node.vehicle_connected:
+            t = min(t, self._last_vehicle_heartbeat + self.options.heartbeat_timeout)
+        return t
+
+    def _wait(self, until: float) -> None:
+        """Handle incoming messages until monotonic time ``until`` [s]."""
+        while True:
+            remaining = until - time.monotonic()
+            if remaining <= 0.0:
+                return
+            if self._fd is None:
+                time.sleep(min(remaining, NO_FD_POLL))
+                self._drain()
+                continue
+            try:
+                readable, _, _ = select.select([self._fd], [], [], remaining)
+            except (OSError, ValueError) as exc:
+                self._reports.add("receive error", exc)
+                time.sleep(remaining)
+                return
+            if not readable:
+                return
+            if self._drain() > 0:
+                self._empty_wakeups = 0
+            else:
+                self._empty_wakeups += 1
+                if self._empty_wakeups >= EMPTY_WAKEUPS_BEFORE_BACKOFF:
+                    time.sleep(min(remaining, BACKOFF))
+
+    def _drain(self) -> int:
+        """Handle every pending message (at most `MAX_DRAIN`); return how many."""
+        n = 0
+        while n < MAX_DRAIN:
+            try:
+                msg = self.link.recv_msg()
+            except OSError as exc:
+                self._reports.add("receive error", exc)
+                return n
+            except Exception as exc:  # a parser failure must not stop control
+                self._reports.add("receive failure", repr(exc))
+                self.node.on_rejected()
+                return n
+            if msg is None:
+                return n
+            n += 1
+            try:
+                self._handle(msg, time.monotonic())
+            except Exception as exc:  # one bad message must not stop control
+                self._reports.add(f"failure handling {msg.get_type()}", repr(exc))
+        return n
+
+    def _send(self, msg: Any, what: str) -> bool:
+        try:
+            self.link.mav.send(msg)
+        except OSError as exc:
+            self._reports.add(f"send error ({what})", exc)
+            return False
+        return True
+
+    # Incoming -------------------------------------------------------------------------------
+
+    def _handle(self, msg: Any, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.node.on_rejected()
+            self._reports.add("corrupt MAVLink data", getattr(msg, "reason", "bad frame"))
+            return
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:
+            return
+        if kind == "ODOMETRY":
+            self._on_odometry(msg, now)
+        elif kind == "HEARTBEAT":
+            self._on_heartbeat(msg, now)
+        elif kind == "COMMAND_ACK":
+            self._on_command_ack(msg)
+
+    def _on_heartbeat(self, msg: Any, now: float) -> None:
+        armed = bool(msg.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
+        if not self.node.vehicle_connected:
+            state = "armed" if armed else "disarmed"
+            self._log(f"guidance: vehicle {self._target[0]}/{self._target[1]} connected ({state})")
+        elif armed != self._vehicle_armed_seen:
+            self._log(f"guidance: vehicle {'armed' if armed else 'disarmed'}")
+        self._vehicle_armed_seen = armed
+        self._last_vehicle_heartbeat = now
+        self.node.on_vehicle_heartbeat(armed)
+        if armed:
+            self._arm_pending = False
+
+    def _on_command_ack(self, msg: Any) -> None:
+        if msg.command != dialect.MAV_CMD_COMPONENT_ARM_DISARM or not self._arm_pending:
+            return
+        target = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+        if target[0] not in (0, self.settings.own_system) or target[1] not in (
+            0,
+            self.settings.component_id,
+        ):
+            return
+        if msg.result == dialect.MAV_RESULT_ACCEPTED:
+            self._arm_pending = False
+            self._log("guidance: arm command accepted")
+            return
+        entry = dialect.enums["MAV_RESULT"].get(msg.result)
+        name = entry.name if entry is not None else str(msg.result)
+        self._reports.add(
+            f"arm command {name}", f"retrying every {ARM_RETRY_PERIOD:g} s until accepted"
+        )
+
+    def _on_odometry(self, msg: Any, now: float) -> None:
+        try:
+            state = decode_odometry(msg)
+        except MessageRejected as exc:
+            self.node.on_rejected()
+            self._reports.add(f"rejected {exc.field}", exc.problem)
+            return
+        if self.options.lockstep:
+            self._lockstep_state(state, now)
+        elif self.node.on_state(state, now):
+            self._latest_receipt = now
+
+    # Lockstep -------------------------------------------------------------------------------
+
+    def _lockstep_state(self, state: VesselState, now: float) -> None:
+        if self._latest_time is not None and state.time_s == self._latest_time:
+            # The vehicle repeats a state while it waits for our answer.
+            if self._answer is None:
+                self._lockstep_tick(state, now)
+            elif now - self._answer_sent > LOCKSTEP_RESEND_AFTER:
+                self._answer_sent = now
+                self.resends += 1
+                self._send(self._answer, "setpoint")
+            return
+        if not self.node.on_state(state, state.time_s):
+            return  # older than the latest: counted as rejected by the node
+        self._latest_time = state.time_s
+        self._latest_receipt = now
+        self._vehicle_time = state.time_s
+        self._answer = None
+        self._lockstep_tick(state, now)
+
+    def _lockstep_tick(self, state: VesselState, received: float) -> None:
+        prev_mode = self.node.mode
+        out = self.node.tick(state.time_s)
+        if out is None:
+            return
+        wake = time.monotonic()
+        timing = TickTiming(
+            wake=wake,
+            deadline=received,
+            lateness=wake - received,
+            jitter=math.nan,
+            state_age=wake - self._latest_receipt,
+            missed=0,
+            overruns=self.node.overruns,
+        )
+        self._answer = self._emit(out, state.time_s, timing, prev_mode)
+        self._answer_sent = time.monotonic()
+
+    # Real time ------------------------------------------------------------------------------
+
+    def _realtime_tick(self, now: float) -> None:
+        deadline = self._deadline(self._k)
+        lateness = now - deadline
+        # Index of the next deadline strictly after now; the ones between are skipped.
+        k_next = max(self._k + 1, math.floor((now - self._start) / self._period) + 1)
+        while self._deadline(k_next) <= now:
+            k_next += 1
+        missed = k_next - self._k - 1
+        if missed > 0:
+            self.node.on_overrun(missed)
+        self._k = k_next
+        jitter = now - self._last_wake - self._period
+        self._last_wake = now
+        prev_mode = self.node.mode
+        out = self.node.tick(now)
+        if out is None:
+            return
+        timing = TickTiming(
+            wake=now,
+            deadline=deadline,
+            lateness=lateness,
+            jitter=jitter,
+            state_age=self.node.state_age(now),
+            missed=missed,
+            overruns=self.node.overruns,
+        )
+        self._emit(out, now, timing, prev_mode)
+
+    # Outgoing -------------------------------------------------------------------------------
+
+    def _emit(
+        self, out: TickOutput, now: float, timing: TickTiming, prev_mode: GuidanceMode
+    ) -> Any:
+        """Send a tick's setpoint, report mode changes, record timing, run hooks."""
+        msg = self._encode_setpoint(out.setpoint)  # the node attaches the tick's context
+        self._send(msg, "setpoint")
+        mode = self.node.mode
+        if mode == GuidanceMode.FAILSAFE and prev_mode != GuidanceMode.FAILSAFE:
+            n = self.node.state_timeout_ticks
+            self._announce(
+                dialect.MAV_SEVERITY_WARNING, f"guidance: failsafe, no new state for {n} ticks"
+            )
+        elif mode == GuidanceMode.TRACKING and prev_mode == GuidanceMode.FAILSAFE:
+            self._announce(dialect.MAV_SEVERITY_INFO, "guidance: tracking resumed")
+        self.timing.record(timing)
+        for hook in self.on_tick:
+            try:
+                hook(out, now, timing)
+            except Exception as exc:  # a hook must never stop control
+                self._reports.add(f"tick hook {_name(hook)} failed", repr(exc))
+        return msg
+
+    def _encode_setpoint(self, setpoint: ForceSetpoint) -> Any:
+        target_system, target_component = self._target
+        try:
+            return encode_force_setpoint(
+                self.link.mav,
+                setpoint,
+                target_system=target_system,
+                target_component=target_component,
+            )
+        except MessageRejected as exc:
+            # A non-finite or absurd force: command zero instead, with the same seq.
+            self._reports.add("setpoint not sendable, sent failsafe instead", exc)
+            safe = ForceSetpoint.zero_failsafe(setpoint.time_s, setpoint.state_time_s, setpoint.seq)
+            return encode_force_setpoint(
+                self.link.mav,
+                safe,
+                target_system=target_system,
+                target_component=target_component,
+            )
+
+    def _announce(self, severity: int, text: str) -> None:
+        """Send a STATUSTEXT and log the same line."""
+        self._log(text)
+        raw = text.encode("ascii", "replace")[:STATUSTEXT_LENGTH]
+        self._send(self.link.mav.statustext_encode(severity, raw), "statustext")
+
+    def _node_now(self, wall: float) -> float:
+        return self._vehicle_time if self.options.lockstep else wall
+
+    def _housekeeping(self, now: float) -> None:
+        """Heartbeat, vehicle timeout, arming and status, each when due (wall clock)."""
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + HEARTBEAT_PERIOD
+            self._send_heartbeat()
+        if (
+            self.node.vehicle_connected
+            and now - self._last_vehicle_heartbeat > self.options.heartbeat_timeout
+        ):
+            self.node.on_vehicle_lost()
+            self._log(
+                f"guidance: vehicle {self._target[0]}/{self._target[1]} lost: no HEARTBEAT "
+                f"for {self.options.heartbeat_timeout:g} s"
+            )
+        if self._arm_pending and self.node.vehicle_connected and now >= self._next_arm:
+            self._next_arm = now + ARM_RETRY_PERIOD
+            self._send_arm()
+        if self.options.status_rate > 0.0 and now >= self._next_status:
+            self._next_status = now + 1.0 / self.options.status_rate
+            self._send_status(self._node_now(now))
+
+    def _send_heartbeat(self) -> None:
+        mode = self.node.mode
+        if mode == GuidanceMode.TRACKING:
+            system_status = dialect.MAV_STATE_ACTIVE
+        elif mode == GuidanceMode.FAILSAFE:
+            system_status = dialect.MAV_STATE_CRITICAL
+        else:
+            system_status = dialect.MAV_STATE_STANDBY
+        msg = self.link.mav.heartbeat_encode(
+            dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, system_status
+        )
+        self._send(msg, "heartbeat")
+
+    def _send_arm(self) -> None:
+        confirmation = min(self._arm_attempts, 255)  # 0 first, incremented on retransmission
+        self._arm_attempts += 1
+        msg = self.link.mav.command_long_encode(
+            self._target[0],
+            self._target[1],
+            dialect.MAV_CMD_COMPONENT_ARM_DISARM,
+            confirmation,
+            1.0,  # param1: 1 = arm
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        self._send(msg, "arm command")
+
+    def _send_status(self, now: float) -> None:
+        status = self.node.status(now)
+        try:
+            msg = encode_guidance_status(self.link.mav, status)
+        except MessageRejected as exc:
+            self._reports.add("status not sendable", exc)
+            return
+        self._send(msg, "status")
+        for hook in self.on_status:
+            try:
+                hook(status)
+            except Exception as exc:  # a hook must never stop control
+                self._reports.add(f"status hook {_name(hook)} failed", repr(exc))
+
+    def _stop_setpoint(self) -> None:
+        """Send one failsafe setpoint (on stop)."""
+        setpoint = self.node.failsafe_setpoint(self._node_now(time.monotonic()))
+        self._send(self._encode_setpoint(setpoint), "setpoint")
+
+
+def _name(hook: object) -> str:
+    return str(getattr(hook, "__qualname__", None) or repr(hook))
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """Set ``stop`` on SIGINT and SIGTERM (main thread only; handlers restored afterwards)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def main(
+    config: GuidanceConfig,
+    link: LinkSettings,
+    options: ServiceOptions | None = None,
+    *,
+    stop: threading.Event | None = None,
+    duration: float | None = None,
+    log: Log | None = None,
+) -> int:
+    """Serve ``config`` on ``link`` until SIGINT/SIGTERM, ``stop`` or ``duration`` [s].
+
+    Returns
+    -------
+    int
+        0 (a clean stop, after one failsafe setpoint).
+
+    Raises
+    ------
+    protocol.mavlink.LinkError
+        If the link cannot be opened.
+    """
+    out: Log = log if log is not None else _stderr
+    options = options if options is not None else ServiceOptions()
+    stop = stop if stop is not None else threading.Event()
+    service = GuidanceService(config, link, options, log=out)
+    mode = "lockstep" if options.lockstep else f"{config.rate:g} Hz"
+    out(
+        f"guidance: {mode} on {link.connection} as {link.own_system}/{link.component_id}; "
+        f"waiting for vehicle {link.target_system}/{link.target_component}"
+    )
+    with service, _stop_on_signals(stop):
+        service.run(stop, duration)
+    out(
+        f"guidance: stopped (failsafe setpoint sent); {service.timing.summary()}; "
+        f"overruns {service.node.overruns}; rejected {service.node.rejected}"
+    )
+    return 0

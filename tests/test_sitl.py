@@ -1,0 +1,100 @@
+"""The whole SITL: vehicle and guidance service as two processes over MAVLink/UDP."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from plant_sim.simulate import simulate
+from service.timeseries import Timeseries, summary
+from tests.conftest import PAPER, ROOT
+from tests.sitl_helpers import scenario_file
+
+# Lockstep against in-process: the only differences are the wire's float32 fields. The controller
+# sees positions rounded by at most 2.4e-7 m (float32 at 4 m) and the vehicle applies forces
+# rounded by 6e-8 relative; the closed loop is exponentially stable, so these perturbations do
+# not accumulate: over 400 s the trajectories agree to nanometres (measured 4e-9 m). The bound
+# below leaves a factor of over 200.
+LOCKSTEP_POSITION_BOUND = 1e-6  # [m]
+LOCKSTEP_HEADING_BOUND = 1e-6  # [rad]
+
+
+def _sitl(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "plant_sim", "sitl", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
+
+
+def test_lockstep_sitl_matches_in_process_simulation(tmp_path, paper):
+    out = tmp_path / "sitl"
+    proc = _sitl("--scenario", str(PAPER), "--out", str(out), timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "steady RMS" in proc.stdout
+    sitl = Timeseries.read_csv(out / "timeseries.csv")
+    ref = simulate(paper)
+    assert len(sitl) == len(ref) == 40001
+    np.testing.assert_allclose(sitl["t"], ref["t"], atol=1e-9)
+    for col in ("x", "y"):
+        assert np.max(np.abs(sitl[col] - ref[col])) < LOCKSTEP_POSITION_BOUND
+    assert np.max(np.abs(sitl["psi"] - ref["psi"])) < LOCKSTEP_HEADING_BOUND
+    # Forces, reference and estimate travel as float32: equal to float32 precision.
+    for col in ("tau_surge", "tau_sway", "tau_yaw", "x_d", "psi_d", "bhat_surge", "bhat_yaw"):
+        np.testing.assert_allclose(sitl[col], ref[col], rtol=1e-5, atol=1e-5)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "sitl-lockstep"
+    assert s["settling_time_5cm_s"] < 65.0
+    assert s["steady_rms"]["position_m"] < 0.01
+    for name in ("fig1_track", "fig2_states", "fig3_inputs", "fig4_disturbance"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert (out / "vehicle.tlog").stat().st_size > 100_000
+
+
+def _realtime(tmp_path, name: str, duration: float, **changes) -> Timeseries:
+    scen = scenario_file(tmp_path, f"{name}.yaml", simulation__duration=duration, **changes)
+    out = tmp_path / name
+    proc = _sitl("--scenario", str(scen), "--out", str(out), "--realtime", timeout=duration + 90)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert json.loads((out / "summary.json").read_text())["mode"] == "sitl-realtime"
+    ts = Timeseries.read_csv(out / "timeseries.csv")
+    assert ts["t"][-1] == pytest.approx(duration, abs=0.02)
+    return ts
+
+
+def test_realtime_sitl_converges_as_the_core_does(tmp_path):
+    """On the wall clock (state one ODOMETRY period old or less, UDP delays, a loop that is
+    not synchronised with the vehicle) the paper's transient still ends below 5 cm by 65 s."""
+    ts = _realtime(tmp_path, "converge", 66.0, simulation__steady_window=[60.0, 66.0])
+    s = summary(ts, (60.0, 66.0), 50.0)
+    assert s["settling_time_5cm_s"] is not None and s["settling_time_5cm_s"] < 65.0
+
+
+def test_realtime_sitl_tracks_at_millimetres_in_steady_state(tmp_path):
+    """Started on the reference with the observer at b(0), so that 40 s of wall clock show the
+    steady state the core reaches after 200 s: RMS position error below 1 cm."""
+    b0 = [1.3, -0.9 - 1.0, -0.8660254037844387]  # b(0) of the paper's disturbance
+    ts = _realtime(
+        tmp_path,
+        "steady",
+        40.0,
+        simulation__initial_state={"eta": [0.0, 0.0, 0.0], "nu": [0.08, 0.0, 0.02]},
+        guidance__initial_b_hat=b0,
+        simulation__steady_window=[10.0, 40.0],
+    )
+    s = summary(ts, (10.0, 40.0), 10.0)
+    assert s["steady_rms"]["position_m"] < 0.01
+    assert s["steady_max_position_error_m"] < 0.02
+
+
+def test_sitl_rejects_a_bad_scenario_in_one_line(tmp_path):
+    bad = scenario_file(tmp_path, simulation__duration=-1.0)
+    proc = _sitl("--scenario", str(bad), "--out", str(tmp_path / "o"), timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "simulation.duration" in proc.stderr
