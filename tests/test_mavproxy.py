@@ -40,8 +40,9 @@ def mavproxy(tmp_path):
 
 def _status(seq: int) -> GuidanceStatus:
     return GuidanceStatus(
-        float(seq), GuidanceMode.TRACKING, GuidanceStatusFlags.ARMED, 0.0078125, -0.015625, 0.00390625,
-        1.25, -0.5, 0.25, 0, 0.00390625, seq, 0,  # exact in float32
+        float(seq), GuidanceMode.TRACKING, GuidanceStatusFlags.ARMED,
+        0.0078125, -0.015625, 0.00390625, 1.25, -0.5, 0.25,  # exact in float32
+        0, 0.00390625, seq, 0,
     )  # fmt: skip
 
 
