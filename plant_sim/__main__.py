@@ -48,6 +48,7 @@ def _parser() -> ArgumentParser:
     v.add_argument(
         "--duration", type=float, help="simulated seconds to run (default: the scenario's; inf)"
     )
+    v.add_argument("--stats", type=Path, metavar="FILE", help="on stop, write figures (JSON)")
 
     t = sub.add_parser("sitl", help="vehicle + guidance service over MAVLink on 127.0.0.1")
     t.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
@@ -108,6 +109,7 @@ def main_serve(a: argparse.Namespace) -> int:
         lockstep=a.lockstep,
         out_dir=a.out,
         duration=duration,
+        stats_path=a.stats,
     )
     stop = _stop_on_signals()
     try:

@@ -19,6 +19,7 @@ Two clocks:
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import select
 import sys
@@ -27,6 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
@@ -50,6 +53,7 @@ class ServeSettings:
     lockstep: bool = False
     out_dir: Path | None = None
     duration: float | None = None  # [s] simulated; None = the scenario's
+    stats_path: Path | None = None  # JSON figures written on stop
 
 
 class VehicleServer:
@@ -79,6 +83,8 @@ class VehicleServer:
         self.round_trips: list[float] = []  # [s] ODOMETRY sent -> setpoint on that state received
         self._sent_at: dict[int, float] = {}  # state usec -> wall time sent
         self.ticks = 0
+        self.loop_wall = 0.0  # [s] wall time from the first setpoint on the current state
+        self._first_setpoint_wall: float | None = None
         self._peers: set[int] = set()  # system ids heard from
 
     # Link -------------------------------------------------------------------------------
@@ -193,7 +199,13 @@ class VehicleServer:
             if self.settings.lockstep and not current:
                 self.vessel.counters.setpoints_stale_seq += 1
                 return False
-            return self.vessel.on_setpoint(sp, now) and current
+            accepted = self.vessel.on_setpoint(sp, now)
+            if accepted:
+                wall = time.perf_counter()
+                if self._first_setpoint_wall is None:
+                    self._first_setpoint_wall = wall
+                self.loop_wall = wall - self._first_setpoint_wall
+            return accepted and current
         if kind == "HEARTBEAT" and msg.get_srcSystem() not in self._peers:
             # A new peer: answer at once rather than at the next 1 Hz beat (a udpin link
             # can send only after it has heard from someone).
@@ -237,9 +249,34 @@ class VehicleServer:
         finally:
             self.close()
 
+    def figures(self) -> dict[str, Any]:
+        """Counters and round-trip percentiles (ODOMETRY sent to the setpoint computed from it
+        received) [ms]."""
+        rt = np.asarray(self.round_trips) * 1e3
+        c = self.vessel.counters
+        return {
+            "sim_time_s": self.vessel.t,
+            "loop_wall_s": self.loop_wall,
+            "ticks": self.ticks,
+            "round_trip": {
+                "count": int(rt.size),
+                "p50_ms": float(np.percentile(rt, 50)) if rt.size else None,
+                "p99_ms": float(np.percentile(rt, 99)) if rt.size else None,
+                "max_ms": float(rt.max()) if rt.size else None,
+            },
+            "setpoints_accepted": c.setpoints_accepted,
+            "setpoints_stale": c.setpoints_stale_seq,
+            "setpoints_rejected": c.setpoints_rejected,
+            "messages_rejected": c.messages_rejected,
+            "timeouts": c.timeouts,
+            "send_errors": self._send_errors,
+        }
+
     def close(self) -> None:
-        """Flush and close outputs and the link."""
+        """Flush and close outputs and the link; write the figures if asked."""
         self.vessel.flush_rows()
+        if self.settings.stats_path is not None:
+            self.settings.stats_path.write_text(json.dumps(self.figures(), indent=2) + "\n")
         if self.writer is not None:
             self.writer.close()
         if self.tlog is not None:

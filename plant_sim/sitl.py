@@ -26,6 +26,7 @@ from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
 from service.timeseries import Timeseries
 
+POLL = 0.01  # [s] how often the vehicle's exit is checked
 STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL
 
 
@@ -68,7 +69,12 @@ class SitlRun:
 
 
 def commands(
-    scenario_path: Path, out_dir: Path, port: int, realtime: bool, extra_service: list[str]
+    scenario_path: Path,
+    out_dir: Path,
+    port: int,
+    realtime: bool,
+    extra_service: list[str],
+    extra_vehicle: list[str] | None = None,
 ) -> SitlRun:
     """The two processes' command lines."""
     py = sys.executable
@@ -76,6 +82,7 @@ def commands(
     vehicle = [
         py, "-m", "plant_sim", "serve", "--scenario", str(scenario_path),
         "--mavlink", f"udpin:127.0.0.1:{port}", "--out", str(out_dir), *mode,
+        *(extra_vehicle or []),
     ]  # fmt: skip
     service = [
         py, "-m", "service", "--config", str(scenario_path),
@@ -97,6 +104,18 @@ def _stop(proc: subprocess.Popen[bytes]) -> int:
     return proc.wait()
 
 
+END_OF_RUN = b"plant_sim: stopped at"  # the vehicle's last log line
+
+
+def _ended(log: Path) -> bool:
+    try:
+        with log.open("rb") as fh:
+            fh.seek(max(0, log.stat().st_size - 400))
+            return END_OF_RUN in fh.read()
+    except OSError:
+        return False
+
+
 def _count_rows(path: Path, state: dict[str, Any]) -> int:
     try:
         with path.open("rb") as fh:
@@ -115,6 +134,7 @@ def run_sitl(
     *,
     realtime: bool = False,
     extra_service: list[str] | None = None,
+    extra_vehicle: list[str] | None = None,
     timeout: float | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Run the SITL and write its outputs; returns the summary and notes to print.
@@ -126,7 +146,7 @@ def run_sitl(
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
-    run = commands(scenario.path, out_dir, port, realtime, extra_service or [])
+    run = commands(scenario.path, out_dir, port, realtime, extra_service or [], extra_vehicle)
     ticks = tick_count(scenario.duration, scenario.guidance.period)
     limit = (
         timeout
@@ -148,7 +168,9 @@ def run_sitl(
         if not realtime:
             share_one_cpu([vehicle.pid, service.pid])
         rows: dict[str, Any] = {}
-        while vehicle.poll() is None:
+        last_count = 0.0
+        vehicle_log = out_dir / "vehicle.log"
+        while vehicle.poll() is None and not _ended(vehicle_log):
             if time.perf_counter() - start > limit:
                 raise SitlError(f"the run did not finish within {limit:.0f} s")
             if service.poll() is not None:
@@ -156,8 +178,17 @@ def run_sitl(
                     f"the guidance service exited early with status {service.returncode} "
                     f"(see {out_dir / 'service.log'})"
                 )
-            bar.update(_count_rows(out_dir / "timeseries.csv", rows))
-            time.sleep(0.1)
+            if time.perf_counter() - last_count > 0.1:
+                bar.update(_count_rows(out_dir / "timeseries.csv", rows))
+                last_count = time.perf_counter()
+            time.sleep(POLL)  # short: the service is stopped soon after the vehicle ends
+        # Stop the service as soon as the run has ended, not after the vehicle's interpreter
+        # has torn down (which leaves the service without state long enough to fail safe).
+        _stop(service)
+        try:
+            vehicle.wait(STOP_GRACE)
+        except subprocess.TimeoutExpired:
+            _stop(vehicle)
         if vehicle.returncode != 0:
             raise SitlError(
                 f"the vehicle exited with status {vehicle.returncode} "

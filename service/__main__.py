@@ -115,6 +115,12 @@ def _parser() -> ArgumentParser:
         metavar="S",
         help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
     )
+    p.add_argument(
+        "--stats",
+        type=Path,
+        metavar="FILE",
+        help="on stop, write the loop's timing figures and counters here (JSON)",
+    )
     return p
 
 
@@ -139,7 +145,7 @@ def _main(argv: Sequence[str] | None) -> int:
         heartbeat_timeout=args.heartbeat_timeout,
     )
     try:
-        return runtime.main(config, link, options)
+        return runtime.main(config, link, options, stats_path=args.stats)
     except LinkError as exc:
         raise UsageError(f"--mavlink: {exc}") from None
 

@@ -40,6 +40,7 @@ kind (`GuidanceService.errors`) and reported once per kind on the log (stderr by
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import select
 import signal
@@ -48,6 +49,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -182,6 +184,27 @@ class TimingLog:
     def state_age(self) -> np.ndarray:
         """State age at use of the kept ticks, oldest first [s]."""
         return self._column(2)
+
+    def figures(self) -> dict[str, Any]:
+        """Percentiles (p50, p99, max) of lateness, jitter and state age [ms], for reports."""
+
+        def stats(values: np.ndarray) -> dict[str, float | None]:
+            values = values[np.isfinite(values)]
+            if values.size == 0:
+                return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+            p50, p99 = np.percentile(values, [50.0, 99.0]) * MS_PER_S
+            return {
+                "p50_ms": float(p50),
+                "p99_ms": float(p99),
+                "max_ms": float(values.max() * MS_PER_S),
+            }
+
+        return {
+            "ticks": self.count,
+            "lateness": stats(self.lateness()),
+            "jitter": stats(self.jitter()),
+            "state_age": stats(self.state_age()),
+        }
 
     def summary(self) -> str:
         """One line: percentiles of lateness and state age [ms]."""
@@ -780,8 +803,12 @@ def main(
     stop: threading.Event | None = None,
     duration: float | None = None,
     log: Log | None = None,
+    stats_path: Path | None = None,
 ) -> int:
     """Serve ``config`` on ``link`` until SIGINT/SIGTERM, ``stop`` or ``duration`` [s].
+
+    With ``stats_path``, the loop's timing figures and counters are written there as JSON when
+    the service stops.
 
     Returns
     -------
@@ -808,4 +835,16 @@ def main(
         f"guidance: stopped (failsafe setpoint sent); {service.timing.summary()}; "
         f"overruns {service.node.overruns}; rejected {service.node.rejected}"
     )
+    if stats_path is not None:
+        node = service.node
+        figures = {
+            **service.timing.figures(),
+            "overruns": node.overruns,
+            "rejected": node.rejected,
+            "failsafe_events": node.failsafe_events,
+            "setpoints": node.seq,
+            "resends": service.resends,
+            "errors": dict(service.errors),
+        }
+        stats_path.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
     return 0

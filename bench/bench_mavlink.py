@@ -1,0 +1,142 @@
+"""MAVLink SITL benchmarks: lockstep speed and real-time loop timing, with a loopback baseline.
+
+Prints:
+
+* the loopback UDP round trip of this machine (two processes, plain sockets), the baseline;
+* the paper's 400 s scenario in lockstep over MAVLink: wall time and speed-up over real time
+  (target >= 40x), end to end (process start to outputs) and of the loop alone;
+* 60 s in real time at the default rate: tick jitter p50/p99/max, overruns, age of the state
+  at use p50/p99, and the setpoint round trip p50/p99 (ODOMETRY sent by the vehicle to the
+  setpoint computed from it received back), beside the baseline.
+
+Usage: ``python bench/bench_mavlink.py [--quick]`` (``--quick``: 40 s lockstep, 10 s real time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import socket
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from plant_sim.scenario import load_scenario
+from plant_sim.sitl import run_sitl
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
+
+
+def loopback_round_trip(rounds: int = 3000) -> np.ndarray:
+    """Round trips [ms] of an 80-byte datagram between two processes over 127.0.0.1."""
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    b.bind(("127.0.0.1", 0))
+    pid = os.fork()
+    if pid == 0:  # echo
+        for _ in range(rounds):
+            select.select([b], [], [], 2.0)
+            data, _addr = b.recvfrom(512)
+            b.sendto(data, a.getsockname())
+        os._exit(0)
+    out = np.empty(rounds)
+    payload = b"x" * 80
+    for i in range(rounds):
+        t0 = time.perf_counter()
+        a.sendto(payload, b.getsockname())
+        select.select([a], [], [], 2.0)
+        a.recvfrom(512)
+        out[i] = (time.perf_counter() - t0) * 1e3
+        time.sleep(0.0005)  # like a 100 Hz loop, not a tight spin
+    os.waitpid(pid, 0)
+    a.close()
+    b.close()
+    return out
+
+
+def _scenario_copy(tmp: Path, duration: float) -> Path:
+    doc = yaml.safe_load(PAPER.read_text())
+    doc["vessel"] = str(ROOT / "deploy" / "vessels" / "cybership2.yaml")
+    doc["simulation"]["duration"] = duration
+    doc["simulation"]["steady_window"] = [0.5 * duration, duration]
+    path = tmp / f"paper_{duration:g}s.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _run(path: Path, out: Path, realtime: bool) -> tuple[dict, dict, dict, float]:
+    scenario = load_scenario(path)
+    t0 = time.perf_counter()
+    summary, _ = run_sitl(
+        replace(scenario, path=path),
+        out,
+        realtime=realtime,
+        extra_service=["--stats", str(out / "service_stats.json")],
+        extra_vehicle=["--stats", str(out / "vehicle_stats.json")],
+    )
+    wall = time.perf_counter() - t0
+    service = json.loads((out / "service_stats.json").read_text())
+    vehicle = json.loads((out / "vehicle_stats.json").read_text())
+    return summary, service, vehicle, wall
+
+
+def main() -> None:
+    """Run the benchmarks and print their figures."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="short runs, for a smoke test")
+    args = ap.parse_args()
+    lock_s, rt_s = (40.0, 10.0) if args.quick else (400.0, 60.0)
+    print(f"cpus {os.cpu_count()}; OPENBLAS_CORETYPE {os.environ.get('OPENBLAS_CORETYPE', '-')}")
+
+    base = loopback_round_trip()
+    b50, b99 = np.percentile(base, [50, 99])
+    print(f"\nbaseline: loopback UDP round trip, 2 processes: p50 {b50:.3f} ms, p99 {b99:.3f} ms")
+
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        summary, svc, veh, wall = _run(_scenario_copy(tmp, lock_s), tmp / "lockstep", False)
+        loop = veh["loop_wall_s"]
+        print(f"\nlockstep, paper scenario {lock_s:g} s at 100 Hz over MAVLink/UDP:")
+        print(f"  end to end (start, arm, run, stop, outputs): {wall:.2f} s = "
+              f"{lock_s / wall:.1f}x real time")  # fmt: skip
+        print(f"  loop (first setpoint to last):             {loop:.2f} s = "
+              f"{lock_s / loop:.1f}x real time  (target >= 40x: "
+              f"{'PASS' if lock_s / loop >= 40 else 'MISS'})")  # fmt: skip
+        print(f"  per tick {loop / veh['ticks'] * 1e6:.0f} us; "
+              f"setpoints {veh['setpoints_accepted']}, stale {veh['setpoints_stale']}; "
+              f"settled below 5 cm at "
+              f"{summary['settling_time_5cm_s']} s")  # fmt: skip
+
+        summary, svc, veh, wall = _run(_scenario_copy(tmp, rt_s), tmp / "realtime", True)
+        j, age, late = svc["jitter"], svc["state_age"], svc["lateness"]
+        rt = veh["round_trip"]
+        print(f"\nreal time, {rt_s:g} s at 100 Hz (ODOMETRY at 200 Hz):")
+        print(f"  ticks {svc['ticks']}, overruns {svc['overruns']}, failsafes "
+              f"{svc['failsafe_events']}, vehicle timeouts {veh['timeouts']}")  # fmt: skip
+        print(f"  tick jitter      p50 {j['p50_ms']:.3f}  p99 {j['p99_ms']:.3f}  max "
+              f"{j['max_ms']:.3f} ms")  # fmt: skip
+        print(f"  tick lateness    p50 {late['p50_ms']:.3f}  p99 {late['p99_ms']:.3f}  max "
+              f"{late['max_ms']:.3f} ms")  # fmt: skip
+        print(f"  state age at use p50 {age['p50_ms']:.3f}  p99 {age['p99_ms']:.3f} ms "
+              f"(ODOMETRY every 5 ms: 2.5 ms on average from sampling alone)")  # fmt: skip
+        print(f"  setpoint round trip p50 {rt['p50_ms']:.3f}  p99 {rt['p99_ms']:.3f} ms "
+              f"(baseline p50 {b50:.3f}, p99 {b99:.3f}; the loop adds "
+              f"{rt['p50_ms'] - b50:+.3f} / {rt['p99_ms'] - b99:+.3f} ms)")  # fmt: skip
+        print(f"  of which the state's wait for a tick (its age at use) p50 {age['p50_ms']:.3f} ms;"
+              f" compute and transport p50 {rt['p50_ms'] - age['p50_ms']:.3f} ms")  # fmt: skip
+        print("  (the service ticks on its own clock and uses the latest state, which the")
+        print("   vehicle sends every 5 ms: most of the round trip is that sampling wait)")
+        s = summary["steady_rms"]["position_m"]
+        print(f"  steady RMS position error {s * 1e3:.2f} mm over the last half")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,240 @@
+"""``python -m service.telemetry``: watch, record and plot the vessels' zenoh telemetry.
+
+::
+
+    python -m service.telemetry watch  [--vessel N] [--once | --duration S] [session options]
+    python -m service.telemetry record --out FILE.csv [--vessel N] [--duration S] [session options]
+    python -m service.telemetry plot   FILE.csv --out DIR
+    python -m service.telemetry config [--vessel N] [session options]
+
+Session options: ``--zenoh-config FILE`` (else ``$ZENOH_CONFIG``), ``--connect ENDPOINT``,
+``--listen ENDPOINT``, ``--mode peer|client``; from another host, ``--connect tcp/HOST:PORT``.
+Bad options and files end with one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
+from pathlib import Path
+from types import FrameType
+
+import zenoh
+
+from service.cli import ArgumentParser, UsageError, run
+from service.figures import matplotlib_missing, write_figures
+from service.telemetry.client import RecordWriter, Watcher, query_config, record, watch
+from service.telemetry.session import (
+    SessionSettings,
+    TelemetryError,
+    add_session_arguments,
+    open_session,
+    peer_count,
+    zenoh_message,
+)
+from service.timeseries import Timeseries
+
+NO_PEER_NOTE_AFTER = 2.0  # [s] before "no zenoh peer" is noted on stderr
+
+
+def _vessel(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a MAVLink system id, got {text!r}") from None
+    if not 0 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"expected a system id in [0, 255], got {value}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not value > 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive time in seconds, got {text}")
+    return value
+
+
+def _parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog="python -m service.telemetry",
+        description="Watch, record and plot the vessels' zenoh telemetry.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+
+    w = sub.add_parser("watch", help="live table of the vessels found through liveliness")
+    w.add_argument("--vessel", type=_vessel, metavar="N", help="only this system id")
+    w.add_argument(
+        "--once",
+        action="store_true",
+        help="print the table once, when every vessel found has reported, and exit",
+    )
+    w.add_argument(
+        "--duration",
+        type=_seconds,
+        metavar="S",
+        help="stop after S seconds (with --once: the longest wait, default 3)",
+    )
+    w.add_argument("--refresh", type=_seconds, default=1.0, metavar="S", help="table period")
+    add_session_arguments(w)
+
+    r = sub.add_parser("record", help="write one vessel's telemetry as timeseries.csv columns")
+    r.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="output file")
+    r.add_argument("--vessel", type=_vessel, metavar="N", help="system id (default: the first)")
+    r.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    r.add_argument(
+        "--hold",
+        type=_seconds,
+        default=0.5,
+        metavar="S",
+        help="longest wait of a row for the simulator's disturbance sample (default 0.5)",
+    )
+    add_session_arguments(r)
+
+    f = sub.add_parser("plot", help="the paper's Figures 1-4 from a recording")
+    f.add_argument("recording", type=Path, metavar="FILE.csv")
+    f.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
+    f.add_argument("--title", default=None, help="figure title suffix (default: the file name)")
+
+    c = sub.add_parser("config", help="print a vessel's active configuration and version")
+    c.add_argument("--vessel", type=_vessel, default=1, metavar="N", help="system id (default 1)")
+    c.add_argument("--timeout", type=_seconds, default=2.0, metavar="S", help="reply timeout")
+    add_session_arguments(c)
+    return p
+
+
+@contextmanager
+def _session(settings: SessionSettings) -> Iterator[zenoh.Session]:
+    """An open session, with a one-time note when its connect endpoints do not answer."""
+    with open_session(settings) as session:
+        timer = None
+        if settings.connect:
+
+            def check() -> None:
+                try:
+                    if peer_count(session) == 0:
+                        eps = ", ".join(settings.connect)
+                        print(f"note: no zenoh peer reachable at {eps} yet", file=sys.stderr)
+                except zenoh.ZError:
+                    pass
+
+            timer = threading.Timer(NO_PEER_NOTE_AFTER, check)
+            timer.daemon = True
+            timer.start()
+        try:
+            yield session
+        except zenoh.ZError as exc:
+            raise TelemetryError(f"zenoh: {zenoh_message(exc)}") from None
+        finally:
+            if timer is not None:
+                timer.cancel()
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGINT and SIGTERM (the previous handlers are restored after)."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.signal(s, handler) for s in sigs}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def main_watch(args: argparse.Namespace) -> int:
+    """``watch``."""
+    settings = SessionSettings.from_args(args)
+    with (
+        _session(settings) as session,
+        Watcher(session, args.vessel) as watcher,
+        suppress(KeyboardInterrupt),
+    ):
+        watch(
+            watcher,
+            sys.stdout,
+            duration=args.duration,
+            once=args.once,
+            refresh=args.refresh,
+        )
+    return 0
+
+
+def main_record(args: argparse.Namespace) -> int:
+    """``record``."""
+    out: Path = args.out
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a directory, expected a CSV file name")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: directory {out.parent} does not exist")
+    settings = SessionSettings.from_args(args)
+    with _session(settings) as session, Watcher(session, args.vessel) as watcher:
+        try:
+            fh = out.open("wb")
+        except OSError as exc:
+            raise UsageError(f"--out {out}: cannot write: {exc.strerror}") from None
+        with fh, _stop_on_signals() as stop:
+            writer = RecordWriter(fh, hold=args.hold)
+            rows = record(watcher, writer, vessel=args.vessel, duration=args.duration, stop=stop)
+    print(f"wrote {rows} rows to {out}")
+    return 0
+
+
+def main_plot(args: argparse.Namespace) -> int:
+    """``plot``."""
+    missing = matplotlib_missing()
+    if missing:
+        raise UsageError(missing)
+    ts = Timeseries.read_csv(args.recording)
+    if len(ts) == 0:
+        raise UsageError(f"{args.recording}: no rows to plot")
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    title = args.title if args.title is not None else args.recording.name
+    for path in write_figures(ts, out, title):
+        print(path)
+    return 0
+
+
+def main_config(args: argparse.Namespace) -> int:
+    """``config``."""
+    with _session(SessionSettings.from_args(args)) as session:
+        reply = query_config(session, args.vessel, args.timeout)
+    if reply is None:
+        print(
+            f"error: vessel {args.vessel}: no config reply within {args.timeout:g} s",
+            file=sys.stderr,
+        )
+        return 1
+    print(json.dumps(reply, indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point."""
+    args = _parser().parse_args(argv)
+    commands = {
+        "watch": main_watch,
+        "record": main_record,
+        "plot": main_plot,
+        "config": main_config,
+    }
+    return commands[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(run(main))
