@@ -22,7 +22,11 @@ from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate, tick_count
 from protocol.mavlink import LinkError
 from service.cli import ArgumentParser, UsageError, run
+from service.telemetry.session import SessionSettings, add_session_arguments, build_config
 from service.timeseries import format_summary
+
+SITL_TELEMETRY = "tcp/127.0.0.1:7447"  # zenoh endpoint of the SITL's guidance service
+LOCKSTEP_DECIMATION = 10  # telemetry of every 10th tick in a lockstep SITL
 
 
 def _parser() -> ArgumentParser:
@@ -49,11 +53,28 @@ def _parser() -> ArgumentParser:
         "--duration", type=float, help="simulated seconds to run (default: the scenario's; inf)"
     )
     v.add_argument("--stats", type=Path, metavar="FILE", help="on stop, write figures (JSON)")
+    v.add_argument("--no-telemetry", action="store_true", help="do not publish the truth on zenoh")
+    v.add_argument(
+        "--telemetry-decimation",
+        type=int,
+        default=1,
+        metavar="N",
+        help="publish every N-th control tick's truth (default 1)",
+    )
+    add_session_arguments(v)
 
     t = sub.add_parser("sitl", help="vehicle + guidance service over MAVLink on 127.0.0.1")
     t.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     t.add_argument("--out", required=True, type=Path, help="output directory")
     t.add_argument("--realtime", action="store_true", help="run on the wall clock")
+    t.add_argument(
+        "--telemetry",
+        default=SITL_TELEMETRY,
+        metavar="ENDPOINT",
+        help="zenoh endpoint the guidance service listens on (default %(default)s); "
+        "watch with: python -m service.telemetry watch --connect ENDPOINT",
+    )
+    t.add_argument("--no-telemetry", action="store_true", help="no zenoh telemetry")
     return p
 
 
@@ -110,7 +131,13 @@ def main_serve(a: argparse.Namespace) -> int:
         out_dir=a.out,
         duration=duration,
         stats_path=a.stats,
+        telemetry=None if a.no_telemetry else SessionSettings.from_args(a),
+        telemetry_decimation=a.telemetry_decimation,
     )
+    if a.telemetry_decimation < 1:
+        raise UsageError(f"--telemetry-decimation: expected >= 1, got {a.telemetry_decimation}")
+    if settings.telemetry is not None:
+        build_config(settings.telemetry)  # a bad --zenoh-config fails here, in one line
     stop = _stop_on_signals()
     try:
         server = VehicleServer(scenario, settings)
@@ -129,8 +156,11 @@ def main_serve(a: argparse.Namespace) -> int:
     return 0
 
 
-def main_sitl(scenario_path: Path, out_dir: Path, realtime: bool) -> int:
-    """Run the two-process SITL and print its summary."""
+def main_sitl(
+    scenario_path: Path, out_dir: Path, realtime: bool, telemetry: str | None = SITL_TELEMETRY
+) -> int:
+    """Run the two-process SITL and print its summary; ``telemetry`` is the zenoh endpoint the
+    service listens on and the vehicle connects to (None: no telemetry)."""
     from plant_sim.sitl import SitlError, run_sitl
 
     scenario = load_scenario(scenario_path)
@@ -142,8 +172,23 @@ def main_sitl(scenario_path: Path, out_dir: Path, realtime: bool) -> int:
         f"{scenario.name}: vehicle and guidance service over MAVLink/UDP on 127.0.0.1 ({mode})",
         flush=True,
     )
+    if telemetry is None:
+        extra_service, extra_vehicle = ["--no-telemetry"], ["--no-telemetry"]
+    else:
+        # Lockstep runs some 30x faster than real time: every 10th tick is plenty to watch
+        # and keeps serialisation off the loop's back.
+        dec = ["--telemetry-decimation", "1" if realtime else str(LOCKSTEP_DECIMATION)]
+        extra_service = ["--listen", telemetry, *dec]
+        extra_vehicle = ["--connect", telemetry, *dec]
+        print(f"telemetry: python -m service.telemetry watch --connect {telemetry}", flush=True)
     try:
-        s, notes = run_sitl(scenario, out_dir, realtime=realtime)
+        s, notes = run_sitl(
+            scenario,
+            out_dir,
+            realtime=realtime,
+            extra_service=extra_service,
+            extra_vehicle=extra_vehicle,
+        )
     except SitlError as exc:
         print(f"error: sitl: {exc}", file=sys.stderr)
         return 1
@@ -162,7 +207,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "serve":
         return main_serve(args)
     if args.command == "sitl":
-        return main_sitl(args.scenario, args.out, args.realtime)
+        return main_sitl(
+            args.scenario, args.out, args.realtime, None if args.no_telemetry else args.telemetry
+        )
     return 2
 
 

@@ -25,6 +25,7 @@ import select
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,8 @@ from protocol import mapping
 from protocol.mavlink import dialect, open_link
 from protocol.tlog import TlogWriter
 from protocol.types import GeodeticOrigin, MessageRejected
+from service.telemetry.publisher import SimTruthPublisher
+from service.telemetry.session import SessionSettings
 from service.timeseries import TimeseriesWriter
 
 AUTOPILOT_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1
@@ -54,6 +57,8 @@ class ServeSettings:
     out_dir: Path | None = None
     duration: float | None = None  # [s] simulated; None = the scenario's
     stats_path: Path | None = None  # JSON figures written on stop
+    telemetry: SessionSettings | None = None  # zenoh session for the truth; None: off
+    telemetry_decimation: int = 1  # publish every N-th tick
 
 
 class VehicleServer:
@@ -72,9 +77,16 @@ class VehicleServer:
             settings.out_dir.mkdir(parents=True, exist_ok=True)
             self.writer = TimeseriesWriter(settings.out_dir / "timeseries.csv")
             self.tlog = TlogWriter(settings.out_dir / "vehicle.tlog")
-        self.vessel = SimulatedVessel(
-            scenario, row_sink=self.writer.write_row if self.writer else None
-        )
+        self.truth: SimTruthPublisher | None = None
+        if settings.telemetry is not None:
+            self.truth = SimTruthPublisher(
+                self.sysid,
+                settings=settings.telemetry,
+                decimation=settings.telemetry_decimation,
+                on_problem=self._log,
+            ).start()
+        sink = self._on_row if (self.writer or self.truth) else None
+        self.vessel = SimulatedVessel(scenario, row_sink=sink)
         self.link = open_link(
             settings.connection, source_system=self.sysid, source_component=AUTOPILOT_COMPONENT
         )
@@ -86,6 +98,17 @@ class VehicleServer:
         self.loop_wall = 0.0  # [s] wall time from the first setpoint on the current state
         self._first_setpoint_wall: float | None = None
         self._peers: set[int] = set()  # system ids heard from
+
+    def _on_row(self, row: Sequence[float]) -> None:
+        """One control tick's record: to the CSV and, on zenoh, the truth (vessel/N/sim/)."""
+        if self.writer is not None:
+            self.writer.write_row(row)
+        if self.truth is not None:
+            self.truth.publish(row[0], row[1:7], row[13:16], tau_applied=row[10:13])
+
+    @staticmethod
+    def _log(text: str) -> None:
+        print(f"plant_sim: {text}", file=sys.stderr)
 
     # Link -------------------------------------------------------------------------------
 
@@ -275,6 +298,8 @@ class VehicleServer:
     def close(self) -> None:
         """Flush and close outputs and the link; write the figures if asked."""
         self.vessel.flush_rows()
+        if self.truth is not None:
+            self.truth.close()
         if self.settings.stats_path is not None:
             self.settings.stats_path.write_text(json.dumps(self.figures(), indent=2) + "\n")
         if self.writer is not None:

@@ -19,6 +19,7 @@ from service import runtime
 from service.cli import ArgumentParser, UsageError, run
 from service.config import load_guidance
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
+from service.telemetry.session import SessionSettings, add_session_arguments, build_config
 
 MAX_STATE_TIMEOUT_TICKS = 10**6  # [ticks] a sanity bound for --state-timeout-ticks
 
@@ -115,6 +116,16 @@ def _parser() -> ArgumentParser:
         metavar="S",
         help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
     )
+    t = p.add_argument_group("telemetry")
+    t.add_argument("--no-telemetry", action="store_true", help="do not publish on zenoh")
+    t.add_argument(
+        "--telemetry-decimation",
+        type=_integer(1, 10**6),
+        default=1,
+        metavar="N",
+        help="publish every N-th tick's telemetry sample (default 1: every tick)",
+    )
+    add_session_arguments(p)
     p.add_argument(
         "--stats",
         type=Path,
@@ -144,8 +155,20 @@ def _main(argv: Sequence[str] | None) -> int:
         status_rate=args.status_rate,
         heartbeat_timeout=args.heartbeat_timeout,
     )
+    telemetry = None
+    if not args.no_telemetry:
+        telemetry = SessionSettings.from_args(args)
+        build_config(telemetry)  # a bad --zenoh-config fails here, in one line
     try:
-        return runtime.main(config, link, options, stats_path=args.stats)
+        return runtime.main(
+            config,
+            link,
+            options,
+            stats_path=args.stats,
+            telemetry=telemetry,
+            telemetry_decimation=args.telemetry_decimation,
+            config_path=args.config,
+        )
     except LinkError as exc:
         raise UsageError(f"--mavlink: {exc}") from None
 

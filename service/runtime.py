@@ -69,6 +69,7 @@ from protocol.types import (
 )
 from service.config import GuidanceConfig
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
+from service.telemetry.session import SessionSettings
 
 __all__ = [
     "DEFAULT_COMPONENT_ID",
@@ -804,11 +805,16 @@ def main(
     duration: float | None = None,
     log: Log | None = None,
     stats_path: Path | None = None,
+    telemetry: SessionSettings | None = None,
+    telemetry_decimation: int = 1,
+    config_path: Path | None = None,
 ) -> int:
     """Serve ``config`` on ``link`` until SIGINT/SIGTERM, ``stop`` or ``duration`` [s].
 
     With ``stats_path``, the loop's timing figures and counters are written there as JSON when
-    the service stops.
+    the service stops. With ``telemetry``, ticks and status are published on zenoh under
+    ``vessel/<target system>/guidance/`` from a background thread (see
+    :mod:`service.telemetry.publisher`); zenoh problems are reported once and never stop control.
 
     Returns
     -------
@@ -829,7 +835,23 @@ def main(
         f"guidance: {mode} on {link.connection} as {link.own_system}/{link.component_id}; "
         f"waiting for vehicle {link.target_system}/{link.target_component}"
     )
-    with service, _stop_on_signals(stop):
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(service)
+        stack.enter_context(_stop_on_signals(stop))
+        if telemetry is not None:
+            from service.telemetry.publisher import TelemetryPublisher
+
+            publisher = TelemetryPublisher(
+                link.target_system,
+                settings=telemetry,
+                config=_reported_config(config, link, options, config_path),
+                decimation=telemetry_decimation,
+                on_problem=out,
+            )
+            stack.enter_context(publisher)
+            service.on_tick.append(publisher.tick_hook)
+            service.on_status.append(publisher.status_hook)
+            out(f"guidance: telemetry on zenoh ({telemetry.describe()})")
         service.run(stop, duration)
     out(
         f"guidance: stopped (failsafe setpoint sent); {service.timing.summary()}; "
@@ -848,3 +870,32 @@ def main(
         }
         stats_path.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
     return 0
+
+
+def _reported_config(
+    config: GuidanceConfig, link: LinkSettings, options: ServiceOptions, path: Path | None
+) -> dict[str, Any]:
+    """What the ``config`` queryable answers: the guidance settings as running."""
+    return {
+        "config_file": None if path is None else str(path),
+        "guidance": config.raw,
+        "nominal_model": config.nominal.name,
+        "rate_hz": config.rate,
+        "rate_limits_hz": {
+            "zoh": config.rate_limits.zoh,
+            "one_sample_delay": config.rate_limits.one_sample_delay,
+        },
+        "mavlink": {
+            "connection": link.connection,
+            "target_system": link.target_system,
+            "target_component": link.target_component,
+            "system_id": link.own_system,
+            "component_id": link.component_id,
+        },
+        "options": {
+            "arm": options.arm,
+            "lockstep": options.lockstep,
+            "state_timeout_ticks": options.state_timeout_ticks,
+            "status_rate_hz": options.status_rate,
+        },
+    }
