@@ -165,16 +165,25 @@ class Watcher:
 
 
 def query_config(session: zenoh.Session, sysid: int, timeout: float = 2.0) -> dict[str, Any] | None:
-    """The ``guidance/config`` reply of vessel ``sysid`` (None if nobody answers in time)."""
-    for reply in session.get(schema.key(sysid, schema.CONFIG), timeout=timeout):
-        if reply.ok is not None:
-            try:
-                value = json.loads(reply.ok.payload.to_bytes())
-            except ValueError:
-                continue
-            if isinstance(value, dict):
-                return value
-    return None
+    """The ``guidance/config`` reply of vessel ``sysid`` (None if nobody answers in time).
+
+    A session opened a moment ago may not have its links up yet, and a query sent then finds no
+    queryable and ends at once: ask again until ``timeout`` [s].
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            return None
+        for reply in session.get(schema.key(sysid, schema.CONFIG), timeout=remaining):
+            if reply.ok is not None:
+                try:
+                    value = json.loads(reply.ok.payload.to_bytes())
+                except ValueError:
+                    continue
+                if isinstance(value, dict):
+                    return value
+        time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
 
 
 # The watch table ---------------------------------------------------------------------------
