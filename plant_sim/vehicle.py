@@ -6,9 +6,13 @@ autopilot would:
 * disarmed, it applies no force;
 * armed, it holds the latest accepted setpoint (zero-order hold) until a newer one arrives;
 * a setpoint older than ``setpoint_timeout`` gives zero force (and one event to report);
-* a setpoint whose ``seq`` is not newer than the last accepted one is rejected (stale,
-  duplicated or reordered on the link);
-* a failsafe setpoint gives zero force.
+* a setpoint that is not newer than the last accepted one is rejected (stale, duplicated or
+  reordered on the link): newer means computed from a newer state (``state_time_s``), or from
+  the same state with a higher ``seq``, so a restarted guidance service, whose ``seq`` starts
+  again at 1, is obeyed from its first setpoint;
+* a failsafe setpoint gives zero force;
+* until it is first armed the vessel holds the scenario's initial state (the run begins when
+  the guidance takes it over, as a vessel on its mooring would), while the clock runs.
 
 :meth:`SimulatedVessel.advance` integrates the true plant up to a time, splitting the interval
 at every event that changes the applied force (a timeout expiring) and at every control tick
@@ -82,14 +86,17 @@ class SimulatedVessel:
         self._failsafe_cmd = True
         self._sp_time = -math.inf  # simulated time the held setpoint was accepted [s]
         self._last_seq = -1
+        self._last_state_time = -math.inf  # state_time_s of the last accepted setpoint [s]
         self._timed_out = False
         self._context: GuidanceContext | None = None
         self._next_row = 0  # index k of the next control tick to record
+        self._released = False  # first armed: from then on the plant moves
 
     # Commands ---------------------------------------------------------------------------
 
     def set_armed(self, armed: bool) -> None:
         """Arm or disarm (MAV_CMD_COMPONENT_ARM_DISARM)."""
+        self._released = self._released or armed
         if armed != self.armed:
             self.counters.arm_changes += 1
             self.counters.events.append("armed" if armed else "disarmed")
@@ -97,10 +104,11 @@ class SimulatedVessel:
 
     def on_setpoint(self, sp: ForceSetpoint, now: float) -> bool:
         """Accept a decoded setpoint at simulated time ``now``; False if rejected as stale."""
-        if sp.seq <= self._last_seq:
+        if (sp.state_time_s, sp.seq) <= (self._last_state_time, self._last_seq):
             self.counters.setpoints_stale_seq += 1
             return False
         self._last_seq = sp.seq
+        self._last_state_time = sp.state_time_s
         self._tau_cmd = (sp.surge, sp.sway, sp.yaw)
         self._failsafe_cmd = sp.failsafe
         self._sp_time = now
@@ -138,10 +146,10 @@ class SimulatedVessel:
             expiry = self._sp_time + self.timeout
             if t < expiry < end and self.armed and not self._failsafe_cmd:
                 end = expiry
-            tau = self.applied_force(t)
-            self.x = rk4_step(
-                plant_rhs(self.scenario.truth, self.disturbance, tau), t, self.x, end - t
-            )
+            if self._released:
+                tau = self.applied_force(t)
+                rhs = plant_rhs(self.scenario.truth, self.disturbance, tau)
+                self.x = rk4_step(rhs, t, self.x, end - t)
             self.t = end
             self._check_timeout(end)
 
