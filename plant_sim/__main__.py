@@ -3,6 +3,7 @@
 simulate  run a scenario in one process
 serve     be a MAVLink vehicle (autopilot-like) on a link
 sitl      run the vehicle and the guidance service as two processes over MAVLink/UDP
+relay     relay UDP between service and vehicle, injecting faults (loss, delay, outages)
 """
 
 from __future__ import annotations
@@ -18,14 +19,26 @@ from pathlib import Path
 
 from plant_sim.outputs import write_outputs
 from plant_sim.progress import ProgressBar
+from plant_sim.relay import add_arguments as add_relay_arguments
+from plant_sim.relay import main_relay
 from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate, tick_count
 from protocol.mavlink import LinkError
-from service.cli import ArgumentParser, UsageError, run
-from service.telemetry.session import SessionSettings, add_session_arguments, build_config
+from protocol.signing import SigningKeyError, load_key
+from service.cli import ArgumentParser, UsageError, output_dir, output_file, run
+from service.telemetry.session import (
+    SessionSettings,
+    TelemetryError,
+    add_session_arguments,
+    build_config,
+)
 from service.timeseries import format_summary
 
 SITL_TELEMETRY = "tcp/127.0.0.1:7447"  # zenoh endpoint of the SITL's guidance service
+SIGNING_KEY_HELP = (
+    "MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
+    "python -m protocol.signing keygen FILE)"
+)
 LOCKSTEP_DECIMATION = 10  # telemetry of every 10th tick in a lockstep SITL
 
 
@@ -53,6 +66,12 @@ def _parser() -> ArgumentParser:
         "--duration", type=float, help="simulated seconds to run (default: the scenario's; inf)"
     )
     v.add_argument("--stats", type=Path, metavar="FILE", help="on stop, write figures (JSON)")
+    v.add_argument(
+        "--signing-key",
+        type=Path,
+        metavar="FILE",
+        help=f"{SIGNING_KEY_HELP}: sign everything, accept only frames signed with it",
+    )
     v.add_argument("--no-telemetry", action="store_true", help="do not publish the truth on zenoh")
     v.add_argument(
         "--telemetry-decimation",
@@ -75,12 +94,22 @@ def _parser() -> ArgumentParser:
         "watch with: python -m service.telemetry watch --connect ENDPOINT",
     )
     t.add_argument("--no-telemetry", action="store_true", help="no zenoh telemetry")
+    t.add_argument(
+        "--signing-key",
+        type=Path,
+        metavar="FILE",
+        help=f"{SIGNING_KEY_HELP}: both processes sign with it",
+    )
+
+    r = sub.add_parser("relay", help="fault-injecting UDP relay between service and vehicle")
+    add_relay_arguments(r)
     return p
 
 
 def main_simulate(scenario_path: Path, out_dir: Path) -> int:
     """Run a scenario in process and write its outputs."""
     scenario = load_scenario(scenario_path)
+    output_dir(out_dir, "--out")  # before the run, not after it
     warning = scenario.guidance.rate_warning()
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
@@ -124,6 +153,10 @@ def main_serve(a: argparse.Namespace) -> int:
     duration = a.duration
     if duration is not None and not (duration > 0 or math.isinf(duration)):
         raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
+    try:
+        signing_key = None if a.signing_key is None else load_key(a.signing_key)
+    except SigningKeyError as exc:
+        raise UsageError(f"--signing-key: {exc}") from None
     settings = ServeSettings(
         connection=a.mavlink,
         sysid=sysid,
@@ -133,11 +166,16 @@ def main_serve(a: argparse.Namespace) -> int:
         stats_path=a.stats,
         telemetry=None if a.no_telemetry else SessionSettings.from_args(a),
         telemetry_decimation=a.telemetry_decimation,
+        signing_key=signing_key,
     )
     if a.telemetry_decimation < 1:
         raise UsageError(f"--telemetry-decimation: expected >= 1, got {a.telemetry_decimation}")
     if settings.telemetry is not None:
         build_config(settings.telemetry)  # a bad --zenoh-config fails here, in one line
+    if a.out is not None:
+        output_dir(a.out, "--out")
+    if a.stats is not None:
+        output_file(a.stats, "--stats")  # written on stop: fail now, not after the run
     stop = _stop_on_signals()
     try:
         server = VehicleServer(scenario, settings)
@@ -157,13 +195,29 @@ def main_serve(a: argparse.Namespace) -> int:
 
 
 def main_sitl(
-    scenario_path: Path, out_dir: Path, realtime: bool, telemetry: str | None = SITL_TELEMETRY
+    scenario_path: Path,
+    out_dir: Path,
+    realtime: bool,
+    telemetry: str | None = SITL_TELEMETRY,
+    signing_key: Path | None = None,
 ) -> int:
     """Run the two-process SITL and print its summary; ``telemetry`` is the zenoh endpoint the
-    service listens on and the vehicle connects to (None: no telemetry)."""
+    service listens on and the vehicle connects to (None: no telemetry); with ``signing_key``
+    (a key file) both sign their MAVLink."""
     from plant_sim.sitl import SitlError, run_sitl
 
+    if signing_key is not None:
+        try:
+            load_key(signing_key)  # a bad key file fails here, in one line, not in a child
+        except SigningKeyError as exc:
+            raise UsageError(f"--signing-key: {exc}") from None
     scenario = load_scenario(scenario_path)
+    if telemetry is not None:
+        try:  # a bad endpoint fails here, in one line, not in a child
+            build_config(SessionSettings(listen=(telemetry,)))
+        except TelemetryError as exc:
+            raise UsageError(f"--telemetry: {str(exc).removeprefix('--listen: ')}") from None
+    output_dir(out_dir, "--out")
     warning = scenario.guidance.rate_warning()
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
@@ -181,6 +235,9 @@ def main_sitl(
         extra_service = ["--listen", telemetry, *dec]
         extra_vehicle = ["--connect", telemetry, *dec]
         print(f"telemetry: python -m service.telemetry watch --connect {telemetry}", flush=True)
+    if signing_key is not None:
+        signing = ["--signing-key", str(signing_key.resolve())]
+        extra_service, extra_vehicle = [*extra_service, *signing], [*extra_vehicle, *signing]
     try:
         s, notes = run_sitl(
             scenario,
@@ -208,8 +265,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return main_serve(args)
     if args.command == "sitl":
         return main_sitl(
-            args.scenario, args.out, args.realtime, None if args.no_telemetry else args.telemetry
+            args.scenario,
+            args.out,
+            args.realtime,
+            None if args.no_telemetry else args.telemetry,
+            signing_key=args.signing_key,
         )
+    if args.command == "relay":
+        return main_relay(args, _stop_on_signals())
     return 2
 
 

@@ -14,6 +14,11 @@ Two clocks:
   state (``state_time_usec`` equal to the current time), so a run goes as fast as the loop turns
   and is deterministic. The current ODOMETRY is re-sent every 50 ms of wall time while no such
   setpoint arrives, so a lost packet costs a little time, not the run.
+
+With a signing key (``ServeSettings.signing_key``) everything sent is signed and only frames
+signed with the key are accepted (:mod:`protocol.signing`): anything else is dropped before it
+is handled, counted (``--stats`` ``signing``, SYS_STATUS ``errors_comm`` and ``errors_count1``)
+and reported once per kind on stderr and as a STATUSTEXT.
 """
 
 from __future__ import annotations
@@ -25,8 +30,9 @@ import select
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +42,7 @@ from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol import mapping
 from protocol.mavlink import dialect, open_link
+from protocol.signing import RejectedFrame, enable_signing, rejection_of, signature_counts
 from protocol.tlog import TlogWriter
 from protocol.types import GeodeticOrigin, MessageRejected
 from service.telemetry.publisher import SimTruthPublisher
@@ -45,6 +52,8 @@ from service.timeseries import TimeseriesWriter
 AUTOPILOT_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
 HEARTBEAT_PERIOD = 1.0  # [s]
+ROUND_TRIP_WINDOW = 2**17  # round trips kept for the figures (about 22 min at 100 Hz)
+RECEIVE_SLICE = 0.005  # [s] wall time spent receiving before the loop goes on
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,7 @@ class ServeSettings:
     stats_path: Path | None = None  # JSON figures written on stop
     telemetry: SessionSettings | None = None  # zenoh session for the truth; None: off
     telemetry_decimation: int = 1  # publish every N-th tick
+    signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 key; None: off
 
 
 class VehicleServer:
@@ -90,9 +100,12 @@ class VehicleServer:
         self.link = open_link(
             settings.connection, source_system=self.sysid, source_component=AUTOPILOT_COMPONENT
         )
+        if settings.signing_key is not None:
+            enable_signing(self.link, settings.signing_key)
         self._send_errors = 0
         self._reported: set[str] = set()
-        self.round_trips: list[float] = []  # [s] ODOMETRY sent -> setpoint on that state received
+        # [s] ODOMETRY sent -> setpoint on that state received; the latest ones, bounded
+        self.round_trips: deque[float] = deque(maxlen=ROUND_TRIP_WINDOW)
         self._sent_at: dict[int, float] = {}  # state usec -> wall time sent
         self.ticks = 0
         self.loop_wall = 0.0  # [s] wall time from the first setpoint on the current state
@@ -129,16 +142,24 @@ class VehicleServer:
             self.tlog.write_message(msg)
 
     def _receive(self) -> list[Any]:
-        out = []
-        while True:
+        """Pending messages, for at most `RECEIVE_SLICE` of wall time (a flood must not stop
+        the loop); only frames that passed their CRC are logged (a corrupt one, or one of an id
+        outside the dialect, which cannot be checked, would break a reader's .tlog records)."""
+        out: list[Any] = []
+        deadline = time.monotonic() + RECEIVE_SLICE
+        while not out or time.monotonic() < deadline:
             try:
                 msg = self.link.recv_msg()
             except OSError as exc:
                 self._report_once(f"recv:{exc.errno}", f"receive failed ({exc}); continuing")
                 break
+            except Exception as exc:  # a parser failure must not stop the vehicle
+                self.vessel.counters.messages_rejected += 1
+                self._report_once(f"recv:{type(exc).__name__}", f"receive failed ({exc!r})")
+                break
             if msg is None:
                 break
-            if self.tlog is not None:
+            if self.tlog is not None and msg.get_msgId() >= 0:  # not BAD_DATA nor UNKNOWN_
                 self.tlog.write_message(msg)
             out.append(msg)
         return out
@@ -170,7 +191,12 @@ class VehicleServer:
     def send_state(self) -> None:
         """ODOMETRY of the true state."""
         st = self.vessel.state()
-        self.send(mapping.encode_odometry(self.link.mav, st))
+        try:
+            msg = mapping.encode_odometry(self.link.mav, st)
+        except MessageRejected as exc:  # e.g. a diverging loop: keep running, the peer fails safe
+            self._report_once(f"state:{exc.field}", f"state not sent ({exc}); continuing")
+            return
+        self.send(msg)
         self._sent_at[mapping.usec_from_seconds(st.time_s)] = time.perf_counter()
         if len(self._sent_at) > 256:
             for key in sorted(self._sent_at)[:-128]:
@@ -180,15 +206,24 @@ class VehicleServer:
         """The messages a ground station needs to show the vessel on its map."""
         st = self.vessel.state()
         mav = self.link.mav
-        self.send(mapping.encode_attitude(mav, st))
-        self.send(mapping.encode_local_position_ned(mav, st))
-        self.send(mapping.encode_global_position_int(mav, st, self.origin))
+        try:
+            position = [
+                mapping.encode_attitude(mav, st),
+                mapping.encode_local_position_ned(mav, st),
+                mapping.encode_global_position_int(mav, st, self.origin),
+            ]
+        except MessageRejected as exc:
+            self._report_once(f"gcs:{exc.field}", f"position not sent ({exc}); continuing")
+            position = []
+        for msg in position:
+            self.send(msg)
         c = self.vessel.counters
         sensors = 0
         self.send(
             mav.sys_status_encode(
                 sensors, sensors, sensors, 0, 0, -1, -1, 0,
-                min(65535, c.setpoints_rejected + c.messages_rejected), 0, 0, 0, 0,
+                min(65535, c.setpoints_rejected + c.messages_rejected),
+                min(65535, self.signature_rejections()), 0, 0, 0,
             )
         )  # fmt: skip
 
@@ -206,6 +241,16 @@ class VehicleServer:
         accepted for the current state (what lockstep waits for)."""
         kind = msg.get_type()
         if kind == "GUIDANCE_FORCE_SETPOINT":
+            if msg.get_srcSystem() != self.sysid:
+                # Guidance runs on board, as a component of this system (without signing a
+                # forger cannot be told apart, but another system is refused outright).
+                self.vessel.counters.setpoints_rejected += 1
+                self._report_once(
+                    "sp:source",
+                    f"setpoint rejected: from system {msg.get_srcSystem()}, expected this "
+                    f"vehicle's own system {self.sysid}",
+                )
+                return False
             try:
                 sp = mapping.decode_force_setpoint(
                     msg, own_system=self.sysid, own_component=AUTOPILOT_COMPONENT
@@ -236,9 +281,29 @@ class VehicleServer:
             self.send_heartbeat()
         elif kind == "COMMAND_LONG":
             self._command(msg)
-        elif kind == "BAD_DATA":
+        elif kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # corrupt, or not our dialect
             self.vessel.counters.messages_rejected += 1
+            rejected = rejection_of(msg)
+            if rejected is not None:
+                self._signature_rejected(rejected)
         return False
+
+    def signature_rejections(self) -> int:
+        """Frames rejected by signing since start (0 without a key)."""
+        counts = signature_counts(self.link)
+        return 0 if counts is None else counts["rejected"]
+
+    def _signature_rejected(self, rejected: RejectedFrame) -> None:
+        """Report the first rejection of each kind on stderr and as a STATUSTEXT."""
+        key = f"signing:{rejected.kind.name}"
+        if key in self._reported:
+            return
+        self._report_once(
+            key, f"signing rejected {rejected.kind.value}: {rejected.detail} (further ones counted)"
+        )
+        sysid, compid = rejected.source
+        text = f"signing rejected {rejected.kind.value} from {sysid}/{compid}"
+        self.send(self.link.mav.statustext_encode(dialect.MAV_SEVERITY_WARNING, text.encode()))
 
     def _command(self, msg: Any) -> None:
         if msg.target_system != self.sysid or msg.target_component not in (
@@ -293,6 +358,7 @@ class VehicleServer:
             "messages_rejected": c.messages_rejected,
             "timeouts": c.timeouts,
             "send_errors": self._send_errors,
+            "signing": signature_counts(self.link),
         }
 
     def close(self) -> None:

@@ -10,6 +10,8 @@ writes them.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import socket
@@ -22,12 +24,15 @@ from typing import Any
 
 from plant_sim.outputs import write_outputs
 from plant_sim.progress import ProgressBar
+from plant_sim.relay import RelayConfig
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
 from service.timeseries import Timeseries
 
 POLL = 0.01  # [s] how often the vehicle's exit is checked
 STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL
+RELAY_READY_TIMEOUT = 20.0  # [s] for the relay process to bind its listen port
+RELAY_READY = b"plant_sim relay: listening"  # the relay's first log line
 
 
 class SitlError(RuntimeError):
@@ -66,6 +71,7 @@ class SitlRun:
     vehicle_cmd: list[str]
     service_cmd: list[str]
     processes: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    relay_cmd: list[str] | None = None
 
 
 def commands(
@@ -75,8 +81,10 @@ def commands(
     realtime: bool,
     extra_service: list[str],
     extra_vehicle: list[str] | None = None,
+    service_port: int | None = None,
 ) -> SitlRun:
-    """The two processes' command lines."""
+    """The two processes' command lines; the service sends to ``service_port`` (a relay's)
+    if given, else to the vehicle's ``port``."""
     py = sys.executable
     mode = [] if realtime else ["--lockstep"]
     vehicle = [
@@ -86,9 +94,33 @@ def commands(
     ]  # fmt: skip
     service = [
         py, "-m", "service", "--config", str(scenario_path),
-        "--mavlink", f"udpout:127.0.0.1:{port}", *mode, *extra_service,
+        "--mavlink", f"udpout:127.0.0.1:{port if service_port is None else service_port}",
+        *mode, *extra_service,
     ]  # fmt: skip
     return SitlRun(vehicle, service)
+
+
+def relay_command(
+    config: RelayConfig, listen_port: int, vehicle_port: int, stats: Path
+) -> list[str]:
+    """The command line of a fault-injecting relay from ``listen_port`` (where the service
+    sends) to ``vehicle_port``, writing its counts to ``stats``."""
+    return [
+        sys.executable, "-m", "plant_sim", "relay", "--listen", f"127.0.0.1:{listen_port}",
+        "--forward", f"127.0.0.1:{vehicle_port}", *config.cli_args(), "--stats", str(stats),
+    ]  # fmt: skip
+
+
+def _wait_for_relay(proc: subprocess.Popen[bytes], log: Path) -> None:
+    deadline = time.perf_counter() + RELAY_READY_TIMEOUT
+    while time.perf_counter() < deadline:
+        if proc.poll() is not None:
+            raise SitlError(f"the relay exited with status {proc.returncode} (see {log})")
+        with contextlib.suppress(OSError):
+            if RELAY_READY in log.read_bytes():
+                return
+        time.sleep(POLL)
+    raise SitlError(f"the relay did not start within {RELAY_READY_TIMEOUT:g} s (see {log})")
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> int:
@@ -136,8 +168,13 @@ def run_sitl(
     extra_service: list[str] | None = None,
     extra_vehicle: list[str] | None = None,
     timeout: float | None = None,
+    relay: RelayConfig | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Run the SITL and write its outputs; returns the summary and notes to print.
+
+    With ``relay``, a fault-injecting relay process (:mod:`plant_sim.relay`) sits between the
+    service and the vehicle; its counts go to ``relay_stats.json`` and the summary's
+    ``relay``.
 
     Raises
     ------
@@ -146,7 +183,15 @@ def run_sitl(
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
-    run = commands(scenario.path, out_dir, port, realtime, extra_service or [], extra_vehicle)
+    service_port = port
+    while relay is not None and service_port == port:
+        service_port = free_udp_port()
+    run = commands(
+        scenario.path, out_dir, port, realtime, extra_service or [], extra_vehicle, service_port
+    )
+    relay_stats = out_dir / "relay_stats.json"
+    if relay is not None:
+        run.relay_cmd = relay_command(relay, service_port, port, relay_stats)
     ticks = tick_count(scenario.duration, scenario.guidance.period)
     limit = (
         timeout
@@ -156,8 +201,14 @@ def run_sitl(
     bar = ProgressBar(ticks, f"sitl {scenario.name}" + (" (real time)" if realtime else ""))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     start = time.perf_counter()
-    logs = {name: open(out_dir / f"{name}.log", "wb") for name in ("vehicle", "service")}  # noqa: SIM115
+    names = ("vehicle", "service") if relay is None else ("vehicle", "service", "relay")
+    logs = {name: open(out_dir / f"{name}.log", "wb") for name in names}  # noqa: SIM115
     try:
+        if run.relay_cmd is not None:  # first: the vehicle's clock starts when it does
+            run.processes["relay"] = subprocess.Popen(
+                run.relay_cmd, stdout=logs["relay"], stderr=subprocess.STDOUT, env=env
+            )
+            _wait_for_relay(run.processes["relay"], out_dir / "relay.log")
         run.processes["vehicle"] = subprocess.Popen(
             run.vehicle_cmd, stdout=logs["vehicle"], stderr=subprocess.STDOUT, env=env
         )
@@ -166,7 +217,7 @@ def run_sitl(
         )
         vehicle, service = run.processes["vehicle"], run.processes["service"]
         if not realtime:
-            share_one_cpu([vehicle.pid, service.pid])
+            share_one_cpu([p.pid for p in run.processes.values()])
         rows: dict[str, Any] = {}
         last_count = 0.0
         vehicle_log = out_dir / "vehicle.log"
@@ -177,6 +228,11 @@ def run_sitl(
                 raise SitlError(
                     f"the guidance service exited early with status {service.returncode} "
                     f"(see {out_dir / 'service.log'})"
+                )
+            if "relay" in run.processes and run.processes["relay"].poll() is not None:
+                raise SitlError(
+                    f"the relay exited early with status {run.processes['relay'].returncode} "
+                    f"(see {out_dir / 'relay.log'})"
                 )
             if time.perf_counter() - last_count > 0.1:
                 bar.update(_count_rows(out_dir / "timeseries.csv", rows))
@@ -207,6 +263,10 @@ def run_sitl(
         "wall_time_s": wall,
         "mavlink": f"udp 127.0.0.1:{port}",
     }
+    if relay is not None:
+        extra["mavlink"] = f"udp 127.0.0.1:{service_port} -> relay -> 127.0.0.1:{port}"
+        with contextlib.suppress(OSError, ValueError):
+            extra["relay"] = json.loads(relay_stats.read_text())
     s, notes = write_outputs(ts, out_dir, scenario, extra, write_csv=False)
     notes.insert(0, f"logs: {out_dir / 'vehicle.log'}, {out_dir / 'service.log'}, "
                     f"tlog: {out_dir / 'vehicle.tlog'}")  # fmt: skip

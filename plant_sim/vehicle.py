@@ -6,13 +6,15 @@ autopilot would:
 * disarmed, it applies no force;
 * armed, it holds the latest accepted setpoint (zero-order hold) until a newer one arrives;
 * a setpoint older than ``setpoint_timeout`` gives zero force (and one event to report);
-* a setpoint that is not newer than the last accepted one is rejected (stale, duplicated or
-  reordered on the link): newer means computed from a newer state (``state_time_s``), or from
-  the same state with a higher ``seq``, so a restarted guidance service, whose ``seq`` starts
-  again at 1, is obeyed from its first setpoint;
+* a setpoint whose ``seq`` is not newer than the last accepted one is rejected (stale,
+  duplicated or reordered on the link), unless it was computed from a newer state
+  (``state_time_s``): a restarted guidance service, whose ``seq`` starts again at 1, is obeyed
+  from its first setpoint (one sender's ``seq`` and state time grow together, so this lets no
+  duplicated or reordered setpoint through);
 * a failsafe setpoint gives zero force;
-* until it is first armed the vessel holds the scenario's initial state (the run begins when
-  the guidance takes it over, as a vessel on its mooring would), while the clock runs.
+* until the first setpoint that can act (armed, not failsafe) the vessel holds the scenario's
+  initial state (the run begins when the guidance takes it over, as a vessel on its mooring
+  would), while the clock runs.
 
 :meth:`SimulatedVessel.advance` integrates the true plant up to a time, splitting the interval
 at every event that changes the applied force (a timeout expiring) and at every control tick
@@ -90,13 +92,12 @@ class SimulatedVessel:
         self._timed_out = False
         self._context: GuidanceContext | None = None
         self._next_row = 0  # index k of the next control tick to record
-        self._released = False  # first armed: from then on the plant moves
+        self._released = False  # guidance has taken over: from then on the plant moves
 
     # Commands ---------------------------------------------------------------------------
 
     def set_armed(self, armed: bool) -> None:
         """Arm or disarm (MAV_CMD_COMPONENT_ARM_DISARM)."""
-        self._released = self._released or armed
         if armed != self.armed:
             self.counters.arm_changes += 1
             self.counters.events.append("armed" if armed else "disarmed")
@@ -104,7 +105,7 @@ class SimulatedVessel:
 
     def on_setpoint(self, sp: ForceSetpoint, now: float) -> bool:
         """Accept a decoded setpoint at simulated time ``now``; False if rejected as stale."""
-        if (sp.state_time_s, sp.seq) <= (self._last_state_time, self._last_seq):
+        if sp.seq <= self._last_seq and sp.state_time_s <= self._last_state_time:
             self.counters.setpoints_stale_seq += 1
             return False
         self._last_seq = sp.seq
@@ -112,6 +113,9 @@ class SimulatedVessel:
         self._tau_cmd = (sp.surge, sp.sway, sp.yaw)
         self._failsafe_cmd = sp.failsafe
         self._sp_time = now
+        # The run begins with the first setpoint that can act (armed, not failsafe): not at
+        # arming, whose HEARTBEAT the guidance may miss on a lossy link.
+        self._released = self._released or (self.armed and not sp.failsafe)
         if sp.context is not None:
             self._context = sp.context
         if self._timed_out:

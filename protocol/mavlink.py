@@ -38,13 +38,14 @@ design: receivers must time out).
 
 Signing
 -------
-``link.setup_signing(secret_key, sign_outgoing=True, ...)`` and
-``link.disable_signing()`` act on ``link.mav.signing`` and so work unchanged on
-links from `open_link`.
+Use `protocol.signing.enable_signing` on a link from `open_link`, not
+``link.setup_signing``: pymavlink's own check lets one forged frame with a
+far-future timestamp lock the real sender out (see `protocol.signing`).
 """
 
 from __future__ import annotations
 
+import functools
 import socket
 from typing import Any
 
@@ -208,7 +209,39 @@ def open_link(
     link.mav = new_mav(source_system, source_component, file=link)
     link.WIRE_PROTOCOL_VERSION = WIRE_PROTOCOL_VERSION
     link.first_byte = False
+    if isinstance(link, mavutil.mavudp):
+        link.recv_msg = functools.partial(_recv_datagram_msg, link)
     return link
+
+
+def _recv_datagram_msg(link: Any) -> Any:
+    """``recv_msg`` of a UDP link: the next message, or None when nothing is pending.
+
+    pymavlink's ``mavudp.recv_msg`` reads a datagram on every call but parses one message, so
+    a flood of multi-frame (or garbage) datagrams grows the parser's buffer without bound and
+    buries the real messages behind it; and it keeps a truncated frame waiting for bytes that
+    then come from the next datagram, which is lost with it. A datagram holds whole frames, so
+    here a new one is read only once the parser has used up the previous one, and what is left
+    of a datagram that ends inside a frame is returned as one BAD_DATA ("truncated frame"), as
+    is an empty datagram (``mavudp.recv`` returns the str ``""`` when nothing is pending).
+    """
+    link.pre_message()
+    mav = link.mav
+    data = link.recv() if mav.buf_len() == 0 else b""
+    if isinstance(data, bytes | bytearray) and not data and mav.buf_len() == 0:
+        msg = dialect.MAVLink_bad_data(bytearray(), "empty datagram")
+        link.post_message(msg)
+        return msg
+    msg = mav.parse_char(data)
+    if msg is None and mav.buf_len() > 0:
+        rest = mav.buf[mav.buf_index :]
+        mav.buf, mav.buf_index = bytearray(), 0
+        mav.expected_length = dialect.HEADER_LEN_V1 + 2
+        mav.total_receive_errors += 1
+        msg = dialect.MAVLink_bad_data(rest, "truncated frame")
+    if msg is not None:
+        link.post_message(msg)
+    return msg
 
 
 def bound_address(link: Any) -> tuple[str, int]:

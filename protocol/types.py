@@ -367,6 +367,10 @@ class GuidanceStatus:
         Control ticks since start.
     rejected : int
         Received messages rejected since start.
+    rejected_signature : int, optional
+        Of those, the ones rejected by MAVLink 2 signing (unsigned, bad signature, replayed,
+        timestamp out of window; see `protocol.signing`). Not on the wire: GUIDANCE_STATUS
+        carries only ``rejected``, so a decoded status has 0 here.
     """
 
     time_s: float
@@ -382,6 +386,7 @@ class GuidanceStatus:
     state_age: float
     ticks: int
     rejected: int
+    rejected_signature: int = 0
 
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is invalid."""
@@ -401,6 +406,7 @@ class GuidanceStatus:
             check_time("GuidanceStatus.state_age", self.state_age)
         check_uint32("GuidanceStatus.ticks", self.ticks)
         check_uint32("GuidanceStatus.rejected", self.rejected)
+        check_uint32("GuidanceStatus.rejected_signature", self.rejected_signature)
 
 
 @dataclass(frozen=True, slots=True)

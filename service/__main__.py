@@ -2,8 +2,8 @@
 
 Sends GUIDANCE_FORCE_SETPOINT at the config's rate (or, with --lockstep, once per new
 ODOMETRY), GUIDANCE_STATUS and HEARTBEAT; arms the vehicle unless --no-arm; stops on SIGINT or
-SIGTERM after one failsafe setpoint. Bad options, config or connection string: one line on
-stderr and exit status 2.
+SIGTERM after one failsafe setpoint. Bad options, config, signing key file or connection string:
+one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from protocol.mavlink import LinkError
+from protocol.signing import SigningKeyError, load_key
 from service import runtime
-from service.cli import ArgumentParser, UsageError, run
+from service.cli import ArgumentParser, UsageError, output_file, run
 from service.config import load_guidance
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
 from service.telemetry.session import SessionSettings, add_session_arguments, build_config
@@ -89,6 +90,13 @@ def _parser() -> ArgumentParser:
         metavar="N",
         help="our component id (default %(default)s, MAV_COMP_ID_ONBOARD_COMPUTER)",
     )
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        metavar="FILE",
+        help="MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
+        "python -m protocol.signing keygen FILE): sign everything, accept only signed frames",
+    )
     p.add_argument("--no-arm", action="store_true", help="do not arm the vehicle")
     p.add_argument(
         "--lockstep",
@@ -138,15 +146,22 @@ def _parser() -> ArgumentParser:
 def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     config = load_guidance(args.config)
+    if args.stats is not None:
+        output_file(args.stats, "--stats")  # written on stop: fail now, not after the run
     warning = config.rate_warning()
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
+    try:
+        signing_key = None if args.signing_key is None else load_key(args.signing_key)
+    except SigningKeyError as exc:
+        raise UsageError(f"--signing-key: {exc}") from None
     link = runtime.LinkSettings(
         connection=args.mavlink,
         target_system=args.target_system,
         target_component=args.target_component,
         system_id=args.system_id,
         component_id=args.component_id,
+        signing_key=signing_key,
     )
     options = runtime.ServiceOptions(
         arm=not args.no_arm,

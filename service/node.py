@@ -91,6 +91,7 @@ class GuidanceNode:
         self.ticks = 0
         self.overruns = 0
         self.rejected = 0
+        self.rejected_signature = 0  # of ``rejected``: by MAVLink 2 signing
         self.failsafe_events = 0
 
     # Inputs -------------------------------------------------------------------------------
@@ -105,6 +106,16 @@ class GuidanceNode:
     def on_vehicle_lost(self) -> None:
         """No HEARTBEAT from the vehicle within the link timeout."""
         self.vehicle_connected = False
+
+    def on_vehicle_restart(self) -> None:
+        """The vehicle restarted (its clock went back): forget its old states so that states on
+        its new clock are accepted. The next one resumes tracking as after a failsafe (the
+        observer restarts from its estimate at the new velocity); the reference, the estimate,
+        ``seq`` and the counters carry on."""
+        self._state = None
+        self._state_received = math.nan
+        self._used_state_time = -math.inf
+        self._beta = None
 
     def on_state(self, state: VesselState, now: float) -> bool:
         """A decoded, validated state arrived at node time ``now``.
@@ -122,6 +133,11 @@ class GuidanceNode:
     def on_rejected(self) -> None:
         """A message failed decoding or validation."""
         self.rejected += 1
+
+    def on_signature_rejected(self) -> None:
+        """A message failed MAVLink 2 signing (counted in ``rejected`` too)."""
+        self.rejected += 1
+        self.rejected_signature += 1
 
     def on_overrun(self, missed: int = 1) -> None:
         """The caller missed ``missed`` tick deadlines."""
@@ -225,4 +241,5 @@ class GuidanceNode:
             state_age=max(age, 0.0) if not math.isnan(age) else age,
             ticks=self.ticks,
             rejected=self.rejected,
+            rejected_signature=self.rejected_signature,
         )

@@ -33,8 +33,10 @@ from a hook is counted and reported once per hook; it never stops control.
 Errors
 ------
 Nothing that arrives on the link stops the loop: a message that fails decoding counts as
-rejected (``GuidanceStatus.rejected``), and socket errors on send and receive are counted per
-kind (`GuidanceService.errors`) and reported once per kind on the log (stderr by default).
+rejected (``GuidanceStatus.rejected``; with a signing key, one that fails MAVLink 2 signing
+also counts in ``rejected_signature``, see :mod:`protocol.signing`), and socket errors on send
+and receive are counted per kind (`GuidanceService.errors`) and reported once per kind on the
+log (stderr by default).
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +62,7 @@ from protocol.mapping import (
     encode_guidance_status,
 )
 from protocol.mavlink import dialect, open_link
+from protocol.signing import enable_signing, rejection_of, signature_counts
 from protocol.types import (
     ForceSetpoint,
     GuidanceMode,
@@ -95,6 +98,10 @@ DEFAULT_HEARTBEAT_TIMEOUT = 3.0  # [s] vehicle lost after this long without its 
 HEARTBEAT_PERIOD = 1.0  # [s] our HEARTBEAT interval
 ARM_RETRY_PERIOD = 0.5  # [s] interval between ARM commands until acknowledged
 LOCKSTEP_RESEND_AFTER = 0.04  # [s] wall: a repeated, answered state older than this is re-answered
+# The vehicle's clock went back (it restarted, or the latest state was a forgery from the
+# future) once this many states in a row are older than the latest and keep to one clock ...
+VEHICLE_RESTART_STATES = 5  # [-]
+VEHICLE_RESTART_CONFIRM = 0.15  # [s] wall ... for this long at least (a burst is a forgery)
 MAX_WAIT = 0.05  # [s] longest single wait, so a stop request is seen promptly
 MAX_DRAIN = 1000  # [-] messages handled per wake-up before the schedule is checked again
 EMPTY_WAKEUPS_BEFORE_BACKOFF = 8  # [-] readable-but-empty wake-ups in a row before backing off
@@ -241,6 +248,9 @@ class LinkSettings:
         Our component id.
     baud : int
         Serial baud rate [bit/s]; ignored for network links.
+    signing_key : bytes or None
+        MAVLink 2 signing key (32 bytes, see `protocol.signing.load_key`): sign everything
+        sent and accept only frames signed with it. None: no signing.
     """
 
     connection: str
@@ -249,6 +259,7 @@ class LinkSettings:
     system_id: int | None = None
     component_id: int = DEFAULT_COMPONENT_ID
     baud: int = 115200
+    signing_key: bytes | None = field(default=None, repr=False)
 
     @property
     def own_system(self) -> int:
@@ -257,12 +268,15 @@ class LinkSettings:
 
     def open(self) -> Any:
         """Open the link (raises `protocol.mavlink.LinkError` naming the connection)."""
-        return open_link(
+        link = open_link(
             self.connection,
             source_system=self.own_system,
             source_component=self.component_id,
             baud=self.baud,
         )
+        if self.signing_key is not None:
+            enable_signing(link, self.signing_key)
+        return link
 
 
 @dataclass(frozen=True, slots=True)
@@ -400,6 +414,8 @@ class GuidanceService:
         # Lockstep bookkeeping
         self._vehicle_time = 0.0  # latest state time seen, vehicle clock [s]
         self._latest_time: float | None = None  # time_s of the latest accepted state [s]
+        # States in a row on an older clock: how many, the latest's time, when the first came.
+        self._backstep = (0, -math.inf, math.nan)
         self._latest_receipt = math.nan  # monotonic time it arrived [s]
         self._answer: Any = None  # the GUIDANCE_FORCE_SETPOINT that answered it
         self._answer_sent = -math.inf  # monotonic time the answer was (re)sent [s]
@@ -473,7 +489,7 @@ class GuidanceService:
                 return
             if self._fd is None:
                 time.sleep(min(remaining, NO_FD_POLL))
-                self._drain()
+                self._drain(until)
                 continue
             try:
                 readable, _, _ = select.select([self._fd], [], [], remaining)
@@ -483,17 +499,18 @@ class GuidanceService:
                 return
             if not readable:
                 return
-            if self._drain() > 0:
+            if self._drain(until) > 0:
                 self._empty_wakeups = 0
             else:
                 self._empty_wakeups += 1
                 if self._empty_wakeups >= EMPTY_WAKEUPS_BEFORE_BACKOFF:
                     time.sleep(min(remaining, BACKOFF))
 
-    def _drain(self) -> int:
-        """Handle every pending message (at most `MAX_DRAIN`); return how many."""
+    def _drain(self, until: float = math.inf) -> int:
+        """Handle pending messages, at most `MAX_DRAIN` and only until monotonic time ``until``
+        (so that a flood cannot hold a tick past its deadline); return how many."""
         n = 0
-        while n < MAX_DRAIN:
+        while n < MAX_DRAIN and (n == 0 or time.monotonic() < until):
             try:
                 msg = self.link.recv_msg()
             except OSError as exc:
@@ -525,10 +542,21 @@ class GuidanceService:
     def _handle(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
+            rejection = rejection_of(msg)
+            if rejection is not None:
+                self.node.on_signature_rejected()
+                self._reports.add(f"signing rejected {rejection.kind.value}", rejection.detail)
+                return
             self.node.on_rejected()
             self._reports.add("corrupt MAVLink data", getattr(msg, "reason", "bad frame"))
             return
+        if kind.startswith("UNKNOWN_"):  # not in our dialect (e.g. an autopilot's own): counted
+            self._reports.add("unknown message id ignored", kind.removeprefix("UNKNOWN_"))
+            return
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:
+            if kind == "ODOMETRY":  # another vehicle's state, or a forger's: never used
+                source = f"{msg.get_srcSystem()}/{msg.get_srcComponent()}"
+                self._reports.add("ODOMETRY from another system ignored", source)
             return
         if kind == "ODOMETRY":
             self._on_odometry(msg, now)
@@ -576,10 +604,39 @@ class GuidanceService:
             self.node.on_rejected()
             self._reports.add(f"rejected {exc.field}", exc.problem)
             return
+        latest = self._latest_time
+        if latest is not None and state.time_s < latest:
+            # One old state is a straggler, a replay or a forgery (dropped and counted below); a
+            # restarted vehicle sends nothing but states on its new clock, which never goes back,
+            # and so does one whose latest state came from a forger (lockstep would stall).
+            count, last, since = self._backstep
+            if count == 0 or state.time_s < last:
+                count, since = 0, now
+            self._backstep = (count + 1, state.time_s, since)
+            if count + 1 >= VEHICLE_RESTART_STATES and now - since >= VEHICLE_RESTART_CONFIRM:
+                self._vehicle_restarted(state.time_s, latest)
+        else:
+            self._backstep = (0, -math.inf, math.nan)
         if self.options.lockstep:
             self._lockstep_state(state, now)
         elif self.node.on_state(state, now):
             self._latest_receipt = now
+            self._latest_time = state.time_s
+
+    def _vehicle_restarted(self, time_s: float, latest: float) -> None:
+        """The vehicle's clock went back: a new vehicle process. Follow its clock and, if we
+        arm, arm it again (it starts disarmed); the reference and the estimate carry on."""
+        self._log(
+            f"guidance: vehicle restarted (its clock went back from {latest:.2f} s to "
+            f"{time_s:.2f} s); following its new clock"
+            + ("; arming it again" if self.options.arm else "")
+        )
+        self.node.on_vehicle_restart()
+        self._latest_time = None
+        self._backstep = (0, -math.inf, math.nan)
+        self._answer = None
+        self._arm_pending = self.options.arm
+        self._arm_attempts = 0
 
     # Lockstep -------------------------------------------------------------------------------
 
@@ -863,6 +920,8 @@ def main(
             **service.timing.figures(),
             "overruns": node.overruns,
             "rejected": node.rejected,
+            "rejected_signature": node.rejected_signature,
+            "signing": signature_counts(service.link),
             "failsafe_events": node.failsafe_events,
             "setpoints": node.seq,
             "resends": service.resends,
@@ -891,6 +950,7 @@ def _reported_config(
             "target_component": link.target_component,
             "system_id": link.own_system,
             "component_id": link.component_id,
+            "signed": link.signing_key is not None,
         },
         "options": {
             "arm": options.arm,

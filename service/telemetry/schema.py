@@ -83,6 +83,9 @@ field                 unit   meaning
 ``zenoh_peers``       \\-     zenoh peers and routers connected
 ===================== ====== ==================================================================
 
+``rejected_signature`` [-], after ``rejected``: of the rejected messages, those rejected by MAVLink
+2 signing (unsigned, bad signature, replayed, timestamp out of window; 0 without a key).
+
 ``vessel/<sysid>/sim/state`` and ``vessel/<sysid>/sim/disturbance``
 -------------------------------------------------------------------
 ``seq``, ``t`` [s] (simulation time), then ``x``, ``y`` [m], ``psi`` [rad], ``u``, ``v`` [m/s],
@@ -145,6 +148,7 @@ STATUS_FIELDS: tuple[tuple[str, str], ...] = (
     ("armed", "bool"), ("failsafe", "bool"), ("vehicle_connected", "bool"),
     ("state_valid", "bool"), ("saturated", "bool"),
     ("state_age", "s"), ("overruns", "-"), ("ticks", "-"), ("rejected", "-"),
+    ("rejected_signature", "-"),
     ("telemetry_sent", "-"), ("telemetry_dropped", "-"), ("telemetry_unsent", "-"),
     ("zenoh_peers", "-"),
 )  # fmt: skip
@@ -296,6 +300,7 @@ def status_sample(status: GuidanceStatus) -> dict[str, Any]:
         "overruns": status.overruns,
         "ticks": status.ticks,
         "rejected": status.rejected,
+        "rejected_signature": status.rejected_signature,
     }
 
 
