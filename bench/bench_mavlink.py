@@ -28,7 +28,7 @@ import numpy as np
 import yaml
 
 from plant_sim.scenario import load_scenario
-from plant_sim.sitl import run_sitl
+from plant_sim.sitl import run_sitl, telemetry_args
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
@@ -72,15 +72,22 @@ def _scenario_copy(tmp: Path, duration: float) -> Path:
     return path
 
 
-def _run(path: Path, out: Path, realtime: bool) -> tuple[dict, dict, dict, float]:
+def _run(
+    path: Path, out: Path, realtime: bool, telemetry: bool = True
+) -> tuple[dict, dict, dict, float]:
     scenario = load_scenario(path)
+    # Telemetry as `python -m plant_sim sitl` runs it, on a free port.
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    service_tel, vehicle_tel = telemetry_args(endpoint if telemetry else None, realtime)
     t0 = time.perf_counter()
     summary, _ = run_sitl(
         replace(scenario, path=path),
         out,
         realtime=realtime,
-        extra_service=["--stats", str(out / "service_stats.json")],
-        extra_vehicle=["--stats", str(out / "vehicle_stats.json")],
+        extra_service=[*service_tel, "--stats", str(out / "service_stats.json")],
+        extra_vehicle=[*vehicle_tel, "--stats", str(out / "vehicle_stats.json")],
     )
     wall = time.perf_counter() - t0
     service = json.loads((out / "service_stats.json").read_text())
@@ -114,6 +121,12 @@ def main() -> None:
               f"setpoints {veh['setpoints_accepted']}, stale {veh['setpoints_stale']}; "
               f"settled below 5 cm at "
               f"{summary['settling_time_5cm_s']} s")  # fmt: skip
+
+        _, _, veh, wall = _run(_scenario_copy(tmp, lock_s), tmp / "lockstep-bare", False, False)
+        loop = veh["loop_wall_s"]
+        print(f"  the same without zenoh telemetry: end to end {wall:.2f} s = "
+              f"{lock_s / wall:.1f}x; loop {loop:.2f} s = {lock_s / loop:.1f}x, "
+              f"{loop / veh['ticks'] * 1e6:.0f} us per tick")  # fmt: skip
 
         summary, svc, veh, wall = _run(_scenario_copy(tmp, rt_s), tmp / "realtime", True)
         j, age, late = svc["jitter"], svc["state_age"], svc["lateness"]

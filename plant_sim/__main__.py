@@ -23,6 +23,7 @@ from plant_sim.relay import add_arguments as add_relay_arguments
 from plant_sim.relay import main_relay
 from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate, tick_count
+from plant_sim.sitl import telemetry_args
 from protocol.mavlink import LinkError
 from protocol.signing import SigningKeyError, load_key
 from service.cli import ArgumentParser, UsageError, output_dir, output_file, run
@@ -39,7 +40,6 @@ SIGNING_KEY_HELP = (
     "MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
     "python -m protocol.signing keygen FILE)"
 )
-LOCKSTEP_DECIMATION = 10  # telemetry of every 10th tick in a lockstep SITL
 
 
 def _parser() -> ArgumentParser:
@@ -226,14 +226,8 @@ def main_sitl(
         f"{scenario.name}: vehicle and guidance service over MAVLink/UDP on 127.0.0.1 ({mode})",
         flush=True,
     )
-    if telemetry is None:
-        extra_service, extra_vehicle = ["--no-telemetry"], ["--no-telemetry"]
-    else:
-        # Lockstep runs some 30x faster than real time: every 10th tick is plenty to watch
-        # and keeps serialisation off the loop's back.
-        dec = ["--telemetry-decimation", "1" if realtime else str(LOCKSTEP_DECIMATION)]
-        extra_service = ["--listen", telemetry, *dec]
-        extra_vehicle = ["--connect", telemetry, *dec]
+    extra_service, extra_vehicle = telemetry_args(telemetry, realtime)
+    if telemetry is not None:
         print(f"telemetry: python -m service.telemetry watch --connect {telemetry}", flush=True)
     if signing_key is not None:
         signing = ["--signing-key", str(signing_key.resolve())]

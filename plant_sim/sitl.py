@@ -46,6 +46,20 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+LOCKSTEP_DECIMATION = 25  # telemetry of every 25th tick in a lockstep SITL (4 Hz of sim time)
+
+
+def telemetry_args(endpoint: str | None, realtime: bool) -> tuple[list[str], list[str]]:
+    """Telemetry options of the service and the vehicle: the service listens on ``endpoint``,
+    the vehicle connects to it (``None``: no telemetry). Lockstep runs some 30x faster than
+    real time, so every 25th tick (about 100 Hz of wall time) is plenty to watch and keeps
+    serialisation off the loop."""
+    if endpoint is None:
+        return ["--no-telemetry"], ["--no-telemetry"]
+    dec = ["--telemetry-decimation", "1" if realtime else str(LOCKSTEP_DECIMATION)]
+    return ["--listen", endpoint, *dec], ["--connect", endpoint, *dec]
+
+
 def share_one_cpu(pids: list[int]) -> None:
     """Pin lockstep processes to one CPU (Linux only; a no-op elsewhere).
 
