@@ -32,43 +32,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
+from study_faults import cell_scenario  # bench/ is on sys.path when run as a script
 
 from plant_sim.relay import Impairments, RelayConfig
-from plant_sim.scenario import load_scenario
 from plant_sim.sitl import END_OF_RUN, commands, free_udp_port, relay_command
-from service.model import rotation
 from service.timeseries import Timeseries, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
-VESSEL = ROOT / "deploy" / "vessels" / "cybership2.yaml"
 SETTLE = 10.0  # [s] of vehicle time before errors count
 STOP_GRACE = 10.0  # [s] after a signal before SIGKILL
 READY_TIMEOUT = 30.0  # [s] for the relay to bind
 KB = 1024.0  # [bytes]
 MB = 1024.0 * 1024.0  # [bytes]
 SLICES = 10  # [-] parts of the run whose worst error is printed
-
-
-def scenario_file(tmp: Path, seconds: float) -> Path:
-    """The paper's scenario, ``seconds`` long, started on the reference with b_hat(0) = b(0)."""
-    doc = yaml.safe_load(PAPER.read_text())
-    doc["vessel"] = str(VESSEL)
-    doc["simulation"]["duration"] = seconds
-    doc["simulation"]["steady_window"] = [SETTLE, seconds]
-    path = tmp / "soak.yaml"
-    path.write_text(yaml.safe_dump(doc))
-    paper = load_scenario(path)
-    ref = paper.guidance.reference(0.0)
-    body = rotation(ref.pos[2]).T @ np.asarray(ref.vel)  # [m/s, m/s, rad/s]
-    doc["simulation"]["initial_state"] = {
-        "eta": [float(v) for v in ref.pos],
-        "nu": [float(v) for v in body],
-    }
-    doc["guidance"]["initial_b_hat"] = [float(v) for v in paper.disturbance()(0.0)]
-    path.write_text(yaml.safe_dump(doc))
-    return path
 
 
 def rss_bytes(pid: int) -> float | None:
@@ -118,7 +94,7 @@ def soak(a: argparse.Namespace, out: Path) -> dict[str, Any]:
     """Run the soak into ``out``; return its figures."""
     seconds = a.minutes * 60.0
     warmup = min(a.warmup, 0.25 * seconds)
-    path = scenario_file(out, seconds)
+    path = cell_scenario(out, seconds, SETTLE)
     port, listen = free_udp_port(), free_udp_port()
     while listen == port:
         listen = free_udp_port()

@@ -37,16 +37,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 import yaml
 
 from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.sitl import SitlError, run_sitl
 from plant_sim.twin import ideal_twin
-from service.controller import GuidanceController
-from service.model import VesselParameters, rotation, vessel_derivative
-from service.reference import ReferencePoint
+from service.model import rotation
+from service.sample_rate import spectral_radius
 from service.timeseries import Timeseries, TimeseriesError, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -60,52 +58,6 @@ STEADY_FROM = 10.0  # [s] vehicle time where the steady window starts
 QUICK_STEADY_FROM = 5.0  # [s]
 DIVERGED = 0.10  # [m] a worst steady error above this marks the cell as diverged
 MAX_AGE_PERIODS = 5  # [-] state ages of the linearised analysis: 0..this many periods
-_EPS = 1e-6  # finite-difference step [m, rad, m/s, N]
-_AT_REST = ReferencePoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-
-
-# The linearised loop with an older state -------------------------------------------------
-
-
-def _jacobian(f: Any, x0: np.ndarray) -> np.ndarray:
-    cols = []
-    for i in range(x0.size):
-        dx = np.zeros_like(x0)
-        dx[i] = _EPS
-        cols.append((np.asarray(f(x0 + dx)) - np.asarray(f(x0 - dx))) / (2.0 * _EPS))
-    return np.column_stack(cols)
-
-
-def spectral_radius_with_age(
-    model: VesselParameters, C1: Any, C2: Any, K0: Any, rate: float, age: int
-) -> float:
-    """Spectral radius of the linearised sampled loop when the state used at tick k is the
-    state at tick k - ``age`` (``service.sample_rate.spectral_radius`` for ages 0 and 1)."""
-    period = 1.0 / rate  # [s]
-    ctrl = GuidanceController.create(model, C1, C2, K0, period)
-    jac = _jacobian(lambda z: vessel_derivative(model, tuple(z[:6]), tuple(z[6:])), np.zeros(9))
-    aug = np.zeros((9, 9))
-    aug[:6, :6], aug[:6, 6:] = jac[:, :6] * period, jac[:, 6:] * period
-    e = scipy.linalg.expm(aug)  # exact zero-order-hold discretisation
-    ad, bd = e[:6, :6], e[:6, 6:]
-
-    def control(z: np.ndarray) -> np.ndarray:
-        out = ctrl.step(tuple(z[6:]), tuple(z[:3]), tuple(z[3:6]), _AT_REST)
-        return np.array([*out.tau, *out.beta])
-
-    g = _jacobian(control, np.zeros(9))
-    kx, kb, bx, bb = g[:3, :6], g[:3, 6:], g[3:, :6], g[3:, 6:]
-    n = 6 * (age + 1) + 3  # states x_k .. x_{k-age}, then beta
-    a = np.zeros((n, n))
-    old = slice(6 * age, 6 * age + 6)
-    a[:6, :6] = ad
-    a[:6, old] += bd @ kx
-    a[:6, n - 3 :] = bd @ kb
-    for j in range(1, age + 1):
-        a[6 * j : 6 * j + 6, 6 * (j - 1) : 6 * j] = np.eye(6)
-    a[n - 3 :, old] = bx
-    a[n - 3 :, n - 3 :] = bb
-    return float(np.max(np.abs(np.linalg.eigvals(a))))
 
 
 # One cell ----------------------------------------------------------------------------------
@@ -254,7 +206,7 @@ def main() -> None:
     paper = load_scenario(PAPER)
     g = paper.guidance
     radii = [
-        spectral_radius_with_age(g.nominal, g.C1, g.C2, g.K0, g.rate, age)
+        spectral_radius(g.nominal, g.C1, g.C2, g.K0, g.rate, age)
         for age in range(MAX_AGE_PERIODS + 1)
     ]
     unstable = [age for age, r in enumerate(radii) if r >= 1.0]

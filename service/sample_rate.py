@@ -56,7 +56,7 @@ def spectral_radius(
 ) -> float:
     """Spectral radius of the linearised sampled closed loop at ``rate`` [Hz].
 
-    ``delay`` is the age of the state used at a tick, in periods (0 or 1).
+    ``delay`` is the age of the state used at a tick, in whole periods (0: fresh).
     """
     period = 1.0 / rate
     ctrl = GuidanceController.create(model, C1, C2, K0, period)
@@ -83,13 +83,19 @@ def spectral_radius(
     g = _jacobian(control, np.zeros(9))
     kx, kb = g[:3, :6], g[:3, 6:]  # tau = kx x + kb beta
     bx, bb = g[3:, :6], g[3:, 6:]  # beta' = bx x + bb beta
-    if delay == 0:
-        closed = np.block([[ad + bd @ kx, bd @ kb], [bx, bb]])
-    elif delay == 1:
-        z66, z63, z36 = np.zeros((6, 6)), np.zeros((6, 3)), np.zeros((3, 6))
-        closed = np.block([[ad, bd @ kx, bd @ kb], [np.eye(6), z66, z63], [z36, bx, bb]])
-    else:
-        raise ValueError(f"delay must be 0 or 1 periods, got {delay}")
+    if delay < 0:
+        raise ValueError(f"delay must be a whole number of periods >= 0, got {delay}")
+    # State (x_k, x_{k-1}, ..., x_{k-delay}, beta_k); the controller sees x_{k-delay}.
+    n = 6 * (delay + 1) + 3
+    used = slice(6 * delay, 6 * delay + 6)
+    closed = np.zeros((n, n))
+    closed[:6, :6] = ad
+    closed[:6, used] += bd @ kx
+    closed[:6, n - 3 :] = bd @ kb
+    for j in range(1, delay + 1):
+        closed[6 * j : 6 * j + 6, 6 * (j - 1) : 6 * j] = np.eye(6)
+    closed[n - 3 :, used] = bx
+    closed[n - 3 :, n - 3 :] = bb
     return float(np.max(np.abs(np.linalg.eigvals(closed))))
 
 

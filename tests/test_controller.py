@@ -192,6 +192,9 @@ def test_rate_limits_of_paper_gains():
     assert spectral_radius(MODEL, C1, C2, K0, 0.9 * lim.zoh) > 1.0
     assert spectral_radius(MODEL, C1, C2, K0, 1.1 * lim.zoh) < 1.0
     assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=1) < 1.0
+    # At 100 Hz the loop stands a state two periods old, not three (the fault study's finding).
+    assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=2) < 1.0
+    assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=3) > 1.0
     # The default 100 Hz keeps at least 2x over the one-sample-delay limit.
     assert 2.0 * lim.one_sample_delay <= 100.0
 
