@@ -20,6 +20,7 @@ from service.model import (
 from service.observer import DisturbanceObserver
 from service.reference import Ellipse, ReferencePoint
 from service.sample_rate import rate_limits, spectral_radius
+from tests import independent as ind
 from tests.conftest import CYBERSHIP2
 
 DIAG = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -106,30 +107,42 @@ def test_sampled_observer_integrates_eq8_exactly():
 
 
 def _v2_and_derivative(x, b_hat, t, c1=C1, k0=K0):
-    """V2 = 1/2 eta_e' eta_e + 1/2 chi_e' M chi_e + 1/2 b~' b~ (eq. 24) and its time
-    derivative along the continuous closed loop with b = 0 (so b~ = -b_hat)."""
+    """V2 = 1/2 eta_e' eta_e + 1/2 chi_e' M chi_e + 1/2 b~' b~ (eq. 24), its time derivative
+    along the continuous closed loop with b = 0 (so b~ = -b_hat), and eq. 27's closed form of
+    that derivative, -eta_e' C1 eta_e - chi_e' C2 chi_e + chi_e' b~ - b~' K0 b~.
+
+    eta_e, chi1 and chi1_dot come from the independent matrix form (tests/independent.py), so a
+    term missing from the project's law (M chi1_dot, say) leaves V2_dot != eq. 27 instead of
+    cancelling against the same omission."""
     eta, nu = np.array(x[:3]), np.array(x[3:])
     ref = PAPER_REF(t)
     law = BacksteppingLaw(MODEL, c1, C2)
     out = backstepping(law, tuple(eta), tuple(nu), ref, b_hat)
     m = mass_matrix(MODEL)
-    _chi1, chi1_dot, eta_e, _, _ = stabilising_function(c1, tuple(eta), tuple(nu), ref)
-    eta_e, chi_e = np.array(eta_e), np.array(out.chi_e)
+    iref = ind.Reference(np.array(ref.pos), np.array(ref.vel), np.array(ref.acc))
+    c1m = np.array(c1)
+    eta_e, chi1, chi1_dot = ind.chi1_and_derivative(c1m, eta, nu, iref)
+    chi_e = nu - chi1
     bt = -np.array(b_hat)
     v2 = 0.5 * eta_e @ eta_e + 0.5 * chi_e @ m @ chi_e + 0.5 * bt @ bt
     nu_dot = np.array(body_acceleration(MODEL, *nu, *out.tau))  # b = 0
     eta_e_dot = rotation(eta[2]) @ nu - np.array(ref.vel)
-    chi_e_dot = nu_dot - np.array(chi1_dot)
+    chi_e_dot = nu_dot - chi1_dot
     bt_dot = -np.array(k0) @ bt  # eq. 11 with b_dot = 0
     v2_dot = eta_e @ eta_e_dot + chi_e @ m @ chi_e_dot + bt @ bt_dot
-    return v2, v2_dot
+    eq27 = -eta_e @ c1m @ eta_e - chi_e @ np.array(C2) @ chi_e + chi_e @ bt - bt @ np.array(k0) @ bt
+    return v2, v2_dot, eq27
 
 
 @settings(max_examples=300)
 @given(states, forces, times, st.sampled_from([C1, C1_FULL]))
 def test_lyapunov_v2_decreases_without_disturbance(x, b_hat, t, c1):
-    """With b = 0, dV2/dt < 0 away from the origin (eq. 27 with b_dot = 0)."""
-    v2, v2_dot = _v2_and_derivative(x, b_hat, t, c1)
+    """With b = 0, dV2/dt equals eq. 27 exactly (the law cancels every other term) and is
+    negative away from the origin."""
+    v2, v2_dot, eq27 = _v2_and_derivative(x, b_hat, t, c1)
+    assert v2_dot == pytest.approx(eq27, rel=1e-8, abs=1e-9), (
+        f"dV2/dt = {v2_dot} is not eq. 27's {eq27}: a term of eq. 26 is missing or wrong"
+    )
     assert v2_dot <= 1e-9 * max(1.0, v2)
     if v2 > 1e-6:
         assert v2_dot < 0.0
@@ -144,7 +157,7 @@ def test_lyapunov_v2_decreases_along_sampled_run():
     v2s: list[float] = []
 
     def record(k, t, x, ref, out, b):
-        v2, _ = _v2_and_derivative(x, out.b_hat, t)
+        v2, _, _ = _v2_and_derivative(x, out.b_hat, t)
         v2s.append(v2)
 
     run_closed_loop(
