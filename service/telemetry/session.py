@@ -29,13 +29,22 @@ Layers, lowest first
    *replace* the file's mode and endpoint lists, as zenohd's flags do. A connect endpoint that
    is also a listen endpoint is dropped (a peer does not dial itself).
 
+Placeholders
+------------
+A JSON5 config file may refer to environment variables as ``${NAME}`` inside its strings (the
+TLS files of ``deploy/zenoh/*-tls.json5``: certificate paths, the vessel's system id); they are
+filled in before zenoh reads the file, and one that is unset or empty is an error naming it.
+``envsubst`` fills them the same way for other zenoh programs (zenohd).
+
 Failures
 --------
 Everything that stops a session from opening raises :class:`TelemetryError`, one line naming
-the config file or the endpoint: a missing or malformed file, a bad endpoint, a listener that
-cannot bind, a client that reaches no router. A *peer* whose connect endpoint does not answer
-opens anyway and keeps retrying in the background (zenoh's peer default); use
-:func:`wait_for_peers` to find out whether anyone is there.
+the config file or the endpoint: a missing or malformed file, an unset placeholder, a TLS
+certificate or key file (``transport/link/tls/...``) that is missing or not PEM, a bad endpoint,
+a listener that cannot bind, a client that reaches no router (or, over TLS, whose certificates
+were refused). A *peer* whose connect endpoint does not answer opens anyway and keeps retrying
+in the background (zenoh's peer default); use :func:`wait_for_peers` to find out whether anyone
+is there.
 """
 
 from __future__ import annotations
@@ -75,6 +84,18 @@ DEFAULT_MODE = "peer"
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # peer mode: loopback, any free port
 DEFAULT_SCOUTING_DELAY_MS = 0  # [ms]
 _LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")  # zenoh's " at /path/file.rs:123." suffixes
+_PLACEHOLDER = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")  # ${NAME} in a config file
+_TLS_FILES = {  # transport/link/tls/<key>: the PEM block it must hold
+    "root_ca_certificate": "certificate",
+    "listen_certificate": "certificate",
+    "listen_private_key": "private key",
+    "connect_certificate": "certificate",
+    "connect_private_key": "private key",
+}
+_PEM = {
+    "certificate": re.compile(rb"-----BEGIN CERTIFICATE-----"),
+    "private key": re.compile(rb"-----BEGIN (?:RSA |EC )?PRIVATE KEY-----"),
+}
 _SERDE = re.compile(  # serde's Message { msg: "...", location: Some(Location { line: 1, ...
     r'msg: "(?P<msg>.*?)", location: (?:Some\(Location \{ line: (?P<line>\d+), '
     r"column: (?P<col>\d+) \}\)|None)"
@@ -195,6 +216,54 @@ def _insert(config: zenoh.Config, key: str, value: Any, what: str) -> None:
         raise TelemetryError(f"{what}: {zenoh_message(exc, located=False)}") from None
 
 
+def _load_file(path: Path, environ: Mapping[str, str]) -> zenoh.Config:
+    """The config file ``path``, its ``${NAME}`` placeholders filled from ``environ``."""
+    if not path.is_file():
+        raise TelemetryError(f"{path}: zenoh config file not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise TelemetryError(f"{path}: cannot read zenoh config file: {why}") from None
+    names = list(dict.fromkeys(m[1] for m in _PLACEHOLDER.finditer(text)))
+    unset = [name for name in names if not environ.get(name)]
+    if len(unset) == 1:
+        raise TelemetryError(
+            f"{path}: environment variable {unset[0]} is not set (the file uses it)"
+        )
+    if unset:
+        listed = ", ".join(unset)
+        raise TelemetryError(
+            f"{path}: environment variables {listed} are not set (the file uses them)"
+        )
+    try:
+        if not names:
+            return zenoh.Config.from_file(str(path))
+        # JSON-escaped, so that a value is one valid string however it is spelt
+        filled = _PLACEHOLDER.sub(lambda m: json.dumps(environ[m[1]])[1:-1], text)
+        return zenoh.Config.from_json5(filled)
+    except zenoh.ZError as exc:
+        raise TelemetryError(f"{path}: bad zenoh config: {zenoh_message(exc)}") from None
+
+
+def _check_tls_files(config: zenoh.Config, source: str) -> None:
+    """Each TLS certificate or key file the config names exists and holds a PEM block of its
+    kind (zenoh would only say, for a connecting side, that it could not connect)."""
+    for name, kind in _TLS_FILES.items():
+        key = f"transport/link/tls/{name}"
+        value = _get(config, key)
+        if value is None:
+            continue
+        where = f"{source}: {key} {value}"
+        try:
+            data = Path(str(value)).read_bytes()
+        except OSError as exc:
+            raise TelemetryError(f"{where}: {exc.strerror or exc}") from None
+        if not _PEM[kind].search(data):
+            unencrypted = " (unencrypted)" if kind == "private key" else ""
+            raise TelemetryError(f"{where}: not a PEM {kind}{unencrypted}")
+
+
 def build_config(
     settings: SessionSettings, environ: Mapping[str, str] | None = None
 ) -> zenoh.Config:
@@ -203,7 +272,8 @@ def build_config(
     Raises
     ------
     TelemetryError
-        The file is missing or malformed, or a flag's value is not a valid endpoint.
+        The file is missing or malformed, a placeholder is unset, a TLS file is missing or not
+        PEM, or a flag's value is not a valid endpoint.
     """
     path = settings.config_path(environ)
     if path is None:
@@ -211,12 +281,8 @@ def build_config(
         source = "zenoh default config"
     else:
         source = str(path)
-        if not path.is_file():
-            raise TelemetryError(f"{path}: zenoh config file not found")
-        try:
-            config = zenoh.Config.from_file(str(path))
-        except zenoh.ZError as exc:
-            raise TelemetryError(f"{path}: bad zenoh config: {zenoh_message(exc)}") from None
+        config = _load_file(path, os.environ if environ is None else environ)
+    _check_tls_files(config, source)
     pristine = zenoh.Config()
     if _get(config, "mode") is None:
         _insert(config, "mode", DEFAULT_MODE, source)
@@ -263,9 +329,17 @@ def open_session(
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
-        raise TelemetryError(
-            f"cannot open zenoh session ({settings.describe(environ)}): {zenoh_message(exc)}"
-        ) from None
+        why = zenoh_message(exc)
+        dialled = _get(config, "connect/endpoints")
+        if why.startswith("Unable to connect") and any(
+            str(ep).startswith("tls/") for ep in (dialled if isinstance(dialled, list) else [])
+        ):
+            why += (
+                " (over TLS also: the peer's certificate is not signed by root_ca_certificate or"
+                " does not name the host dialled, or it refused ours)"
+            )
+        where = settings.describe(environ)
+        raise TelemetryError(f"cannot open zenoh session ({where}): {why}") from None
 
 
 def peer_count(session: zenoh.Session) -> int:
