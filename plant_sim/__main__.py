@@ -24,7 +24,7 @@ from plant_sim.relay import main_relay
 from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate, tick_count
 from plant_sim.sitl import telemetry_args
-from protocol.mavlink import LinkError
+from protocol.mavlink import GUIDANCE_COMPONENT, LinkError
 from protocol.signing import SigningKeyError, load_key
 from service.cli import ArgumentParser, UsageError, output_dir, output_file, run
 from service.telemetry.session import (
@@ -60,6 +60,11 @@ def _parser() -> ArgumentParser:
         "tcpin:0.0.0.0:5760, /dev/ttyUSB0,57600",
     )  # fmt: skip
     v.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    v.add_argument(
+        "--guidance-component", type=int, default=GUIDANCE_COMPONENT, metavar="N",
+        help="component id of the guidance service, whose HEARTBEAT (from this vehicle's "
+        "system) makes its address the link's peer (default %(default)s)",
+    )  # fmt: skip
     v.add_argument("--lockstep", action="store_true", help="advance one period per setpoint")
     v.add_argument("--out", type=Path, help="write timeseries.csv and vehicle.tlog here")
     v.add_argument(
@@ -150,6 +155,8 @@ def main_serve(a: argparse.Namespace) -> int:
     sysid = a.sysid
     if not 1 <= sysid <= 255:
         raise UsageError(f"--sysid: expected 1..255, got {sysid}")
+    if not 0 <= a.guidance_component <= 255:
+        raise UsageError(f"--guidance-component: expected 0..255, got {a.guidance_component}")
     duration = a.duration
     if duration is not None and not (duration > 0 or math.isinf(duration)):
         raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
@@ -167,6 +174,7 @@ def main_serve(a: argparse.Namespace) -> int:
         telemetry=None if a.no_telemetry else SessionSettings.from_args(a),
         telemetry_decimation=a.telemetry_decimation,
         signing_key=signing_key,
+        guidance_component=a.guidance_component,
     )
     if a.telemetry_decimation < 1:
         raise UsageError(f"--telemetry-decimation: expected >= 1, got {a.telemetry_decimation}")

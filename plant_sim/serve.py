@@ -41,7 +41,8 @@ import numpy as np
 from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol import mapping
-from protocol.mavlink import dialect, open_link
+from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
+from protocol.peer import DEFAULT_PEER_TIMEOUT, DropReason, PeerRule, format_address
 from protocol.signing import RejectedFrame, enable_signing, rejection_of, signature_counts
 from protocol.tlog import TlogWriter
 from protocol.types import GeodeticOrigin, MessageRejected
@@ -69,6 +70,10 @@ class ServeSettings:
     telemetry: SessionSettings | None = None  # zenoh session for the truth; None: off
     telemetry_decimation: int = 1  # publish every N-th tick
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 key; None: off
+    # The peer rule (`protocol.peer`): a listening link follows the address whose HEARTBEAT
+    # comes from this vehicle's system and this component, the guidance service's.
+    guidance_component: int = GUIDANCE_COMPONENT
+    peer_timeout: float = DEFAULT_PEER_TIMEOUT  # [s] silence before another may take over
 
 
 class VehicleServer:
@@ -98,8 +103,12 @@ class VehicleServer:
         sink = self._on_row if (self.writer or self.truth) else None
         self.vessel = SimulatedVessel(scenario, row_sink=sink)
         self.link = open_link(
-            settings.connection, source_system=self.sysid, source_component=AUTOPILOT_COMPONENT
+            settings.connection,
+            source_system=self.sysid,
+            source_component=AUTOPILOT_COMPONENT,
+            peer=PeerRule(self.sysid, settings.guidance_component, settings.peer_timeout),
         )
+        self.peer = peer_binding(self.link)  # None on serial and tcp links
         if settings.signing_key is not None:
             enable_signing(self.link, settings.signing_key)
         self._send_errors = 0
@@ -162,7 +171,22 @@ class VehicleServer:
             if self.tlog is not None and msg.get_msgId() >= 0:  # not BAD_DATA nor UNKNOWN_
                 self.tlog.write_message(msg)
             out.append(msg)
+        if self.peer is not None and self.peer.events:
+            self._on_peer_events()
         return out
+
+    def _on_peer_events(self) -> None:
+        """Log each change of peer (and say it in a STATUSTEXT to the new one), and the first
+        drop of each kind."""
+        assert self.peer is not None
+        for event in self.peer.take_events():
+            text = event.describe(self.peer.rule)
+            if event.kind == "peer":
+                self._log(text)
+                note = f"MAVLink peer {format_address(event.address)}".encode()
+                self.send(self.link.mav.statustext_encode(dialect.MAV_SEVERITY_NOTICE, note))
+            elif event.reason is not DropReason.NO_PEER:  # waiting for guidance is normal
+                self._log(text)
 
     def _wait(self, timeout: float) -> None:
         fd = getattr(self.link, "fd", None)
@@ -359,6 +383,7 @@ class VehicleServer:
             "timeouts": c.timeouts,
             "send_errors": self._send_errors,
             "signing": signature_counts(self.link),
+            "peer": None if self.peer is None else self.peer.figures(),
         }
 
     def close(self) -> None:

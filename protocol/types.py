@@ -371,6 +371,14 @@ class GuidanceStatus:
         Of those, the ones rejected by MAVLink 2 signing (unsigned, bad signature, replayed,
         timestamp out of window; see `protocol.signing`). Not on the wire: GUIDANCE_STATUS
         carries only ``rejected``, so a decoded status has 0 here.
+    peer : str or None, optional
+        The MAVLink peer's address ``host:port`` (`protocol.peer`); None before one has proven
+        itself or on a link without addresses. Not on the wire.
+    peer_changes : int, optional
+        Times the peer was set or replaced. Not on the wire.
+    peer_dropped : int, optional
+        Datagrams and messages dropped by the peer rule (strangers, unproven senders). Not on
+        the wire.
     """
 
     time_s: float
@@ -387,6 +395,9 @@ class GuidanceStatus:
     ticks: int
     rejected: int
     rejected_signature: int = 0
+    peer: str | None = None
+    peer_changes: int = 0
+    peer_dropped: int = 0
 
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is invalid."""
@@ -407,6 +418,8 @@ class GuidanceStatus:
         check_uint32("GuidanceStatus.ticks", self.ticks)
         check_uint32("GuidanceStatus.rejected", self.rejected)
         check_uint32("GuidanceStatus.rejected_signature", self.rejected_signature)
+        check_uint32("GuidanceStatus.peer_changes", self.peer_changes)
+        check_uint32("GuidanceStatus.peer_dropped", self.peer_dropped)
 
 
 @dataclass(frozen=True, slots=True)

@@ -42,6 +42,7 @@ log (stderr by default).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import select
@@ -61,7 +62,8 @@ from protocol.mapping import (
     encode_force_setpoint,
     encode_guidance_status,
 )
-from protocol.mavlink import dialect, open_link
+from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
+from protocol.peer import DEFAULT_PEER_TIMEOUT, DropReason, PeerRule
 from protocol.signing import enable_signing, rejection_of, signature_counts
 from protocol.types import (
     ForceSetpoint,
@@ -92,9 +94,11 @@ __all__ = [
 
 DEFAULT_TARGET_SYSTEM = 1  # [-] the vehicle's MAVLink system id
 DEFAULT_TARGET_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1  # [-] the vehicle's autopilot
-DEFAULT_COMPONENT_ID = dialect.MAV_COMP_ID_ONBOARD_COMPUTER  # [-] our component id (191)
+DEFAULT_COMPONENT_ID = GUIDANCE_COMPONENT  # [-] our component id (191)
 DEFAULT_STATUS_RATE = 2.0  # [Hz] GUIDANCE_STATUS rate, wall clock
-DEFAULT_HEARTBEAT_TIMEOUT = 3.0  # [s] vehicle lost after this long without its HEARTBEAT
+# [s] vehicle lost after this long without its HEARTBEAT; also when the link may follow another
+# address that proves itself the vehicle (the peer rule, `protocol.peer`)
+DEFAULT_HEARTBEAT_TIMEOUT = DEFAULT_PEER_TIMEOUT
 HEARTBEAT_PERIOD = 1.0  # [s] our HEARTBEAT interval
 ARM_RETRY_PERIOD = 0.5  # [s] interval between ARM commands until acknowledged
 LOCKSTEP_RESEND_AFTER = 0.04  # [s] wall: a repeated, answered state older than this is re-answered
@@ -266,13 +270,18 @@ class LinkSettings:
         """Our system id."""
         return self.target_system if self.system_id is None else self.system_id
 
-    def open(self) -> Any:
-        """Open the link (raises `protocol.mavlink.LinkError` naming the connection)."""
+    def open(self, peer_timeout: float = DEFAULT_PEER_TIMEOUT) -> Any:
+        """Open the link (raises `protocol.mavlink.LinkError` naming the connection).
+
+        A listening link follows the address that proves itself the target vehicle with its
+        HEARTBEAT, and another only after ``peer_timeout`` [s] of silence (`protocol.peer`).
+        """
         link = open_link(
             self.connection,
             source_system=self.own_system,
             source_component=self.component_id,
             baud=self.baud,
+            peer=PeerRule(self.target_system, self.target_component, peer_timeout),
         )
         if self.signing_key is not None:
             enable_signing(link, self.signing_key)
@@ -394,9 +403,9 @@ class GuidanceService:
         self.on_status: list[StatusHook] = []
         self.timing = TimingLog(self.options.timing_capacity)
         self.resends = 0
-        self.link: Any = link.open()
+        self.link: Any = link.open(self.options.heartbeat_timeout)
+        self.peer = peer_binding(self.link)  # None on serial and tcp links
         self._closed = False
-        self._fd: int | None = getattr(self.link, "fd", None)
         self._target = (link.target_system, link.target_component)
         self._period = config.period  # [s]
         # Real-time schedule (monotonic clock) [s]
@@ -487,12 +496,13 @@ class GuidanceService:
             remaining = until - time.monotonic()
             if remaining <= 0.0:
                 return
-            if self._fd is None:
+            fd = getattr(self.link, "fd", None)  # a tcpin link's changes with its connection
+            if fd is None:
                 time.sleep(min(remaining, NO_FD_POLL))
                 self._drain(until)
                 continue
             try:
-                readable, _, _ = select.select([self._fd], [], [], remaining)
+                readable, _, _ = select.select([fd], [], [], remaining)
             except (OSError, ValueError) as exc:
                 self._reports.add("receive error", exc)
                 time.sleep(remaining)
@@ -527,7 +537,19 @@ class GuidanceService:
                 self._handle(msg, time.monotonic())
             except Exception as exc:  # one bad message must not stop control
                 self._reports.add(f"failure handling {msg.get_type()}", repr(exc))
+        if self.peer is not None and self.peer.events:
+            self._on_peer_events()
         return n
+
+    def _on_peer_events(self) -> None:
+        """Log what the peer rule did: each change of peer, and the first drop of each kind."""
+        assert self.peer is not None
+        for event in self.peer.take_events():
+            line = f"guidance: {event.describe(self.peer.rule)}"
+            if event.kind == "peer":
+                self._announce(dialect.MAV_SEVERITY_NOTICE, line)
+            elif event.reason is not DropReason.NO_PEER:  # waiting for the vehicle is normal
+                self._log(line)
 
     def _send(self, msg: Any, what: str) -> bool:
         try:
@@ -541,6 +563,8 @@ class GuidanceService:
 
     def _handle(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
+        if kind == "PEER_DROPPED":  # not from the peer: counted by the link's peer rule
+            return
         if kind == "BAD_DATA":
             rejection = rejection_of(msg)
             if rejection is not None:
@@ -813,6 +837,13 @@ class GuidanceService:
 
     def _send_status(self, now: float) -> None:
         status = self.node.status(now)
+        if self.peer is not None:
+            status = dataclasses.replace(
+                status,
+                peer=self.peer.figures()["peer"],
+                peer_changes=self.peer.changes,
+                peer_dropped=self.peer.dropped.total(),
+            )
         try:
             msg = encode_guidance_status(self.link.mav, status)
         except MessageRejected as exc:
@@ -922,6 +953,7 @@ def main(
             "rejected": node.rejected,
             "rejected_signature": node.rejected_signature,
             "signing": signature_counts(service.link),
+            "peer": None if service.peer is None else service.peer.figures(),
             "failsafe_events": node.failsafe_events,
             "setpoints": node.seq,
             "resends": service.resends,

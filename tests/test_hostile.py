@@ -13,14 +13,19 @@ or stall either process, and none may reach the law or the plant.
 * Handlers (tables): one message of each hostile kind into `VehicleServer.handle` and
   `GuidanceService._handle` names the counter it moves and leaves the plant and the law as
   they were.
-* Processes: a lockstep SITL pair (``python -m plant_sim serve --lockstep`` and ``python -m
-  service --lockstep``) is blasted with a few thousand hypothesis-generated hostile datagrams;
-  it must finish in time, track exactly as the in-process simulation does, and count the drops.
-  And a real-time service under a flood must keep its deadlines and recover.
+* Processes: a stranger on its own address blasts a lockstep SITL pair (``python -m plant_sim
+  serve --lockstep`` and ``python -m service --lockstep``), signed and unsigned, with a few
+  thousand hypothesis-generated hostile datagrams, valid frames under the real ids among them;
+  the run must finish in time and track exactly as the in-process simulation does, the peer
+  rule (`protocol.peer`) must drop every datagram unparsed, and the stranger must receive
+  nothing. A thousand strangers on a thousand loopback addresses, against a real-time pair,
+  receive nothing and change neither side's ticks. And a real-time service under a flood must
+  keep its deadlines and recover.
 
-Out of scope: a *valid* message under the real sender's ids (a spoofed vehicle HEARTBEAT
-saying disarmed, an ODOMETRY from the future, a setpoint from system 1 with a higher ``seq``)
-cannot be told from the real one without MAVLink 2 signing (`protocol.signing`).
+The handler and parser tests feed the endpoints directly, as if the hostile frames came from
+the peer's own address: what the peer rule lets through must still be safe. A *valid* message
+under the real sender's ids *from the peer's address* (a spoofed source address on an unsigned
+link) cannot be told from the real one without MAVLink 2 signing (`protocol.signing`).
 """
 
 from __future__ import annotations
@@ -53,7 +58,9 @@ from plant_sim.serve import AUTOPILOT_COMPONENT, LOCKSTEP_RESEND, ServeSettings,
 from plant_sim.simulate import simulate
 from plant_sim.sitl import free_udp_port, share_one_cpu
 from protocol import mapping
-from protocol.mavlink import bound_address, dialect, new_mav, open_link
+from protocol.mavlink import bound_address, dialect, new_mav, open_link, peer_binding
+from protocol.peer import DropReason, PeerRule
+from protocol.signing import write_new_key
 from protocol.types import (
     FORCE_LIMIT,
     MOMENT_LIMIT,
@@ -451,11 +458,22 @@ def test_a_mutated_frame_never_passes_for_the_original(frame: bytes, mutation) -
 
 @pytest.fixture(scope="module")
 def udp_link() -> Iterator[tuple[Any, socket.socket, tuple[str, int]]]:
-    """A ``udpin`` link from `open_link`, as the vehicle has, and a raw socket aimed at it."""
-    link = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1)
+    """A ``udpin`` link from `open_link`, as the vehicle has, and a raw socket aimed at it that
+    has proven itself the link's peer (`protocol.peer`: a stranger's datagrams never reach the
+    parser), with a peer timeout longer than the module's tests."""
+    link = open_link(
+        "udpin:127.0.0.1:0", source_system=1, source_component=1, peer=PeerRule(timeout=3600.0)
+    )
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        yield link, sender, bound_address(link)
+        address = bound_address(link)
+        sender.sendto(pack(heartbeat(), SERVICE), address)
+        deadline = time.monotonic() + 2.0
+        while peer_binding(link).peer is None:
+            assert time.monotonic() < deadline, "the sender's HEARTBEAT did not make it the peer"
+            select.select([link.fd], [], [], 0.05)
+            link.recv_msg()
+        yield link, sender, address
     finally:
         sender.close()
         link.close()
@@ -810,8 +828,10 @@ def udp_ports_of(pid: int) -> list[int]:
 
 
 class Hostile:
-    """The attacker's socket: aims at both endpoints and listens to the vehicle's stream (a
-    ``udpin`` vehicle sends to everyone who has sent to it), to know the current state."""
+    """The stranger's socket, on its own address: aims at both endpoints and counts every
+    datagram it gets back (the peer rule says: none). It cannot hear the vehicle's stream, so
+    it guesses the state time from the wall clock at about lockstep speed (`LOCKSTEP_SPEED`):
+    close enough for its forged setpoints to be current now and then, were they ever parsed."""
 
     def __init__(self, vehicle_port: int, service_port: int) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -821,9 +841,14 @@ class Hostile:
             "vehicle": ("127.0.0.1", vehicle_port),
             "service": ("127.0.0.1", service_port),
         }
-        self.mav = new_mav(255, 0)
-        self.state_usec = 0  # latest ODOMETRY time heard from the vehicle
         self.sent: Counter[str] = Counter()
+        self.received = 0  # datagrams either endpoint sent to the stranger
+        self._t0 = time.monotonic()
+
+    def state_usec(self) -> int:
+        """The guessed current state time [us], on the simulation's 10 ms grid."""
+        ticks = round((time.monotonic() - self._t0) * LOCKSTEP_SPEED * 100)
+        return ticks * 10_000
 
     def send(self, to: str, kind: str, data: bytes) -> None:
         self.sock.sendto(data, self.targets[to])
@@ -832,24 +857,17 @@ class Hostile:
     def listen(self) -> None:
         while True:
             try:
-                data = self.sock.recv(65536)
+                self.sock.recv(65536)
             except BlockingIOError:
                 return
-            for msg in self.mav.parse_buffer(data) or []:
-                if msg.get_type() == "ODOMETRY":
-                    self.state_usec = max(self.state_usec, msg.time_usec)
-
-    def wait_for_state(self, usec: int, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while self.state_usec < usec:
-            if time.monotonic() > deadline:
-                raise AssertionError(f"the vehicle's state did not reach {usec} us")
-            self.sock.sendto(b"", self.targets["vehicle"])  # be (and stay) one of its clients
-            select.select([self.sock], [], [], 0.05)
-            self.listen()
+            self.received += 1
 
     def close(self) -> None:
+        self.listen()
         self.sock.close()
+
+
+LOCKSTEP_SPEED = 30.0  # [-] simulated seconds per wall second of a lockstep run, roughly
 
 
 # A hostile datagram is (endpoint, kind, builder of bytes from the current state time [us]).
@@ -956,6 +974,21 @@ hostile_datagrams: st.SearchStrategy[Datagram] = st.one_of(
         st.sampled_from([math.nan, 0.5, -1.0, 2.0]),
     ),
     st.builds(lambda to: (to, "heartbeat", lambda now: pack(heartbeat(), (FORGER, 1))), ENDPOINTS),
+    # Valid frames under the real ids, from the stranger's own address: without the peer rule
+    # an unsigned endpoint could not tell them from the real ones.
+    st.builds(
+        lambda surge: _setpoint_to_vehicle("real ids", SERVICE, seq=UINT32_MAX, surge=surge),
+        st.floats(-50, 50),
+    ),
+    st.builds(lambda x: _odometry_to_service("real ids", VEHICLE, x=x), st.floats(-5, 5)),
+    st.just(
+        (
+            "vehicle",
+            "real ids",
+            lambda now: pack(heartbeat(dialect.MAV_TYPE_ONBOARD_CONTROLLER), SERVICE),
+        )
+    ),
+    st.just(("service", "real ids", lambda now: pack(heartbeat(armed=False), VEHICLE))),
 )
 
 
@@ -1003,69 +1036,64 @@ def _hostile_batches() -> list[list[Datagram]]:
     return batches
 
 
-def test_lockstep_sitl_under_a_hostile_blast_tracks_exactly_and_counts_the_drops(tmp_path):
+def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in (path.read_text() if path.exists() else ""):
+        assert proc.poll() is None, path.read_text()
+        assert time.monotonic() < deadline, f"{path.name}: no {text!r} within {timeout} s"
+        time.sleep(0.02)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_lockstep_sitl_under_a_strangers_blast_tracks_exactly_and_answers_nobody(
+    tmp_path: Path, signed: bool
+) -> None:
+    """A stranger on its own address blasts both endpoints with a few thousand hostile
+    datagrams: garbage, bad CRC, valid-CRC frames with hostile values and valid frames under
+    the real ids. The peer rule drops every one before the parser (`protocol.peer`), so the
+    run is the clean in-process one, nothing counts as a rejected message, and the stranger
+    gets not a single datagram back."""
     batches = _hostile_batches()
     scen = _scenario_file(tmp_path, DURATION)
     port = free_udp_port()
     out = tmp_path / "out"
     vehicle_stats, service_stats = tmp_path / "vehicle.json", tmp_path / "service.json"
+    key_args: list[str] = []
+    if signed:
+        write_new_key(tmp_path / "key")
+        key_args = ["--signing-key", str(tmp_path / "key")]
     started, unix_start = time.monotonic(), time.time()
     vehicle = _start(
-        [
-            "plant_sim",
-            "serve",
-            "--scenario",
-            str(scen),
-            "--mavlink",
-            f"udpin:127.0.0.1:{port}",
-            "--lockstep",
-            "--out",
-            str(out),
-            "--no-telemetry",
-            "--stats",
-            str(vehicle_stats),
-        ],
+        ["plant_sim", "serve", "--scenario", str(scen), "--mavlink", f"udpin:127.0.0.1:{port}",
+         "--lockstep", "--out", str(out), "--no-telemetry", "--stats", str(vehicle_stats),
+         *key_args],
         tmp_path / "vehicle.log",
-    )
+    )  # fmt: skip
     service = _start(
-        [
-            "service",
-            "--config",
-            str(scen),
-            "--mavlink",
-            f"udpout:127.0.0.1:{port}",
-            "--lockstep",
-            "--no-telemetry",
-            "--stats",
-            str(service_stats),
-        ],
+        ["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{port}", "--lockstep",
+         "--no-telemetry", "--stats", str(service_stats), *key_args],
         tmp_path / "service.log",
-    )
+    )  # fmt: skip
     hostile: Hostile | None = None
     try:
         share_one_cpu([vehicle.pid, service.pid])
-        deadline = time.monotonic() + 20.0
-        while not (service_ports := udp_ports_of(service.pid)):
-            assert time.monotonic() < deadline, "the service opened no UDP socket"
-            assert service.poll() is None, (tmp_path / "service.log").read_text()
-            time.sleep(0.05)
+        # The stranger shows up once the service is the vehicle's peer (before that, on an
+        # unsigned link, a forged HEARTBEAT could win the race: see the README's safety notes).
+        _wait_for_line(tmp_path / "vehicle.log", "MAVLink peer is 127.0.0.1:", vehicle, 20.0)
+        service_ports = udp_ports_of(service.pid)
+        assert service_ports, "the service holds no UDP socket"
         hostile = Hostile(port, service_ports[0])
-        hostile.wait_for_state(200_000, timeout=30.0)  # the loop turns: seq 0 and 1 are stale
         blast_start = time.monotonic()
         for batch in batches:
             hostile.listen()
-            if hostile.state_usec > BLAST_UNTIL * DURATION * US:
+            if vehicle.poll() is not None:
                 break
             for to, kind, build in batch:
-                hostile.send(to, kind, build(hostile.state_usec))
-            time.sleep(0.001)  # about 10^4 datagrams/s: no socket buffer overflows
+                hostile.send(to, kind, build(hostile.state_usec()))
+            time.sleep(0.005)  # about 3000 datagrams/s over about a second of the run
         blast_wall = time.monotonic() - blast_start
-        hostile.listen()
-        blasted_at = hostile.state_usec
-        assert vehicle.poll() is None and service.poll() is None, "a process died in the blast"
-        # Both still responsive: the loop goes on turning after the blast.
-        hostile.wait_for_state(min(blasted_at + 500_000, round(DURATION * US)), timeout=20.0)
-        # The stall check: the run ends in time.
+        assert service.poll() is None, "the service died in the blast"
         vehicle.wait(max(1.0, RUN_BOUND - (time.monotonic() - started)))
     finally:
         wall = time.monotonic() - started
@@ -1075,6 +1103,7 @@ def test_lockstep_sitl_under_a_hostile_blast_tracks_exactly_and_counts_the_drops
         service_status = _stop(service)
     assert vehicle_status == 0 and service_status == 0, (tmp_path / "service.log").read_text()
     assert wall < RUN_BOUND
+    assert hostile is not None
 
     # Nothing hostile reached the law or the plant: the run is the clean in-process one.
     ts = Timeseries.read_csv(out / "timeseries.csv")
@@ -1088,36 +1117,29 @@ def test_lockstep_sitl_under_a_hostile_blast_tracks_exactly_and_counts_the_drops
     for col in ("tau_surge", "tau_sway", "tau_yaw", "bhat_surge", "bhat_sway", "bhat_yaw"):
         np.testing.assert_allclose(ts[col], ref[col], rtol=1e-5, atol=1e-5)
 
-    # ... and every drop is counted.
-    sent = hostile.sent if hostile is not None else Counter()
+    # The stranger got nothing back, and every datagram of its was dropped unparsed.
+    sent = hostile.sent
     v = json.loads(vehicle_stats.read_text())
     s = json.loads(service_stats.read_text())
     to_vehicle = sum(n for k, n in sent.items() if k.startswith("vehicle:"))
-    bad_setpoints = sum(
-        sent[f"vehicle:{k}"] for k in ("forged", "other target", "absurd", "bad flags")
-    )
-    print(f"\nhostile datagrams sent: {sum(sent.values())} {dict(sorted(sent.items()))}")
-    print(f"vehicle: {v}\nservice: {s}\nwall {wall:.1f} s, blast {blast_wall:.1f} s")
+    to_service = sum(n for k, n in sent.items() if k.startswith("service:"))
+    print(f"\nstranger sent {sum(sent.values())} datagrams {dict(sorted(sent.items()))}")
+    print(f"vehicle peer {v['peer']}\nservice peer {s['peer']}")
+    print(f"wall {wall:.1f} s, blast {blast_wall:.1f} s, stranger received {hostile.received}")
     assert sum(sent.values()) >= 1500, "the run outpaced the blast: lengthen it"
-    assert v["setpoints_rejected"] >= 0.8 * bad_setpoints
-    assert v["setpoints_stale"] >= 0.8 * sent["vehicle:stale seq"]
-    assert v["messages_rejected"] >= 0.5 * sent["vehicle:garbage"]
-    assert v["setpoints_rejected"] + v["messages_rejected"] + v["setpoints_stale"] <= 2 * (
-        to_vehicle + 100
-    )
-    service_bad = sum(
-        sent[f"service:{k}"]
-        for k in ("absurd", "bad attitude", "bad frame", "time backwards", "garbage")
-    )
-    assert s["rejected"] >= 0.8 * service_bad
-    assert (
-        s["errors"].get("ODOMETRY from another system ignored", 0)
-        >= 0.8 * sent["service:other source"]
-    )
-    assert s["overruns"] == 0
+    assert hostile.received == 0, "the stranger received datagrams from an endpoint"
+    # Loopback may lose a datagram to a full socket buffer, never invent one.
+    assert 0.8 * to_vehicle <= v["peer"]["dropped"]["stranger"] <= to_vehicle
+    assert 0.8 * to_service <= s["peer"]["dropped"]["stranger"] <= to_service
+    assert v["peer"]["changes"] == 1 and s["peer"]["changes"] == 0
+    assert v["setpoints_rejected"] == v["messages_rejected"] == v["setpoints_stale"] == 0
+    assert s["rejected"] == 0 and s["overruns"] == 0
+    assert "ODOMETRY from another system ignored" not in s["errors"]
+    if signed:  # nothing of the stranger's reached the signature checks either
+        assert v["signing"]["rejected"] == s["signing"]["rejected"] == 0
     assert "vehicle restarted" not in (tmp_path / "service.log").read_text()
 
-    # The vehicle's .tlog reads back whole: no garbage frame broke its record framing.
+    # The vehicle's .tlog reads back whole, and holds nothing of the stranger's.
     log = mavutil.mavlink_connection(str(out / "vehicle.tlog"))
     kinds: Counter[str] = Counter()
     try:
@@ -1126,8 +1148,112 @@ def test_lockstep_sitl_under_a_hostile_blast_tracks_exactly_and_counts_the_drops
             assert unix_start - 1.0 <= msg._timestamp <= time.time(), msg
     finally:
         log.close()
-    assert kinds["BAD_DATA"] == 0  # the vehicle logs only frames that passed their CRC
+    assert kinds["BAD_DATA"] == 0
     assert kinds["ODOMETRY"] >= len(ts)
+
+
+STRANGERS = 1000  # [-] sockets, each on its own loopback address
+REALTIME_RUN = 60.0  # [s] the vehicle's run, longer than the test: it is stopped
+STRANGERS_AT = 3.0  # [s] after the peer is bound, the strangers show up ...
+STRANGERS_WATCH = 4.0  # [s] ... and listen this long for anything sent to them
+
+
+def _strangers(count: int) -> list[socket.socket]:
+    """``count`` UDP sockets on 127.0.1.1, 127.0.1.2, ...: distinct source addresses."""
+    socks = []
+    for i in range(count):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((f"127.0.{1 + i // 250}.{1 + i % 250}", 0))
+        sock.setblocking(False)
+        socks.append(sock)
+    return socks
+
+
+def _received(socks: list[socket.socket]) -> int:
+    n = 0
+    for sock in socks:
+        while True:
+            try:
+                sock.recv(65536)
+            except BlockingIOError:
+                break
+            n += 1
+    return n
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
+    tmp_path: Path, signed: bool
+) -> None:
+    """A real-time SITL pair; 1000 strangers on 1000 loopback addresses each send both
+    endpoints an 8-byte datagram and a HEARTBEAT under the real ids. Before the peer rule
+    every one of them received every datagram the vehicle sent from then on (a 5,871x
+    amplification). Now: none receives anything, the vehicle never falls into its setpoint
+    timeout, and the service keeps its ticks and never fails safe."""
+    scen = _scenario_file(tmp_path, REALTIME_RUN)
+    port = free_udp_port()
+    vehicle_stats, service_stats = tmp_path / "vehicle.json", tmp_path / "service.json"
+    key_args: list[str] = []
+    if signed:
+        write_new_key(tmp_path / "key")
+        key_args = ["--signing-key", str(tmp_path / "key")]
+    vehicle = _start(
+        ["plant_sim", "serve", "--scenario", str(scen), "--mavlink", f"udpin:127.0.0.1:{port}",
+         "--no-telemetry", "--stats", str(vehicle_stats), *key_args],
+        tmp_path / "vehicle.log",
+    )  # fmt: skip
+    service = _start(
+        ["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{port}",
+         "--no-telemetry", "--stats", str(service_stats), *key_args],
+        tmp_path / "service.log",
+    )  # fmt: skip
+    strangers: list[socket.socket] = []
+    try:
+        _wait_for_line(tmp_path / "vehicle.log", "MAVLink peer is 127.0.0.1:", vehicle, 20.0)
+        bound_at = time.monotonic()
+        service_port = udp_ports_of(service.pid)[0]
+        strangers = _strangers(STRANGERS)
+        time.sleep(STRANGERS_AT)  # the loop tracks before they come (blind wait: no event)
+        frames = {
+            "vehicle": (b"\x00" * 8, pack(heartbeat(dialect.MAV_TYPE_ONBOARD_CONTROLLER), SERVICE)),
+            "service": (b"\x00" * 8, pack(heartbeat(), VEHICLE)),
+        }
+        for sock in strangers:  # paced, ~4000 datagrams/s: a burst would overflow the
+            for to, target in (("vehicle", port), ("service", service_port)):  # socket buffer
+                for frame in frames[to]:
+                    sock.sendto(frame, ("127.0.0.1", target))
+            time.sleep(0.001)
+        watch_end = time.monotonic() + STRANGERS_WATCH
+        received = 0
+        while time.monotonic() < watch_end:
+            received += _received(strangers)
+            time.sleep(0.05)
+        received += _received(strangers)
+        assert vehicle.poll() is None and service.poll() is None, "a process died"
+        run_wall = time.monotonic() - bound_at
+    finally:
+        for sock in strangers:
+            sock.close()
+        service_status = _stop(service)  # first: its last setpoint is a failsafe, at once
+        vehicle_status = _stop(vehicle)
+    assert vehicle_status == 0 and service_status == 0, (tmp_path / "service.log").read_text()
+    v = json.loads(vehicle_stats.read_text())
+    s = json.loads(service_stats.read_text())
+    print(f"\nstrangers received {received}; vehicle {v}\nservice {s}")
+    assert received == 0, f"{STRANGERS} strangers received {received} datagrams"
+    sent = 2 * STRANGERS
+    assert 0.8 * sent <= v["peer"]["dropped"]["stranger"] <= sent
+    assert 0.8 * sent <= s["peer"]["dropped"]["stranger"] <= sent
+    assert v["peer"]["changes"] == 1, "the strangers changed the vehicle's peer"
+    assert v["timeouts"] == 0, "the vehicle fell into its setpoint timeout"
+    assert v["setpoints_rejected"] == v["messages_rejected"] == 0
+    assert s["rejected"] == 0 and s["failsafe_events"] == 0
+    # The service's ticks: on time (measured p99 lateness ~0.2 ms; half a period is the bound)
+    # and at the configured rate over the run (the vehicle ran REALTIME_RUN s of it).
+    assert s["overruns"] == 0
+    assert s["lateness"]["p99_ms"] < 5.0
+    assert v["setpoints_accepted"] >= 0.9 * run_wall * 100
 
 
 # A real-time service under a flood ------------------------------------------------------------
@@ -1164,10 +1290,10 @@ class StreamingVehicle:
         t0 = next_hb = next_state = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
-            if self.link.clients and now >= next_hb:
+            if peer_binding(self.link).peer is not None and now >= next_hb:
                 next_hb = now + 0.2
                 self.link.mav.send(heartbeat())
-            if self.link.clients and now >= next_state:
+            if peer_binding(self.link).peer is not None and now >= next_state:
                 next_state = max(next_state + 0.005, now)
                 state = VesselState(now - t0, 1.0, 1.0, 0.5, 0.2, 0.0, 0.0)
                 self.link.mav.send(mapping.encode_odometry(self.link.mav, state))
@@ -1237,4 +1363,8 @@ def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config)
     assert ticks >= 0.85 * flood_s * config.rate
     assert np.percentile(lateness, 90) < 1.5 * config.period
     assert backlog < 65536  # at most the datagram in hand
-    assert service.node.rejected - rejected0 > 1000
+    # The flood came from a stranger's address: dropped before the parser (`protocol.peer`),
+    # so nothing of it counts as a rejected MAVLink message.
+    assert service.peer is not None
+    assert service.peer.dropped[DropReason.STRANGER] > 1000
+    assert service.node.rejected == rejected0

@@ -740,12 +740,17 @@ def test_message_rejected_names_field_and_survives_pickling() -> None:
 
 @pytest.fixture
 def udp_pair() -> Iterator[tuple[Any, Any]]:
-    """(vehicle, guidance): a udpin link on a free port and a udpout link to it."""
+    """(vehicle, guidance): a udpin link on a free port and a udpout link to it; the guidance
+    side has proven itself the udpin side's peer with a HEARTBEAT (`protocol.peer`)."""
     vehicle = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1)
     try:
         _, port = bound_address(vehicle)
         guidance = open_link(f"udpout:127.0.0.1:{port}", source_system=2, source_component=191)
         try:
+            guidance.mav.heartbeat_send(
+                dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0
+            )
+            assert vehicle.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0) is not None
             yield vehicle, guidance
         finally:
             guidance.close()
@@ -766,7 +771,7 @@ def test_setpoint_and_status_cross_a_udp_link_in_mavlink2(udp_pair: tuple[Any, A
     assert (received.get_srcSystem(), received.get_srcComponent()) == (2, 191)
     assert mapping.decode_force_setpoint(received, own_system=1, own_component=1) == SETPOINT
 
-    # The udpin side learned the peer's address from the setpoint and can answer.
+    # The udpin side follows the peer that sent the HEARTBEAT, and only it: it can answer.
     vehicle.mav.send(mapping.encode_odometry(vehicle.mav, STATE))
     vehicle.mav.heartbeat_send(
         dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, 0, 0, 0

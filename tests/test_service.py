@@ -33,7 +33,7 @@ from protocol.mapping import (
     encode_odometry,
     usec_from_seconds,
 )
-from protocol.mavlink import bound_address, dialect, new_mav, open_link
+from protocol.mavlink import bound_address, dialect, new_mav, open_link, peer_binding
 from protocol.types import ForceSetpoint, GuidanceMode, GuidanceSetpointFlags, VesselState
 from service.__main__ import main as cli_main
 from service.config import GuidanceConfig, load_guidance
@@ -120,8 +120,9 @@ class Vehicle:
 
     def send_raw(self, data: bytes) -> None:
         with self._lock:
-            for address in list(self.link.clients):
-                self.link.port.sendto(data, address)
+            peer = peer_binding(self.link).peer
+            if peer is not None:
+                self.link.port.sendto(data, peer)
 
     def state(self, time_s: float) -> VesselState:
         return VesselState(time_s, *POSE, *self.nu)
@@ -144,7 +145,8 @@ class Vehicle:
         fd = self.link.fd
         while not self._stop.is_set():
             now = time.monotonic()
-            if self.link.clients:  # udpin can send only once the service has sent to it
+            # udpin sends only to the peer, once the service's HEARTBEAT has proven it
+            if peer_binding(self.link).peer is not None:
                 if self.heartbeats and now >= next_heartbeat:
                     next_heartbeat = now + HEARTBEAT_PERIOD
                     self._heartbeat()

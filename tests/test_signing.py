@@ -206,6 +206,7 @@ def test_bad_key_file_exits_2_in_one_line(tmp_path, capsys, command):
         assert "--signing-key" in captured.err and str(key) in captured.err
 
 
+@pytest.mark.slow
 def test_a_too_open_key_file_stops_each_process_with_status_2(tmp_path):
     key = _key_file(tmp_path / "open.key", KEY.hex() + "\n", 0o644)
     commands = {
@@ -354,12 +355,18 @@ def _udp_pair(signing: str) -> tuple[Any, Any, Any]:
     forger = open_link(
         f"udpout:{host}:{port}", source_system=SERVICE[0], source_component=SERVICE[1]
     )
+    forger.port.close()
+    forger.port = tx.port  # it spoofs the sender's address: past the peer rule, at the verifier
     if signing == "stock":
         rx.setup_signing(KEY, sign_outgoing=True, link_id=0)
         tx.setup_signing(KEY, sign_outgoing=True, link_id=0)
     else:
         enable_signing(rx, KEY)
         enable_signing(tx, KEY)
+    tx.mav.heartbeat_send(
+        dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0
+    )
+    assert rx.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0) is not None
     # The forger has no key: any key, the real sender's link id, a timestamp a year ahead.
     forger.setup_signing(WRONG_KEY, sign_outgoing=True, link_id=0, initial_timestamp=_now() + YEAR)
     return rx, tx, forger
@@ -467,6 +474,7 @@ def _tlog_frames(path: Path) -> list[bytes]:
     return frames
 
 
+@pytest.mark.slow
 def test_signed_lockstep_sitl_runs_and_tracks(tmp_path):
     key = tmp_path / "fleet.key"
     write_new_key(key)
@@ -553,11 +561,16 @@ class Relay:
         return [data for k, data in list(source) if k == kind]
 
     def attack(self, frames_to_vehicle: list[bytes], frames_to_service: list[bytes]) -> None:
+        """Each frame twice: from the attacker's own address, which the peer rule drops unread
+        (`protocol.peer`), and spoofed from the peer's address (the relay's own sockets), which
+        only signing stops."""
         for frame in frames_to_vehicle:
             self.attacker.sendto(frame, self.vehicle)
+            self.upstream.sendto(frame, self.vehicle)
         assert self.service is not None
         for frame in frames_to_service:
             self.attacker.sendto(frame, self.service)
+            self.listen.sendto(frame, self.service)
 
     def close(self) -> None:
         self._stop.set()
@@ -612,6 +625,7 @@ def _attack_round(relay: Relay, key: bytes) -> tuple[list[bytes], list[bytes]]:
     return to_vehicle, to_service
 
 
+@pytest.mark.slow
 def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_keeps_control(
     tmp_path,
 ):
@@ -681,9 +695,10 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     sys_status = [m for m in relay.decoded if m.get_type() == "SYS_STATUS"]
     assert max(m.errors_count1 for m in sys_status) == 15 * ROUNDS
     assert max(m.errors_comm for m in sys_status) >= 15 * ROUNDS
-    # No command from the attacker was acknowledged, though it reads the signed telemetry.
-    assert relay.to_attacker["COMMAND_ACK"] == 0
-    assert relay.to_attacker["ODOMETRY"] > 100  # (HEARTBEAT is 1 Hz: the run may be shorter)
+    # The attacker's own address got nothing back (no ack, no telemetry), and every frame it
+    # sent from there was dropped before the parser.
+    assert sum(relay.to_attacker.values()) == 0, relay.to_attacker
+    assert v["peer"]["dropped"]["stranger"] == 15 * ROUNDS
 
     # The service rejected the spoofed vehicle frames and said so.
     st = json.loads(sstats.read_text())
@@ -691,6 +706,7 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     assert st["signing"]["bad_signature"] == ROUNDS
     assert st["signing"]["replayed"] == 3 * ROUNDS
     assert st["rejected_signature"] == 6 * ROUNDS
+    assert st["peer"]["dropped"]["stranger"] == 6 * ROUNDS
     assert "signing rejected unsigned: ODOMETRY from 1/1" in service_log
     statuses = [m for m in relay.decoded if m.get_type() == "GUIDANCE_STATUS"]
     assert max(m.rejected for m in statuses) >= 6 * ROUNDS

@@ -85,6 +85,10 @@ field                 unit   meaning
 
 ``rejected_signature`` [-], after ``rejected``: of the rejected messages, those rejected by MAVLink
 2 signing (unsigned, bad signature, replayed, timestamp out of window; 0 without a key).
+Then ``peer`` (the MAVLink peer's ``host:port``, null before one has proven itself or on a
+serial link; a change is published at once), ``peer_changes`` [-] (times it was set or
+replaced) and ``peer_dropped`` [-] (datagrams and messages the peer rule dropped: strangers and
+senders that have not proven themselves; see `protocol.peer`).
 
 ``vessel/<sysid>/sim/state`` and ``vessel/<sysid>/sim/disturbance``
 -------------------------------------------------------------------
@@ -148,13 +152,15 @@ STATUS_FIELDS: tuple[tuple[str, str], ...] = (
     ("armed", "bool"), ("failsafe", "bool"), ("vehicle_connected", "bool"),
     ("state_valid", "bool"), ("saturated", "bool"),
     ("state_age", "s"), ("overruns", "-"), ("ticks", "-"), ("rejected", "-"),
-    ("rejected_signature", "-"),
+    ("rejected_signature", "-"), ("peer", "-"), ("peer_changes", "-"), ("peer_dropped", "-"),
     ("telemetry_sent", "-"), ("telemetry_dropped", "-"), ("telemetry_unsent", "-"),
     ("zenoh_peers", "-"),
 )  # fmt: skip
 """``(name, unit)`` of each field of a guidance status sample."""
 
-CHANGE_FIELDS = ("mode", "armed", "failsafe", "vehicle_connected", "state_valid", "saturated")
+CHANGE_FIELDS = (
+    "mode", "armed", "failsafe", "vehicle_connected", "state_valid", "saturated", "peer",
+)  # fmt: skip
 """Status fields whose change is published at once (the others ride on the 1 Hz sample)."""
 
 SIM_STATE_FIELDS: tuple[tuple[str, str], ...] = (
@@ -301,6 +307,9 @@ def status_sample(status: GuidanceStatus) -> dict[str, Any]:
         "ticks": status.ticks,
         "rejected": status.rejected,
         "rejected_signature": status.rejected_signature,
+        "peer": status.peer,
+        "peer_changes": status.peer_changes,
+        "peer_dropped": status.peer_dropped,
     }
 
 
