@@ -23,6 +23,8 @@ import yaml
 
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
+pytestmark = pytest.mark.slow  # one subprocess per row (interpreter start-up)
+
 ROW_TIMEOUT = 30.0  # [s] per command; an error must come at once, not after a run
 WORKERS = 3  # commands at a time (each is mostly interpreter start-up)
 HAS_SIGNING = importlib.util.find_spec("protocol.signing") is not None

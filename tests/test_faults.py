@@ -44,6 +44,8 @@ from service.timeseries import Timeseries, tracking_errors
 from tests.conftest import PAPER
 from tests.sitl_helpers import scenario_file, start
 
+pytestmark = pytest.mark.slow  # real-time SITL under faults and a UDP relay on the wall clock
+
 PERIOD = 0.01  # [s] the paper's control period
 TIMEOUT = 0.5  # [s] the vehicle's setpoint timeout (paper.yaml)
 START_TIMEOUT = 20.0  # [s] for a process to come up (imports on a loaded 2-core machine)

@@ -19,6 +19,8 @@ from protocol.types import ForceSetpoint, GuidanceMode, GuidanceStatus, Guidance
 from service.timeseries import Timeseries
 from tests.sitl_helpers import Peer, scenario_file, start, stop
 
+pytestmark = pytest.mark.slow  # MAVProxy and SITL subprocesses
+
 MAVPROXY = shutil.which("mavproxy.py")  # installed by the README's test command
 
 

@@ -158,6 +158,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_scenario_in_one_line(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(_set(_doc(), "guidance.rate", 10.0)))
@@ -177,6 +178,7 @@ def test_cli_rejects_bad_scenario_in_one_line(tmp_path):
         (("simulat",), "invalid choice"),
     ],
 )
+@pytest.mark.slow
 def test_cli_usage_errors(args, match):
     proc = _cli(*args)
     assert proc.returncode == 2

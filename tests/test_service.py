@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -38,6 +39,7 @@ from protocol.types import ForceSetpoint, GuidanceMode, GuidanceSetpointFlags, V
 from service.__main__ import main as cli_main
 from service.config import GuidanceConfig, load_guidance
 from service.runtime import GuidanceService, LinkSettings, ServiceOptions, TickTiming
+from tests import independent as ind
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 VEHICLE_SYSTEM = 1
@@ -275,6 +277,7 @@ def statustexts(vehicle: Vehicle, severity: int) -> list[str]:
 # Real time ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # on the wall clock
 def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
     vehicle = vehicles(
         heartbeats=False,
@@ -314,6 +317,7 @@ def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
     assert any("accepted" in line for line in lines)
 
 
+@pytest.mark.slow  # on the wall clock
 def test_no_arm_option_sends_no_command(config, vehicles):
     vehicle = vehicles(streaming=True)
     with serving(config, vehicle, arm=False) as (service, _):
@@ -324,6 +328,7 @@ def test_no_arm_option_sends_no_command(config, vehicles):
         assert all(sp.surge == sp.sway == sp.yaw == 0.0 for _, sp, _ in vehicle.setpoints())
 
 
+@pytest.mark.slow  # on the wall clock
 def test_setpoints_at_the_configured_rate_with_context(config, vehicles):
     vehicle = vehicles(armed=True, streaming=True)
     timings: list[TickTiming] = []
@@ -360,6 +365,7 @@ def test_setpoints_at_the_configured_rate_with_context(config, vehicles):
     assert float(service.timing.lateness().max()) < 0.5
 
 
+@pytest.mark.slow  # on the wall clock
 def test_failsafe_on_stale_state_then_resume_without_jump(config, vehicles):
     vehicle = vehicles(armed=True, streaming=True)
     with serving(config, vehicle) as (service, lines):
@@ -397,23 +403,27 @@ def test_failsafe_on_stale_state_then_resume_without_jump(config, vehicles):
     # The observer restarts from the estimate it held, at the new velocity.
     got = (after.context.bhat_surge, after.context.bhat_sway, after.context.bhat_yaw)
     assert got == pytest.approx(held, rel=1e-5, abs=1e-4)
-    # ... so the setpoint is what a fresh observer at the held estimate gives.
-    controller = config.controller()
-    state = decode_odometry(encode_odometry(new_mav(1, 1), vehicle.state(after.state_time_s)))
-    nu = (state.u, state.v, state.r)
-    ref = config.reference(after.context.ref_psi / 0.02)
-    expected = controller.step(
-        controller.initial_beta(nu, held), (state.x, state.y, state.psi), nu, ref
-    ).tau
-    assert (after.surge, after.sway, after.yaw) == pytest.approx(expected, rel=1e-4, abs=1e-3)
-    # No jump: the force changes by about C2 times the velocity change, not more.
-    tau_before = math.hypot(before.surge, before.sway, before.yaw)
-    change = math.hypot(
-        after.surge - before.surge, after.sway - before.sway, after.yaw - before.yaw
-    )
-    assert change < 0.5 * tau_before + 10.0, (before, after)
+    # ... so each setpoint is eq. 26 (the independent matrix form, paper gains typed in) at
+    # the state the vehicle sent, the reference in its context and the estimate it carries: the
+    # force changes by what the law asks for the new velocity (C2 times the change, mostly),
+    # with no jump of K0 M times the velocity change in the estimate.
+    mav = new_mav(1, 1)
+    for sp, nu_sent in ((before, NU), (after, vehicle.nu)):
+        assert sp.context is not None
+        sent = VesselState(sp.state_time_s, *POSE, *nu_sent)
+        state = decode_odometry(encode_odometry(mav, sent))
+        t_ref = sp.context.ref_psi / 0.02
+        r = config.reference(t_ref)
+        iref = ind.Reference(np.array(r.pos), np.array(r.vel), np.array(r.acc))
+        b_hat = np.array([sp.context.bhat_surge, sp.context.bhat_sway, sp.context.bhat_yaw])
+        eta = np.array([state.x, state.y, state.psi])
+        nu = np.array([state.u, state.v, state.r])
+        expected = ind.law(ind.PAPER_C1, ind.PAPER_C2, eta, nu, iref, b_hat)
+        got = (sp.surge, sp.sway, sp.yaw)
+        assert got == pytest.approx(tuple(expected), rel=1e-4, abs=1e-3), "tau is not eq. 26"
 
 
+@pytest.mark.slow  # on the wall clock
 def test_malformed_odometry_is_counted_and_ignored(config, vehicles):
     vehicle = vehicles(armed=True, streaming=True)
     with serving(config, vehicle) as (service, lines):
@@ -443,6 +453,7 @@ def test_malformed_odometry_is_counted_and_ignored(config, vehicles):
     assert any("ODOMETRY.x" in line for line in lines)
 
 
+@pytest.mark.slow  # on the wall clock
 def test_hook_exceptions_are_reported_once_and_do_not_stop_control(config, vehicles):
     vehicle = vehicles(armed=True, streaming=True)
 
@@ -465,6 +476,7 @@ def test_hook_exceptions_are_reported_once_and_do_not_stop_control(config, vehic
     assert sum("broken_status_hook" in line for line in lines) == 1
 
 
+@pytest.mark.slow  # on the wall clock
 def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles):
     vehicle = vehicles(armed=True, streaming=True)
     period = config.period
@@ -536,6 +548,7 @@ def _start_service(connection: str, *extra: str) -> subprocess.Popen[bytes]:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.slow  # on the wall clock
 def test_signal_stops_cleanly_with_a_failsafe_setpoint(vehicles, sig):
     vehicle = vehicles(armed=True, streaming=True)
     proc = _start_service(vehicle.connection)
@@ -561,6 +574,7 @@ def test_signal_stops_cleanly_with_a_failsafe_setpoint(vehicles, sig):
     assert "stopped" in text
 
 
+@pytest.mark.slow  # on the wall clock
 def test_bad_connection_string_subprocess():
     proc = _start_service("bogus:connection")
     try:

@@ -115,6 +115,7 @@ def test_heading_measured_in_zero_two_pi_past_314_s(paper):
     assert np.max(np.abs(ts["r"][after])) < 0.05  # no spinning: r stays near 0.02 rad/s
 
 
+@pytest.mark.slow
 def test_simulate_command_writes_outputs(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
@@ -154,6 +155,7 @@ def test_simulate_command_writes_outputs(tmp_path):
     assert "steady RMS" in proc.stdout
 
 
+@pytest.mark.slow
 def test_without_matplotlib_figures_are_skipped_with_a_note(tmp_path):
     blocker = tmp_path / "block"
     (blocker / "matplotlib").mkdir(parents=True)

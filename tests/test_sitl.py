@@ -14,6 +14,8 @@ from service.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import scenario_file
 
+pytestmark = pytest.mark.slow  # SITL subprocesses, lockstep 400 s and real-time runs
+
 # Lockstep against in-process: the only differences are the wire's float32 fields. The controller
 # sees positions rounded by at most 2.4e-7 m (float32 at 4 m) and the vehicle applies forces
 # rounded by 6e-8 relative; the closed loop is exponentially stable, so these perturbations do

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 
+import pytest
 import zenoh
 
 from service.telemetry.client import query_config
@@ -23,6 +24,7 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+@pytest.mark.slow  # real-time SITL with zenoh
 def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     port = _free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"

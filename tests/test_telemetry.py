@@ -289,6 +289,7 @@ def run_loop(rate: float, duration: float, tick: Callable[[int], None]) -> None:
         tick(k)
 
 
+@pytest.mark.slow
 def test_100hz_for_3s_loses_nothing(paper: Scenario, endpoint: str) -> None:
     n = 300
     samples = [schema.tick_sample(out, out.setpoint.time_s) for out in guidance_ticks(paper, n)]
@@ -319,6 +320,7 @@ def test_100hz_for_3s_loses_nothing(paper: Scenario, endpoint: str) -> None:
     assert np.median(cost) < 50e-6
 
 
+@pytest.mark.slow
 def test_decimation_sets_the_rate(paper: Scenario, endpoint: str) -> None:
     n, decimation = 100, 4
     samples = [schema.tick_sample(out, out.setpoint.time_s) for out in guidance_ticks(paper, n)]
@@ -344,6 +346,7 @@ def test_decimation_sets_the_rate(paper: Scenario, endpoint: str) -> None:
     assert rate == pytest.approx(RATE / decimation, rel=0.2)
 
 
+@pytest.mark.slow
 def test_full_queue_drops_oldest_and_counts(endpoint: str) -> None:
     with open_session(listen(endpoint)) as sub:
         c = Collector(sub, "vessel/4/guidance/**")
@@ -365,6 +368,7 @@ def test_full_queue_drops_oldest_and_counts(endpoint: str) -> None:
     assert status["telemetry_dropped"] == 15
 
 
+@pytest.mark.slow
 def test_status_on_change_and_at_1hz(endpoint: str) -> None:
     with open_session(listen(endpoint)) as sub:
         c = Collector(sub, "vessel/6/guidance/status")
@@ -401,6 +405,7 @@ def hammer(tel: TelemetryPublisher, n: int = 5000) -> float:
     return worst
 
 
+@pytest.mark.slow
 def test_unreachable_peer_never_blocks_and_is_reported_once() -> None:
     closed = f"tcp/127.0.0.1:{free_port()}"
     problems: list[str] = []
@@ -446,6 +451,7 @@ def test_session_that_cannot_open_never_blocks_and_is_reported_once(
     assert not stats.session_open and stats.unsent > 0 and stats.sent == 0
 
 
+@pytest.mark.slow
 def test_vanished_peer_is_reported_once(endpoint: str) -> None:
     problems: list[str] = []
     sub = open_session(listen(endpoint))
@@ -537,6 +543,7 @@ def cli(*args: str) -> list[str]:
 CLI_ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
+@pytest.mark.slow
 def test_watch_cli_smoke(endpoint: str) -> None:
     with TelemetryPublisher(8, settings=listen(endpoint)) as tel:
         stop = threading.Event()
@@ -617,6 +624,7 @@ def test_record_writer_rows() -> None:
     assert math.isnan(rows[2]["b_yaw"])
 
 
+@pytest.mark.slow
 def test_record_cli_until_sigterm(paper: Scenario, endpoint: str, tmp_path: Path) -> None:
     out = tmp_path / "rec.csv"
     samples = [schema.tick_sample(o, o.setpoint.time_s) for o in guidance_ticks(paper, 400)]

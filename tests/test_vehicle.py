@@ -14,6 +14,8 @@ from protocol.types import ForceSetpoint, GuidanceContext
 from service.timeseries import Timeseries
 from tests.sitl_helpers import Peer, scenario_file, start, stop
 
+pytestmark = pytest.mark.slow  # the SITL vehicle as a subprocess, on the wall clock
+
 NO_DISTURBANCE = [{"type": "none"}]
 
 
