@@ -7,25 +7,37 @@ truth), a ``guidance`` section (read here) and a ``simulation`` section (read by
 
 The rate is checked against the gains: a rate at which the sampled loop is unstable under
 zero-order hold is refused with the computed limit.
+
+``prediction`` (issue 11, :mod:`service.prediction`)::
+
+    prediction:
+      enabled: true        # predict the state to the moment the force acts (default true)
+      max_horizon: 0.5     # [s] longest prediction; a longer act_at - sampled_at is clipped
+
+The delay the loop tolerates with and without prediction (:attr:`GuidanceConfig.delay_limits`)
+is computed on request: it takes about a second.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from service import validation as val
 from service.controller import NO_LIMITS, GuidanceController
 from service.model import VesselParameters, load_vessel
+from service.prediction import DEFAULT_MAX_HORIZON, PredictionSettings
 from service.reference import Reference, reference_from_mapping
-from service.sample_rate import RateLimits, rate_limits
+from service.sample_rate import DelayLimits, RateLimits, delay_limits, rate_limits
 from service.validation import ConfigError, Mat3
 
 DEFAULT_RATE = 100.0  # [Hz]: 2.2x the 45 Hz one-sample-delay limit of the paper's gains
 RATE_MARGIN = 2.0  # recommended ratio of the rate to the one-sample-delay limit
 TOP_LEVEL_KEYS = ("name", "description", "vessel", "guidance", "simulation")
+MAX_HORIZON_LIMIT = 2.0  # [s] largest prediction.max_horizon (200 RK4 steps a tick at 100 Hz)
 
 
 @dataclass(frozen=True)
@@ -42,6 +54,16 @@ class GuidanceConfig:
     rate_limits: RateLimits
     raw: dict[str, Any]  # the guidance section as written, for reports
     b_hat0: tuple[float, float, float] = (0.0, 0.0, 0.0)  # initial estimate [N, N, N m]
+    prediction: PredictionSettings = field(default_factory=PredictionSettings)
+
+    @cached_property
+    def delay_limits(self) -> DelayLimits:
+        """State ages at action [s] at which the loop goes unstable, with the nominal model as
+        the plant (:func:`service.sample_rate.delay_limits`; about a second, then cached)."""
+        return delay_limits(
+            self.nominal, self.nominal, self.C1, self.C2, self.K0, self.rate,
+            self.prediction.max_horizon,
+        )  # fmt: skip
 
     @property
     def period(self) -> float:
@@ -58,10 +80,14 @@ class GuidanceConfig:
         """A one-line warning when the rate keeps less than the recommended margin."""
         limit = self.rate_limits.one_sample_delay
         if self.rate < RATE_MARGIN * limit:
-            return (
+            text = (
                 f"guidance.rate: {self.rate:g} Hz keeps only {self.rate / limit:.2f}x over the "
                 f"{limit:.1f} Hz one-sample-delay stability limit (recommended >= {RATE_MARGIN:g}x)"
             )
+            if self.prediction.enabled:
+                # The node runs without prediction until the runtime knows the link's times.
+                text += "; it applies while the link's times are unknown (no prediction)"
+            return text
         return None
 
 
@@ -97,7 +123,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     """Validate a ``guidance`` section; ``truth`` is the default nominal model."""
     path = "guidance"
     data = val.mapping(data, path)
-    optional = ("nominal_model", "rate", "actuator_limits", "initial_b_hat")
+    optional = ("nominal_model", "rate", "actuator_limits", "initial_b_hat", "prediction")
     val.check_keys(data, path, ("gains", "reference"), optional)
     nominal = _nominal(data.get("nominal_model"), base, truth)
     gains = val.mapping(data["gains"], "guidance.gains")
@@ -116,7 +142,26 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
             f"{rate:g} Hz is unstable with these gains under zero-order hold: the loop needs "
             f"more than {lim.zoh:.1f} Hz ({lim.one_sample_delay:.1f} Hz with one sample of delay)",
         )
-    return GuidanceConfig(nominal, C1, C2, K0, rate, reference, limits, lim, dict(data), b_hat0)
+    prediction = _prediction(data.get("prediction"))
+    return GuidanceConfig(
+        nominal, C1, C2, K0, rate, reference, limits, lim, dict(data), b_hat0, prediction
+    )
+
+
+def _prediction(data: Any) -> PredictionSettings:
+    path = "guidance.prediction"
+    if data is None:
+        return PredictionSettings()
+    data = val.mapping(data, path)
+    val.check_keys(data, path, (), ("enabled", "max_horizon"))
+    enabled = val.boolean(data.get("enabled", True), f"{path}.enabled")
+    horizon = val.number(
+        data.get("max_horizon", DEFAULT_MAX_HORIZON),
+        f"{path}.max_horizon",
+        positive=True,
+        maximum=MAX_HORIZON_LIMIT,
+    )
+    return PredictionSettings(enabled, horizon)
 
 
 def _nominal(data: Any, base: Path, truth: VesselParameters | None) -> VesselParameters:

@@ -11,6 +11,14 @@ commands zero force and stops updating the observer (it would integrate against 
 not have). When fresh state returns, the observer is restarted from the estimate it held, at
 the new velocity (``beta = b_hat - K0 M nu``), so the force does not jump by ``K0 M`` times the
 velocity change that happened during the outage.
+
+Delayed link (issue 11, :mod:`service.prediction`): when the runtime tells a tick when its state
+was sampled (``sampled_at``) and when its force will act (``act_at``), both on the node clock,
+and ``guidance.prediction.enabled`` is set, the law runs on the state predicted from
+``sampled_at`` to ``act_at`` with the nominal model and the forces already sent, against the
+reference at ``act_at``; the observer is then kept at the sample times, with the force that was
+acting on the vehicle. Without the times (lockstep, clocks not yet synced) or with prediction
+off, the tick is exactly the undelayed one.
 """
 
 from __future__ import annotations
@@ -26,8 +34,17 @@ from protocol.types import (
     GuidanceStatusFlags,
     VesselState,
 )
+from service.backstepping import backstepping
 from service.config import GuidanceConfig
-from service.controller import GuidanceController, StepOutput
+from service.controller import GuidanceController, StepOutput, saturate
+from service.prediction import (
+    ForceHistory,
+    Predictor,
+    SampledObserver,
+    Segment,
+    State,
+    clip_horizon,
+)
 from service.reference import ReferencePoint
 
 Vec3 = tuple[float, float, float]
@@ -43,6 +60,9 @@ class TickOutput:
     reference: ReferencePoint | None
     reference_time: float  # time since the reference started [s]
     state: VesselState
+    predicted: VesselState | None = None  # the state the law ran on, at act_at (prediction)
+    horizon: float = math.nan  # horizon predicted over [s]; NaN without prediction
+    horizon_clipped: bool = False  # act_at - sampled_at was outside [0, max_horizon]
 
 
 class GuidanceNode:
@@ -93,6 +113,14 @@ class GuidanceNode:
         self.rejected = 0
         self.rejected_signature = 0  # of ``rejected``: by MAVLink 2 signing
         self.failsafe_events = 0
+        # Prediction (issue 11): forces sent with the time they act, observer at sample times.
+        self.prediction = config.prediction
+        self.history = ForceHistory()
+        self._predictor = Predictor(config.nominal, config.period)
+        self._sampled_observer = SampledObserver(self.controller.observer)
+        self._obs_time: float | None = None  # node-clock sample time of beta (prediction) [s]
+        self._obs_nu: Vec3 = (0.0, 0.0, 0.0)  # velocity sampled then [m/s, m/s, rad/s]
+        self.horizon_clips = 0  # ticks whose horizon was clipped
 
     # Inputs -------------------------------------------------------------------------------
 
@@ -116,6 +144,8 @@ class GuidanceNode:
         self._state_received = math.nan
         self._used_state_time = -math.inf
         self._beta = None
+        self._obs_time = None
+        self.history.clear()
 
     def on_state(self, state: VesselState, now: float) -> bool:
         """A decoded, validated state arrived at node time ``now``.
@@ -146,12 +176,33 @@ class GuidanceNode:
     # The tick ------------------------------------------------------------------------------
 
     @property
+    def reference_start(self) -> float | None:
+        """Node clock at which the reference started [s]; None before the first tick."""
+        return self._t0
+
+    @property
     def started(self) -> bool:
         """True once the reference has started (at the first valid state)."""
         return self._t0 is not None
 
-    def tick(self, now: float) -> TickOutput | None:
-        """Run one control tick at node time ``now`` [s]; None when nothing is to be sent."""
+    def tick(
+        self, now: float, *, sampled_at: float | None = None, act_at: float | None = None
+    ) -> TickOutput | None:
+        """Run one control tick at node time ``now`` [s]; None when nothing is to be sent.
+
+        Parameters
+        ----------
+        now : float
+            Node clock at the tick [s].
+        sampled_at : float, optional
+            Node clock when the vehicle sampled the latest state [s].
+        act_at : float, optional
+            Node clock when this tick's force will start to act on the vehicle [s].
+
+        With both times and ``guidance.prediction.enabled``, the law runs on the state
+        predicted to ``act_at`` and the reference at ``act_at - t0`` (module notes); otherwise
+        the tick is the undelayed one (law on the measured state, reference at ``now - t0``).
+        """
         state = self._state
         if self.mode == GuidanceMode.WAITING_FOR_VEHICLE or state is None:
             return None
@@ -161,13 +212,16 @@ class GuidanceNode:
         fresh = state.time_s > self._used_state_time
         self._ticks_without_state = 0 if fresh else self._ticks_without_state + 1
         if self._t0 is None:
-            self._t0 = now
+            # The reference starts at the first valid state: at its sample time when known.
+            self._t0 = now if sampled_at is None else sampled_at
             self._beta = self.controller.initial_beta((state.u, state.v, state.r), self._b_hat0)
         if self._ticks_without_state >= self.state_timeout_ticks:
             if self.mode != GuidanceMode.FAILSAFE:
                 self.failsafe_events += 1
             self.mode = GuidanceMode.FAILSAFE
             self.seq += 1
+            self._obs_time = None  # the observer is frozen; it restarts on resume
+            self._record(now if act_at is None else act_at, (0.0, 0.0, 0.0))
             return TickOutput(
                 ForceSetpoint.zero_failsafe(now, state.time_s, self.seq),
                 None,
@@ -181,6 +235,9 @@ class GuidanceNode:
             self._beta = self.controller.initial_beta(nu, self._b_hat)
         self.mode = GuidanceMode.TRACKING
         self._used_state_time = state.time_s
+        if self.prediction.enabled and sampled_at is not None and act_at is not None:
+            return self._predicted_tick(state, fresh, now, sampled_at, act_at)
+        self._obs_time = None  # an undelayed tick moves beta to the next tick, not a sample
         t_ref = now - self._t0
         ref = self.config.reference(t_ref)
         out = self.controller.step(self._beta, (state.x, state.y, state.psi), nu, ref)
@@ -190,6 +247,68 @@ class GuidanceNode:
             tau = (0.0, 0.0, 0.0)
             out = out._replace(beta=self.controller.observer.propagate(self._beta, nu, tau))
         self._beta = out.beta
+        self._record(now if act_at is None else act_at, tau)
+        return self._emit(now, state, out, tau, ref, t_ref)
+
+    def _predicted_tick(
+        self, state: VesselState, fresh: bool, now: float, sampled_at: float, act_at: float
+    ) -> TickOutput:
+        """The tracking tick with prediction (module notes of :mod:`service.prediction`)."""
+        assert self._t0 is not None
+        ctrl, obs = self.controller, self.controller.observer
+        nu = (state.u, state.v, state.r)
+        beta = self._beta
+        if beta is None or self._obs_time is None:
+            # First predicted tick, after a failsafe or after undelayed ticks: restart the
+            # observer at this sample from the estimate held (eq. 7), as on a resume.
+            beta = ctrl.initial_beta(nu, self._b_hat)
+            self._obs_time, self._obs_nu = sampled_at, nu
+        elif fresh and sampled_at > self._obs_time:
+            # Eq. 8 from the previous sample to this one, with the force the vehicle had.
+            segments = self.history.segments(self._obs_time, sampled_at)
+            beta = self._sampled_observer.advance(beta, self._obs_nu, segments)
+            self._obs_time, self._obs_nu = sampled_at, nu
+        self._beta = beta
+        b_hat = obs.estimate(beta, nu)
+        horizon, clipped = clip_horizon(act_at - sampled_at, self.prediction.max_horizon)
+        self.horizon_clips += clipped
+        x: State = (state.x, state.y, state.psi, state.u, state.v, state.r)
+        if horizon > 0.0:
+            x = self._predictor.predict(x, self.segments(sampled_at, horizon), b_hat)
+        t_ref = sampled_at + horizon - self._t0
+        ref = self.config.reference(t_ref)
+        law = backstepping(ctrl.law, (x[0], x[1], x[2]), (x[3], x[4], x[5]), ref, b_hat)
+        tau = saturate(law.tau, ctrl.limits)
+        out = StepOutput(tau, law.tau, b_hat, law.eta_e, beta)
+        if not self.vehicle_armed:
+            tau = (0.0, 0.0, 0.0)  # a disarmed vehicle applies no force
+        self._record(act_at, tau)
+        self.history.forget_before(sampled_at if self._obs_time is None else self._obs_time)
+        predicted = VesselState(state.time_s + horizon, *x)
+        return self._emit(now, state, out, tau, ref, t_ref, predicted, horizon, clipped)
+
+    def segments(self, sampled_at: float, horizon: float) -> list[Segment]:
+        """The forces acting over ``[sampled_at, sampled_at + horizon]`` (``horizon > 0``)."""
+        return self.history.segments(sampled_at, sampled_at + horizon)
+
+    def _record(self, act_at: float, tau: Vec3) -> None:
+        """Keep the force sent with the time it acts; bound what undelayed ticks keep."""
+        self.history.record(act_at, tau)
+        if self._obs_time is None:
+            self.history.forget_before(act_at - 2.0 * self.prediction.max_horizon)
+
+    def _emit(
+        self,
+        now: float,
+        state: VesselState,
+        out: StepOutput,
+        tau: Vec3,
+        ref: ReferencePoint,
+        t_ref: float,
+        predicted: VesselState | None = None,
+        horizon: float = math.nan,
+        clipped: bool = False,
+    ) -> TickOutput:
         self._b_hat = out.b_hat
         self._eta_e = out.eta_e
         self._saturated = out.tau != out.tau_requested
@@ -197,7 +316,7 @@ class GuidanceNode:
         (rx, ry, rpsi), b_hat = ref.pos, out.b_hat
         context = GuidanceContext(rx, ry, rpsi, b_hat[0], b_hat[1], b_hat[2])
         sp = ForceSetpoint(now, state.time_s, self.seq, tau[0], tau[1], tau[2], False, context)
-        return TickOutput(sp, out, ref, t_ref, state)
+        return TickOutput(sp, out, ref, t_ref, state, predicted, horizon, clipped)
 
     def failsafe_setpoint(self, now: float) -> ForceSetpoint:
         """A zero-force failsafe setpoint with the next ``seq``, outside the tick (e.g. on stop).

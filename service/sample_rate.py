@@ -11,10 +11,17 @@ below one:
 * ``zoh``: the state is measured at the tick and the force applied at once (the in-process
   simulator and the lockstep SITL);
 * ``one_sample_delay``: the state used at a tick is one period old (a real-time link).
+
+On a delayed link (issue 11) :func:`delayed_spectral_radius` takes any state age at action, a
+plant (``truth``) other than the controller's nominal model, and the loop with or without the
+prediction of :mod:`service.prediction`; :func:`delay_limits` finds the age at which each loop
+goes unstable.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -22,8 +29,10 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from service.backstepping import backstepping
 from service.controller import GuidanceController
 from service.model import VesselParameters, vessel_derivative
+from service.prediction import DEFAULT_MAX_HORIZON, Predictor, SampledObserver, substeps
 from service.reference import ReferencePoint
 from service.validation import Mat3
 
@@ -125,3 +134,228 @@ def rate_limits(model: VesselParameters, C1: Mat3, C2: Mat3, K0: Mat3) -> RateLi
         zoh=_slowest_stable_rate(model, C1, C2, K0, 0),
         one_sample_delay=_slowest_stable_rate(model, C1, C2, K0, 1),
     )
+
+
+# The loop on a delayed link (issue 11) ---------------------------------------------------------
+
+DELAY_RESOLUTION = 1e-4  # [s] precision of a computed delay limit
+DELAY_SEARCH = 1.0  # [s] longest state age searched for a delay limit
+_INTEGER_SLACK = 1e-9  # [-] an age within this many periods of a whole number is whole
+
+
+@dataclass(frozen=True, slots=True)
+class DelayLimits:
+    """Smallest state ages at action at which the linearised loop is unstable [s].
+
+    The *state age at action* ``h`` is the time from the vehicle's sampling of a state to the
+    moment the force computed from it starts to act: the link's delay both ways plus the wait
+    for the tick. ``inf`` means stable over the whole search (``search`` [s]).
+    """
+
+    rate: float  # [Hz]
+    without_prediction: float  # [s]
+    with_prediction: float  # [s]
+    max_horizon: float  # [s] the prediction's clip
+    search: float  # [s]
+
+
+def _zoh(a: np.ndarray, b: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation ``(Phi, Gamma)`` of ``x' = a x + b u`` over
+    ``length`` [s]."""
+    n, m = b.shape
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n], aug[:n, n:] = a * length, b * length
+    e = scipy.linalg.expm(aug)
+    return e[:n, :n], e[:n, n:]
+
+
+def _plant_jacobian(model: VesselParameters) -> tuple[np.ndarray, np.ndarray]:
+    def plant(z: np.ndarray) -> tuple[float, ...]:
+        return vessel_derivative(model, tuple(z[:6]), (z[6], z[7], z[8]))
+
+    jac = _jacobian(plant, np.zeros(9))
+    return jac[:, :6], jac[:, 6:]
+
+
+def delayed_spectral_radius(
+    truth: VesselParameters,
+    nominal: VesselParameters,
+    C1: Mat3,
+    C2: Mat3,
+    K0: Mat3,
+    rate: float,
+    age: float,
+    *,
+    prediction: bool = True,
+    max_horizon: float = DEFAULT_MAX_HORIZON,
+) -> float:
+    """Spectral radius of the linearised loop whose state is ``age`` [s] old at action.
+
+    The plant is ``truth`` (linearised at rest, discretised exactly under the zero-order hold);
+    the controller (law, observer and predictor, with the nominal model ``nominal``) is
+    linearised from the implemented code, as :func:`spectral_radius` does. Tick ``k``'s force
+    acts over ``[k T, (k + 1) T)``; its state was sampled at ``s_k = k T - age`` (any real
+    ``age >= 0``: a fraction of a period splits the plant's and the observer's interval at the
+    instant the force changes).
+
+    * ``prediction=False``: the undelayed node on a delayed link (law on the sampled state,
+      observer advanced with its own force as if it acted at once). With ``age = d T`` this is
+      :func:`spectral_radius` with ``delay=d``.
+    * ``prediction=True``: :mod:`service.prediction`: the state predicted from ``s_k`` to
+      ``s_k + min(age, max_horizon)`` with the forces already sent and ``b_hat`` held; the
+      observer advanced at the sample times with the force that acted.
+
+    Loop state: ``x(s_k)``, ``beta(s_k)`` and the forces ``tau_(k-1) .. tau_(k-n-1)``
+    (``age = (n + f) T``, ``0 <= f < 1``).
+    """
+    if age < 0.0:
+        raise ValueError(f"age must not be negative, got {age}")
+    period = 1.0 / rate
+    ratio = age / period
+    n = math.floor(ratio + _INTEGER_SLACK)
+    f = ratio - n
+    f = 0.0 if f < _INTEGER_SLACK else f
+    blocks = n + 1  # forces tau_(k-1) .. tau_(k-n-1)
+    dim = 9 + 3 * blocks
+    ctrl = GuidanceController.create(nominal, C1, C2, K0, period)
+    obs = ctrl.observer
+
+    def sel(start: int, rows: int) -> np.ndarray:
+        m = np.zeros((rows, dim))
+        m[:, start : start + rows] = np.eye(rows)
+        return m
+
+    def block(i: int) -> np.ndarray:  # tau_(k-1-i)
+        return sel(9 + 3 * i, 3)
+
+    xs, nu, beta = sel(0, 6), sel(3, 3), sel(6, 3)
+    k0m = np.array(obs.K0M)
+    b_hat = beta + k0m @ nu  # eq. 7
+
+    def law(z: np.ndarray) -> tuple[float, ...]:
+        out = backstepping(ctrl.law, (z[0], z[1], z[2]), (z[3], z[4], z[5]), _AT_REST,
+                           (z[6], z[7], z[8]))  # fmt: skip
+        return out.tau
+
+    lg = _jacobian(law, np.zeros(9))
+    lx, lb = lg[:, :6], lg[:, 6:]  # tau = lx x_hat + lb b_hat
+    if prediction:
+        x_hat = _predicted_state(nominal, period, age, min(age, max_horizon), n, dim, b_hat)
+    else:
+        x_hat = xs
+    tau = lx @ x_hat + lb @ b_hat
+    tau_kn = block(n - 1) if n >= 1 else tau  # tau_(k-n): acts from s_k + f T
+    tau_kn1 = block(n)  # tau_(k-n-1): acts over [s_k, s_k + f T)
+    a, b = _plant_jacobian(truth)
+    phi_t, gam_t = _zoh(a, b, period)
+    x_next = phi_t @ xs
+    if f > 0.0:
+        phi_b, gam_b = _zoh(a, b, (1.0 - f) * period)
+        gam_a = _zoh(a, b, f * period)[1]
+        x_next = x_next + phi_b @ gam_a @ tau_kn1 + gam_b @ tau_kn
+    else:
+        x_next = x_next + gam_t @ tau_kn
+    if prediction:
+        sampled = SampledObserver(obs)
+        pieces = [(0.0, f * period), (f * period, period)] if f > 0.0 else [(0.0, period)]
+
+        def advance(z: np.ndarray) -> tuple[float, ...]:
+            forces = [(z[6], z[7], z[8]), (z[9], z[10], z[11])][-len(pieces) :]
+            segs = [(p0, p1, tq) for (p0, p1), tq in zip(pieces, forces, strict=True)]
+            return sampled.advance((z[0], z[1], z[2]), (z[3], z[4], z[5]), segs)
+
+        og = _jacobian(advance, np.zeros(12))
+        beta_next = og[:, :3] @ beta + og[:, 3:6] @ nu + og[:, 9:12] @ tau_kn
+        if f > 0.0:
+            beta_next = beta_next + og[:, 6:9] @ tau_kn1
+    else:
+
+        def propagate(z: np.ndarray) -> tuple[float, ...]:
+            return obs.propagate((z[0], z[1], z[2]), (z[3], z[4], z[5]), (z[6], z[7], z[8]))
+
+        og = _jacobian(propagate, np.zeros(9))
+        beta_next = og[:, :3] @ beta + og[:, 3:6] @ nu + og[:, 6:9] @ tau
+    rows = [x_next, beta_next, tau] + [block(i - 1) for i in range(1, blocks)]
+    closed = np.vstack(rows)
+    return float(np.max(np.abs(np.linalg.eigvals(closed))))
+
+
+def _predicted_state(
+    nominal: VesselParameters,
+    period: float,
+    age: float,
+    horizon: float,
+    n: int,
+    dim: int,
+    b_hat: np.ndarray,
+) -> np.ndarray:
+    """The linearised predictor: ``x_hat`` as a map of the loop state (rows of 6 x dim).
+
+    Tick ``k`` acts at 0; ``tau_(k-1-i)`` acts over ``[-(i + 1) T, -i T)``; the prediction runs
+    from ``-age`` to ``-age + horizon`` through the same segments and RK4 sub-steps as
+    :class:`~service.prediction.Predictor` (each step linearised at rest from the code).
+    """
+    predictor = Predictor(nominal, period)
+    start, end = -age, -age + horizon
+    edges = [-(i * period) for i in range(n + 1, -1, -1)]  # -(n+1) T .. 0
+    cuts = sorted({start, end, *[e for e in edges if start < e < end]})
+    steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    p = np.zeros((6, dim))
+    p[:, :6] = np.eye(6)
+    for a, b in itertools.pairwise(cuts):
+        i = math.floor(-0.5 * (a + b) / period)  # the force acting: tau_(k-1-i)
+        force = np.zeros((3, dim))
+        force[:, 9 + 3 * i : 12 + 3 * i] = np.eye(3)
+        force = force + b_hat
+        count = substeps(b - a, predictor.max_step)
+        h = (b - a) / count
+        if h not in steps:
+
+            def rk4(z: np.ndarray, h: float = h) -> tuple[float, ...]:
+                x = (z[0], z[1], z[2], z[3], z[4], z[5])
+                return predictor.step(x, z[6], z[7], z[8], h)
+
+            jac = _jacobian(rk4, np.zeros(9))
+            steps[h] = (jac[:, :6], jac[:, 6:])
+        s, r = steps[h]
+        for _ in range(count):
+            p = s @ p + r @ force
+    return p
+
+
+def delay_limits(
+    truth: VesselParameters,
+    nominal: VesselParameters,
+    C1: Mat3,
+    C2: Mat3,
+    K0: Mat3,
+    rate: float,
+    max_horizon: float = DEFAULT_MAX_HORIZON,
+    search: float = DELAY_SEARCH,
+) -> DelayLimits:
+    """The first state age at action [s] at which the loop is unstable, without and with
+    prediction (scanned in whole periods, then bisected to :data:`DELAY_RESOLUTION`)."""
+
+    def limit(prediction: bool) -> float:
+        def unstable(age: float) -> bool:
+            radius = delayed_spectral_radius(
+                truth, nominal, C1, C2, K0, rate, age,
+                prediction=prediction, max_horizon=max_horizon,
+            )  # fmt: skip
+            return radius >= 1.0
+
+        period = 1.0 / rate
+        if unstable(0.0):
+            return 0.0
+        k = 1
+        while k * period <= search:
+            if unstable(k * period):
+                lo, hi = (k - 1) * period, k * period
+                while hi - lo > DELAY_RESOLUTION:
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (lo, mid) if unstable(mid) else (mid, hi)
+                return hi
+            k += 1
+        return math.inf
+
+    return DelayLimits(rate, limit(False), limit(True), max_horizon, search)

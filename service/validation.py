@@ -134,6 +134,13 @@ def integer(value: Any, path: str, *, minimum: int | None = None) -> int:
     return int(value)
 
 
+def boolean(value: Any, path: str) -> bool:
+    """Read a YAML boolean (``true`` or ``false``)."""
+    if not isinstance(value, bool):
+        raise ConfigError(path, f"expected true or false, got {_kind(value)}")
+    return value
+
+
 def text(value: Any, path: str, choices: Sequence[str] | None = None) -> str:
     """Read a string, optionally one of ``choices``."""
     if not isinstance(value, str):
