@@ -21,7 +21,21 @@ act, so the table can be read against it.
 Usage: ``python bench/study_faults.py [--quick] [--axes] [--seconds S] [--json FILE]``.
 ``--quick``: 12 s cells (steady window from 5 s); ``--axes``: loss at delay 0 and delay at
 loss 0 instead of the grid. The cells run one after the other (a cell is three processes on the
-wall clock; the machine has 2 cores).
+wall clock; the machine has 2 cores). ``--no-prediction`` runs the service with
+``guidance.prediction.enabled: false`` (the service predicts only when its runtime passes the
+link's times, issue 11).
+
+In-process grid (``--inprocess``, issue 11): the same cells, and more, on the deterministic
+in-process model of the link (``plant_sim.delayed``: state sampled at 200 Hz and delivered
+``d`` later, setpoints acting ``d`` after the tick, seeded loss and jitter, the vehicle's
+zero-order hold and setpoint timeout), each with prediction off and on: one-way delays 0, 10,
+50, 100, 200 ms by loss 0, 5, 20, 50 %, then +-10 ms jitter at 10, 50 and 100 ms, then the
+nominal model scaled by 0.8 and 1.2 at 50 ms. Each row prints the RMS and worst position error,
+the deviation (RMS, worst) from the undelayed twin (the same loop with no delay and no loss from
+the same start), the spectral radius the linearised analysis predicts for the cell's state age
+at action (``h = 2 d``; ``service.sample_rate.delayed_spectral_radius``, truth and nominal as in
+the cell), the worst prediction error, failsafes and vehicle timeouts. It is fast (about two
+minutes) and deterministic; the targets of issue 11 are judged on it.
 """
 
 from __future__ import annotations
@@ -39,12 +53,13 @@ from typing import Any
 import numpy as np
 import yaml
 
+from plant_sim.delayed import DelayedRun, Link, run_delayed
 from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.sitl import SitlError, run_sitl
 from plant_sim.twin import ideal_twin
 from service.model import rotation
-from service.sample_rate import spectral_radius
+from service.sample_rate import delayed_spectral_radius, spectral_radius
 from service.timeseries import Timeseries, TimeseriesError, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,19 +73,29 @@ STEADY_FROM = 10.0  # [s] vehicle time where the steady window starts
 QUICK_STEADY_FROM = 5.0  # [s]
 DIVERGED = 0.10  # [m] a worst steady error above this marks the cell as diverged
 MAX_AGE_PERIODS = 5  # [-] state ages of the linearised analysis: 0..this many periods
+INPROCESS_DELAYS = (0.0, 0.010, 0.050, 0.100, 0.200)  # [s] one way
+JITTER = 0.010  # [s] +- on each message, in the jitter cells
+JITTER_DELAYS = (0.010, 0.050, 0.100)  # [s] one way
+MISMATCH = (0.8, 1.2)  # [-] nominal model = truth scaled by this
+MISMATCH_DELAY = 0.050  # [s] one way
 
 
 # One cell ----------------------------------------------------------------------------------
 
 
-def cell_scenario(tmp: Path, seconds: float, steady_from: float) -> Path:
+def cell_scenario(
+    tmp: Path, seconds: float, steady_from: float, prediction: bool = True, scale: float = 1.0
+) -> Path:
     """The paper's scenario, ``seconds`` long, started on the reference at its velocity with
-    the observer at b(0)."""
+    the observer at b(0); ``prediction`` on or off, the nominal model the truth times ``scale``."""
     doc = yaml.safe_load(PAPER.read_text())
+    doc["guidance"]["prediction"] = {"enabled": prediction}
+    if scale != 1.0:
+        doc["guidance"]["nominal_model"] = {"scale": scale}
     doc["vessel"] = str(VESSEL)
     doc["simulation"]["duration"] = seconds
     doc["simulation"]["steady_window"] = [steady_from, seconds]
-    path = tmp / "cell.yaml"
+    path = tmp / f"cell-{'p' if prediction else 'n'}-{scale:g}.yaml"
     path.write_text(yaml.safe_dump(doc))
     paper = load_scenario(path)
     ref = paper.guidance.reference(0.0)
@@ -147,6 +172,130 @@ def run_cell(
     return row
 
 
+# In-process grid (issue 11) -----------------------------------------------------------------
+
+
+def _position_error(run: DelayedRun) -> tuple[np.ndarray, np.ndarray]:
+    ts = run.timeseries
+    ex, ey, _ = tracking_errors(ts)
+    return ts["t"], np.hypot(ex, ey)
+
+
+def inprocess_cell(
+    scenario: Scenario,
+    twin: DelayedRun,
+    *,
+    delay: float,
+    loss: float,
+    jitter: float,
+    prediction: bool,
+    seed: int,
+    steady_from: float,
+) -> dict[str, Any]:
+    """One in-process cell (lengths [m], times [s]): ``delay`` one way, both ways."""
+    g = scenario.guidance
+    link = Link.symmetric(delay, loss=loss, jitter=jitter, seed=seed)
+    wall = time.perf_counter()
+    run = run_delayed(scenario, link, prediction=prediction)
+    wall = time.perf_counter() - wall
+    t, pos = _position_error(run)
+    w = t >= steady_from
+    finite = bool(np.all(np.isfinite(pos[w])))
+    # Deviation from the undelayed twin at the ticks both ran (the same clock, in ns).
+    ta, tb = np.round(t * 1e9).astype(np.int64), np.round(twin.timeseries["t"] * 1e9)
+    _, ia, ib = np.intersect1d(ta, tb.astype(np.int64), return_indices=True)
+    dev = np.hypot(
+        run.timeseries["x"][ia] - twin.timeseries["x"][ib],
+        run.timeseries["y"][ia] - twin.timeseries["y"][ib],
+    )
+    dw = t[ia] >= steady_from
+    radius = delayed_spectral_radius(
+        scenario.truth, g.nominal, g.C1, g.C2, g.K0, g.rate, 2.0 * delay,
+        prediction=prediction, max_horizon=g.prediction.max_horizon,
+    )  # fmt: skip
+    pe = run.prediction_error[w]
+    return {
+        "prediction": prediction,
+        "delay_s": delay,
+        "loss": loss,
+        "jitter_s": jitter,
+        "scale": 1.0,
+        "rms": _rms(pos[w]) if finite else math.inf,
+        "max": float(np.max(pos[w])) if finite else math.inf,
+        "deviation_rms": _rms(dev[dw]) if finite else math.inf,
+        "deviation_max": float(np.max(dev[dw])) if finite else math.inf,
+        "radius": radius,
+        "prediction_error_max": float(np.nanmax(pe)) if np.any(np.isfinite(pe)) else math.nan,
+        "failsafes": run.failsafes,
+        "timeouts": run.timeouts,
+        "horizon_clips": run.horizon_clips,
+        "lost_states": run.lost_states,
+        "lost_setpoints": run.lost_setpoints,
+        "wall_s": wall,
+        "diverged": not (finite and float(np.max(pos[w])) < DIVERGED),
+    }
+
+
+INPROCESS_HEADER = (
+    " pred  scale delay jitter loss |  RMS      max   | dev RMS  dev max | radius  | pred err |"
+    " fail- time-\n"
+    "              ms    ms     %   |  mm       mm    |   mm       mm    | (h=2d)  |  max mm  |"
+    " safes outs"
+)
+
+
+def format_inprocess_row(r: dict[str, Any]) -> str:
+    """One row of the in-process table."""
+    text = (
+        f" {'on ' if r['prediction'] else 'off'}  {r['scale']:5.2f} {r['delay_s'] * 1e3:5.0f}"
+        f" {r['jitter_s'] * 1e3:5.0f} {r['loss'] * 100:5.0f} |"
+        f"{_mm(r['rms'], 7)} {_mm(r['max'], 8)} |"
+        f"{_mm(r['deviation_rms'], 7, 3)} {_mm(r['deviation_max'], 8, 3)} |"
+        f" {r['radius']:7.4f} | {_mm(r['prediction_error_max'], 8, 3)} |"
+        f" {r['failsafes']:5d} {r['timeouts']:5d}"
+    )
+    if r["diverged"]:
+        text += "  DIVERGED"
+    return text
+
+
+def main_inprocess(seconds: float, steady_from: float, seed: int) -> list[dict[str, Any]]:
+    """Run the in-process grid and print its table; return the rows."""
+    print(f"IN-PROCESS grid (plant_sim.delayed, deterministic): cells of {seconds:g} s, steady "
+          f"window {steady_from:g}-{seconds:g} s; the same delay, loss and jitter both ways, "
+          "loss and jitter drawn per message (seeded)")  # fmt: skip
+    cells: list[tuple[float, float, float, float]] = [
+        (d, loss, 0.0, 1.0) for d in INPROCESS_DELAYS for loss in LOSSES
+    ]
+    cells += [(d, 0.0, JITTER, 1.0) for d in JITTER_DELAYS]
+    cells += [(MISMATCH_DELAY, 0.0, 0.0, s) for s in MISMATCH]
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        print(INPROCESS_HEADER, flush=True)
+        for prediction in (False, True):
+            twins: dict[float, DelayedRun] = {}
+            for i, (delay, loss, jitter, scale) in enumerate(cells):
+                path = cell_scenario(tmp, seconds, steady_from, prediction, scale)
+                scenario = load_scenario(path)
+                if scale not in twins:
+                    twins[scale] = run_delayed(scenario, Link(), prediction=prediction)
+                row = inprocess_cell(
+                    scenario, twins[scale], delay=delay, loss=loss, jitter=jitter,
+                    prediction=prediction, seed=seed + i, steady_from=steady_from,
+                )  # fmt: skip
+                row["scale"] = scale
+                rows.append(row)
+                print(format_inprocess_row(row), flush=True)
+    print(f"\n{len(rows)} cells in {time.perf_counter() - t0:.0f} s")
+    print("RMS/max: position error against the reference; dev: distance from the undelayed twin")
+    print("(no delay, no loss, the same start and model); radius: linearised loop at h = 2 d")
+    print("(>= 1 unstable); pred err: predicted against true position at act_at; DIVERGED: worst")
+    print(f"steady error above {DIVERGED * 100:g} cm.")
+    return rows
+
+
 # Output ------------------------------------------------------------------------------------
 
 
@@ -195,9 +344,16 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, help="vehicle seconds per cell (overrides --quick)")
     ap.add_argument("--seed", type=int, default=1, help="relay seed of the first cell")
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument("--inprocess", action="store_true", help="the in-process grid (issue 11)")
+    ap.add_argument("--no-prediction", action="store_true", help="real time: prediction off")
     a = ap.parse_args()
     seconds = a.seconds or (QUICK_SECONDS if a.quick else CELL_SECONDS)
     steady_from = min(QUICK_STEADY_FROM if seconds <= QUICK_SECONDS else STEADY_FROM, seconds / 2)
+    if a.inprocess:
+        rows = main_inprocess(seconds, steady_from, a.seed)
+        if a.json is not None:
+            a.json.write_text(json.dumps(rows, indent=2) + "\n")
+        return
     if a.axes:
         cells = [(loss, 0.0) for loss in LOSSES] + [(0.0, d) for d in DELAYS if d > 0]
     else:
@@ -210,6 +366,10 @@ def main() -> None:
         for age in range(MAX_AGE_PERIODS + 1)
     ]
     unstable = [age for age, r in enumerate(radii) if r >= 1.0]
+    print(
+        f"REAL-TIME study (SITL processes through the relay), prediction "
+        f"{'off' if a.no_prediction else 'on'}"
+    )
     print(f"cpus {os.cpu_count()}; {len(cells)} cells of {seconds:g} s in real time, in sequence;"
           f" steady window {steady_from:g}-{seconds:g} s")  # fmt: skip
     print(f"linearised loop at {g.rate:g} Hz, state d periods old at use: spectral radius "
@@ -223,7 +383,7 @@ def main() -> None:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        scenario = load_scenario(cell_scenario(tmp, seconds, steady_from))
+        scenario = load_scenario(cell_scenario(tmp, seconds, steady_from, not a.no_prediction))
         print(HEADER, flush=True)
         for i, (loss, delay) in enumerate(cells):
             out = tmp / f"cell{i}"

@@ -15,12 +15,19 @@ Schema (paths relative to the scenario file)::
       gcs_rate: 4.0                         # [Hz] ATTITUDE, positions, SYS_STATUS for a GCS
       setpoint_timeout: 0.5                 # [s] older setpoints give zero force
       origin: [63.4389, 10.3990]            # [deg] lat, lon of the local frame's origin
+
+:attr:`Scenario.delay_limits` and :meth:`Scenario.delay_report` give the delay margin: the
+state age at action (link delay both ways plus the wait for the tick) at which the linearised
+loop, with the scenario's truth as the plant, goes unstable without and with prediction
+(issue 11; computed on request, about a second).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +35,7 @@ from plant_sim.disturbance import Disturbance, disturbance_from_list
 from service import validation as val
 from service.config import TOP_LEVEL_KEYS, GuidanceConfig, doc_vessel, guidance_from_mapping
 from service.model import VesselParameters
+from service.sample_rate import DelayLimits, delay_limits
 from service.validation import ConfigError
 
 
@@ -51,6 +59,29 @@ class Scenario:
     gcs_rate: float = 4.0  # [Hz]
     setpoint_timeout: float = 0.5  # [s]
     origin: tuple[float, float] = (63.4389, 10.3990)  # [deg] latitude, longitude
+
+    @cached_property
+    def delay_limits(self) -> DelayLimits:
+        """State ages at action at which the loop goes unstable [s], truth as the plant."""
+        g = self.guidance
+        return delay_limits(
+            self.truth, g.nominal, g.C1, g.C2, g.K0, g.rate, g.prediction.max_horizon
+        )
+
+    def delay_report(self) -> str:
+        """One line: the delay the loop tolerates, without and with prediction."""
+        lim, g = self.delay_limits, self.guidance
+
+        def ms(x: float) -> str:
+            return f"beyond {lim.search * 1e3:.0f} ms" if math.isinf(x) else f"{x * 1e3:.1f} ms"
+
+        active = "on" if g.prediction.enabled else "off"
+        return (
+            f"delay margin at {g.rate:g} Hz: the loop goes unstable once the state is "
+            f"{ms(lim.without_prediction)} old when its force acts without prediction, "
+            f"{ms(lim.with_prediction)} with prediction (max_horizon "
+            f"{lim.max_horizon * 1e3:.0f} ms; prediction is {active})"
+        )
 
     def disturbance(self, seeds: Sequence[int] | None = None) -> Disturbance:
         """The true disturbance (a fresh instance; one Gauss-Markov seed per vessel if given)."""

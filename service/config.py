@@ -135,6 +135,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     reference = reference_from_mapping(data["reference"], "guidance.reference")
     limits = _limits(data.get("actuator_limits"))
     b_hat0 = val.vec3(data.get("initial_b_hat", [0.0, 0.0, 0.0]), "guidance.initial_b_hat")
+    prediction = _prediction(data.get("prediction"))
     lim = rate_limits(nominal, C1, C2, K0)
     if rate <= lim.zoh:
         raise ConfigError(
@@ -142,7 +143,6 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
             f"{rate:g} Hz is unstable with these gains under zero-order hold: the loop needs "
             f"more than {lim.zoh:.1f} Hz ({lim.one_sample_delay:.1f} Hz with one sample of delay)",
         )
-    prediction = _prediction(data.get("prediction"))
     return GuidanceConfig(
         nominal, C1, C2, K0, rate, reference, limits, lim, dict(data), b_hat0, prediction
     )
