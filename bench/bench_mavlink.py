@@ -131,22 +131,26 @@ def main() -> None:
         summary, svc, veh, wall = _run(_scenario_copy(tmp, rt_s), tmp / "realtime", True)
         j, age, late = svc["jitter"], svc["state_age"], svc["lateness"]
         rt = veh["round_trip"]
-        print(f"\nreal time, {rt_s:g} s at 100 Hz (ODOMETRY at 200 Hz):")
+        print(f"\nreal time, {rt_s:g} s at 100 Hz (ODOMETRY at 100 Hz as the service asks, "
+              "tick phase-locked just after it):")  # fmt: skip
         print(f"  ticks {svc['ticks']}, overruns {svc['overruns']}, failsafes "
               f"{svc['failsafe_events']}, vehicle timeouts {veh['timeouts']}")  # fmt: skip
         print(f"  tick jitter      p50 {j['p50_ms']:.3f}  p99 {j['p99_ms']:.3f}  max "
               f"{j['max_ms']:.3f} ms")  # fmt: skip
         print(f"  tick lateness    p50 {late['p50_ms']:.3f}  p99 {late['p99_ms']:.3f}  max "
               f"{late['max_ms']:.3f} ms")  # fmt: skip
+        act, sync = svc["time_to_act"], svc["timesync"]
         print(f"  state age at use p50 {age['p50_ms']:.3f}  p99 {age['p99_ms']:.3f} ms "
-              f"(ODOMETRY every 5 ms: 2.5 ms on average from sampling alone)")  # fmt: skip
+              "(since the vehicle sampled it, on the TIMESYNC clock)")  # fmt: skip
+        print(f"  time to act      p50 {act['p50_ms']:.3f}  p99 {act['p99_ms']:.3f} ms; "
+              f"TIMESYNC round trip min {sync['rtt_min'] * 1e3:.3f} / median "
+              f"{sync['rtt_median'] * 1e3:.3f} ms over {sync['samples']} answers; phase error "
+              f"{svc['phase_error_ms']:.3f} ms")  # fmt: skip
+        added = rt["p50_ms"] - b50
         print(f"  setpoint round trip p50 {rt['p50_ms']:.3f}  p99 {rt['p99_ms']:.3f} ms "
               f"(baseline p50 {b50:.3f}, p99 {b99:.3f}; the loop adds "
-              f"{rt['p50_ms'] - b50:+.3f} / {rt['p99_ms'] - b99:+.3f} ms)")  # fmt: skip
-        print(f"  of which the state's wait for a tick (its age at use) p50 {age['p50_ms']:.3f} ms;"
-              f" compute and transport p50 {rt['p50_ms'] - age['p50_ms']:.3f} ms")  # fmt: skip
-        print("  (the service ticks on its own clock and uses the latest state, which the")
-        print("   vehicle sends every 5 ms: most of the round trip is that sampling wait)")
+              f"{added:+.3f} / {rt['p99_ms'] - b99:+.3f} ms; target p50 <= +1 ms: "
+              f"{'PASS' if added <= 1.0 else 'MISS'})")  # fmt: skip
         s = summary["steady_rms"]["position_m"]
         print(f"  steady RMS position error {s * 1e3:.2f} mm over the last half")
 

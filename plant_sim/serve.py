@@ -15,6 +15,14 @@ Two clocks:
   and is deterministic. The current ODOMETRY is re-sent every 50 ms of wall time while no such
   setpoint arrives, so a lost packet costs a little time, not the run.
 
+It answers TIMESYNC requests with its own clock, the one ODOMETRY's ``time_usec`` is stamped with
+(simulated time: the wall clock since start in real time), so the service can tell how old a
+state is and when its setpoint will act; and it honours MAV_CMD_SET_MESSAGE_INTERVAL for ODOMETRY
+(the service asks for one state per control tick).
+
+Its link follows one peer (`protocol.peer`): the address whose HEARTBEAT comes from this
+vehicle's system and the guidance component (``ServeSettings.guidance_component``).
+
 With a signing key (``ServeSettings.signing_key``) everything sent is signed and only frames
 signed with the key are accepted (:mod:`protocol.signing`): anything else is dropped before it
 is handled, counted (``--stats`` ``signing``, SYS_STATUS ``errors_comm`` and ``errors_count1``)
@@ -55,6 +63,7 @@ LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
 HEARTBEAT_PERIOD = 1.0  # [s]
 ROUND_TRIP_WINDOW = 2**17  # round trips kept for the figures (about 22 min at 100 Hz)
 RECEIVE_SLICE = 0.005  # [s] wall time spent receiving before the loop goes on
+MAX_STATE_RATE = 1000.0  # [Hz] fastest ODOMETRY stream a MAV_CMD_SET_MESSAGE_INTERVAL may ask
 
 
 @dataclass(frozen=True)
@@ -120,6 +129,7 @@ class VehicleServer:
         self.loop_wall = 0.0  # [s] wall time from the first setpoint on the current state
         self._first_setpoint_wall: float | None = None
         self._peers: set[int] = set()  # system ids heard from
+        self.state_period = 1.0 / scenario.state_rate  # [s] ODOMETRY interval (real time)
 
     def _on_row(self, row: Sequence[float]) -> None:
         """One control tick's record: to the CSV and, on zenoh, the truth (vessel/N/sim/)."""
@@ -305,6 +315,8 @@ class VehicleServer:
             self.send_heartbeat()
         elif kind == "COMMAND_LONG":
             self._command(msg)
+        elif kind == "TIMESYNC":
+            self._timesync(msg, now)
         elif kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # corrupt, or not our dialect
             self.vessel.counters.messages_rejected += 1
             rejected = rejection_of(msg)
@@ -342,12 +354,37 @@ class VehicleServer:
                 result = dialect.MAV_RESULT_ACCEPTED
             else:
                 result = dialect.MAV_RESULT_DENIED
+        elif msg.command == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_message_interval(msg.param1, msg.param2)
         self.send(
             self.link.mav.command_ack_encode(
                 msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
             )
         )
         self.send_heartbeat()
+
+    def _set_message_interval(self, message_id: float, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ODOMETRY, the stream the service asks to pace:
+        ``interval_us`` > 0 sets it (at most `MAX_STATE_RATE`), 0 restores the scenario's rate,
+        -1 (off) is denied (the vehicle's state is not optional). In lockstep the state goes
+        out once per step whatever the interval."""
+        if message_id != dialect.MAVLINK_MSG_ID_ODOMETRY:
+            return dialect.MAV_RESULT_UNSUPPORTED
+        if interval_us == 0.0:
+            self.state_period = 1.0 / self.scenario.state_rate
+        elif math.isfinite(interval_us) and interval_us >= 1e6 / MAX_STATE_RATE:
+            self.state_period = interval_us * 1e-6
+        else:
+            return dialect.MAV_RESULT_DENIED
+        self._log(f"ODOMETRY every {self.state_period * 1e3:g} ms, as the service asked")
+        return dialect.MAV_RESULT_ACCEPTED
+
+    def _timesync(self, msg: Any, now: float) -> None:
+        """Answer a TIMESYNC request with this vehicle's clock, the one ODOMETRY is stamped
+        with (``now`` [s] of simulated time, which is the wall clock since start in real time)."""
+        if msg.tc1 != 0:
+            return  # an answer, or a request of an autopilot's kind we do not make
+        self.send(self.link.mav.timesync_encode(max(1, round(now * 1e9)), msg.ts1))
 
     # Loops ------------------------------------------------------------------------------
 
@@ -441,7 +478,6 @@ class VehicleServer:
 
     def _run_realtime(self, stop: threading.Event) -> None:
         start = time.monotonic()
-        state_period = 1.0 / self.scenario.state_rate
         gcs_period = 1.0 / self.scenario.gcs_rate
         next_state = next_gcs = next_hb = 0.0
         while not stop.is_set():
@@ -461,9 +497,9 @@ class VehicleServer:
             if now >= next_state:
                 self.send_state()
                 self.ticks += 1
-                next_state += state_period
+                next_state += self.state_period
                 if next_state < now:  # fell behind: skip, do not burst
-                    next_state = now + state_period
+                    next_state = now + self.state_period
             if now >= next_gcs:
                 self.send_gcs()
                 next_gcs = max(next_gcs + gcs_period, now)

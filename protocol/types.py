@@ -379,6 +379,11 @@ class GuidanceStatus:
     peer_dropped : int, optional
         Datagrams and messages dropped by the peer rule (strangers, unproven senders). Not on
         the wire.
+    time_to_act : float, optional
+        From sending a setpoint to its acting on the vehicle [s] (half the TIMESYNC round
+        trip); NaN unknown. Not on the wire.
+    clock_offset : float, optional
+        The vehicle's clock minus the service's [s] (TIMESYNC); NaN unknown. Not on the wire.
     """
 
     time_s: float
@@ -398,6 +403,8 @@ class GuidanceStatus:
     peer: str | None = None
     peer_changes: int = 0
     peer_dropped: int = 0
+    time_to_act: float = math.nan
+    clock_offset: float = math.nan
 
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is invalid."""

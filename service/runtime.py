@@ -22,6 +22,17 @@ Lockstep (``lockstep=True``)
 
 Heartbeats, status and arming always run on the monotonic (wall) clock.
 
+Time alignment (real time)
+--------------------------
+Once the vehicle is connected the service sends TIMESYNC requests and keeps an estimate of the
+vehicle's clock (`service.timesync.ClockSync`); it asks for ODOMETRY at the control rate
+(MAV_CMD_SET_MESSAGE_INTERVAL) and nudges its tick schedule so that each tick comes just after a
+state arrives (`service.timesync.PhaseLock`: the rate stays fixed, the phase moves). Each tick
+then knows when its state was sampled (on our clock) and when its force will act (now plus
+half the median round trip), passes both to the node, which predicts the state to that moment,
+and reports both figures (``state_age`` since sampling and ``time_to_act``) in telemetry, status
+and ``--stats``. Until the first TIMESYNC answer the tick runs as without alignment.
+
 Hooks
 -----
 ``service.on_tick`` holds callables ``hook(tick_output, now, timing)`` run after each setpoint
@@ -75,6 +86,7 @@ from protocol.types import (
 from service.config import GuidanceConfig
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
 from service.telemetry.session import SessionSettings
+from service.timesync import ClockSync, PhaseLock
 
 __all__ = [
     "DEFAULT_COMPONENT_ID",
@@ -101,6 +113,8 @@ DEFAULT_STATUS_RATE = 2.0  # [Hz] GUIDANCE_STATUS rate, wall clock
 DEFAULT_HEARTBEAT_TIMEOUT = DEFAULT_PEER_TIMEOUT
 HEARTBEAT_PERIOD = 1.0  # [s] our HEARTBEAT interval
 ARM_RETRY_PERIOD = 0.5  # [s] interval between ARM commands until acknowledged
+INTERVAL_RETRY_PERIOD = 0.5  # [s] between MAV_CMD_SET_MESSAGE_INTERVAL tries until answered
+INTERVAL_TRIES = 10  # [-] tries before giving up (an autopilot that never answers)
 LOCKSTEP_RESEND_AFTER = 0.04  # [s] wall: a repeated, answered state older than this is re-answered
 # The vehicle's clock went back (it restarted, or the latest state was a forgery from the
 # future) once this many states in a row are older than the latest and keep to one clock ...
@@ -139,6 +153,10 @@ class TickTiming:
         Deadlines skipped just before this tick (a late wake-up).
     overruns : int
         Deadlines skipped since start.
+    time_to_act : float
+        From the tick to the moment its force acts on the vehicle [s]: half the median TIMESYNC
+        round trip in real time (NaN before the clocks are synced), 0 in lockstep (the
+        vehicle steps on the setpoint).
     """
 
     wake: float
@@ -148,6 +166,7 @@ class TickTiming:
     state_age: float
     missed: int
     overruns: int
+    time_to_act: float = math.nan
 
 
 TickHook = Callable[[TickOutput, float, TickTiming], None]
@@ -168,7 +187,8 @@ class TimingLog:
             raise ValueError(f"capacity must be at least 1, got {capacity}")
         self.capacity = capacity
         self.count = 0  # ticks recorded since start
-        self._data = np.full((3, capacity), np.nan)  # rows: lateness, jitter, state age [s]
+        # rows: lateness, jitter, state age, time to act [s]
+        self._data = np.full((4, capacity), np.nan)
 
     def record(self, timing: TickTiming) -> None:
         """Add one tick."""
@@ -176,6 +196,7 @@ class TimingLog:
         self._data[0, i] = timing.lateness
         self._data[1, i] = timing.jitter
         self._data[2, i] = timing.state_age
+        self._data[3, i] = timing.time_to_act
         self.count += 1
 
     def _column(self, row: int) -> np.ndarray:
@@ -197,8 +218,12 @@ class TimingLog:
         """State age at use of the kept ticks, oldest first [s]."""
         return self._column(2)
 
+    def time_to_act(self) -> np.ndarray:
+        """Time from tick to action of the kept ticks, oldest first [s] (NaN where unknown)."""
+        return self._column(3)
+
     def figures(self) -> dict[str, Any]:
-        """Percentiles (p50, p99, max) of lateness, jitter and state age [ms], for reports."""
+        """Percentiles (p50, p99, max) of lateness, jitter, state age and time to act [ms]."""
 
         def stats(values: np.ndarray) -> dict[str, float | None]:
             values = values[np.isfinite(values)]
@@ -216,6 +241,7 @@ class TimingLog:
             "lateness": stats(self.lateness()),
             "jitter": stats(self.jitter()),
             "state_age": stats(self.state_age()),
+            "time_to_act": stats(self.time_to_act()),
         }
 
     def summary(self) -> str:
@@ -405,6 +431,13 @@ class GuidanceService:
         self.resends = 0
         self.link: Any = link.open(self.options.heartbeat_timeout)
         self.peer = peer_binding(self.link)  # None on serial and tcp links
+        # Real time: the vehicle's clock (TIMESYNC), the tick's phase against the state stream,
+        # and the state rate asked for with MAV_CMD_SET_MESSAGE_INTERVAL (one state per tick).
+        self.clock = ClockSync()
+        self.phase = PhaseLock()
+        self._interval_pending = not self.options.lockstep
+        self._interval_tries = 0
+        self._next_interval = -math.inf
         self._closed = False
         self._target = (link.target_system, link.target_component)
         self._period = config.period  # [s]
@@ -486,6 +519,10 @@ class GuidanceService:
         t = min(self._next_heartbeat, self._next_status)
         if self._arm_pending and self.node.vehicle_connected:
             t = min(t, self._next_arm)
+        if self.node.vehicle_connected and not self.options.lockstep:
+            t = min(t, self.clock.next_wakeup())
+            if self._interval_pending:
+                t = min(t, self._next_interval)
         if self.node.vehicle_connected:
             t = min(t, self._last_vehicle_heartbeat + self.options.heartbeat_timeout)
         return t
@@ -525,13 +562,13 @@ class GuidanceService:
                 msg = self.link.recv_msg()
             except OSError as exc:
                 self._reports.add("receive error", exc)
-                return n
+                break
             except Exception as exc:  # a parser failure must not stop control
                 self._reports.add("receive failure", repr(exc))
                 self.node.on_rejected()
-                return n
+                break
             if msg is None:
-                return n
+                break
             n += 1
             try:
                 self._handle(msg, time.monotonic())
@@ -588,6 +625,8 @@ class GuidanceService:
             self._on_heartbeat(msg, now)
         elif kind == "COMMAND_ACK":
             self._on_command_ack(msg)
+        elif kind == "TIMESYNC":
+            self._on_timesync(msg, now)
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
         armed = bool(msg.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -602,14 +641,34 @@ class GuidanceService:
         if armed:
             self._arm_pending = False
 
+    def _on_timesync(self, msg: Any, now: float) -> None:
+        """An answer to our TIMESYNC (``tc1`` the vehicle's time), or the vehicle's own
+        request (``tc1 == 0``), which we answer with our clock as the protocol asks."""
+        if msg.tc1 != 0:
+            self.clock.receive(msg.tc1, msg.ts1, now)
+        else:
+            self._send(self.link.mav.timesync_encode(round(now * 1e9), msg.ts1), "timesync")
+
     def _on_command_ack(self, msg: Any) -> None:
-        if msg.command != dialect.MAV_CMD_COMPONENT_ARM_DISARM or not self._arm_pending:
-            return
         target = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
         if target[0] not in (0, self.settings.own_system) or target[1] not in (
             0,
             self.settings.component_id,
         ):
+            return
+        if msg.command == dialect.MAV_CMD_SET_MESSAGE_INTERVAL and self._interval_pending:
+            self._interval_pending = False
+            if msg.result == dialect.MAV_RESULT_ACCEPTED:
+                self._log(f"guidance: vehicle streams ODOMETRY at {self.config.rate:g} Hz")
+            else:
+                entry = dialect.enums["MAV_RESULT"].get(msg.result)
+                name = entry.name if entry is not None else str(msg.result)
+                self._reports.add(
+                    f"state rate request {name}",
+                    f"ODOMETRY at {self.config.rate:g} Hz refused; using the vehicle's own rate",
+                )
+            return
+        if msg.command != dialect.MAV_CMD_COMPONENT_ARM_DISARM or not self._arm_pending:
             return
         if msg.result == dialect.MAV_RESULT_ACCEPTED:
             self._arm_pending = False
@@ -646,6 +705,7 @@ class GuidanceService:
         elif self.node.on_state(state, now):
             self._latest_receipt = now
             self._latest_time = state.time_s
+            self._start += self.phase.on_arrival(now, self._start, self._period)
 
     def _vehicle_restarted(self, time_s: float, latest: float) -> None:
         """The vehicle's clock went back: a new vehicle process. Follow its clock and, if we
@@ -656,6 +716,7 @@ class GuidanceService:
             + ("; arming it again" if self.options.arm else "")
         )
         self.node.on_vehicle_restart()
+        self.clock.reset()
         self._latest_time = None
         self._backstep = (0, -math.inf, math.nan)
         self._answer = None
@@ -696,6 +757,7 @@ class GuidanceService:
             state_age=wake - self._latest_receipt,
             missed=0,
             overruns=self.node.overruns,
+            time_to_act=0.0,  # the vehicle steps on this setpoint from this state's time
         )
         self._answer = self._emit(out, state.time_s, timing, prev_mode)
         self._answer_sent = time.monotonic()
@@ -716,7 +778,13 @@ class GuidanceService:
         jitter = now - self._last_wake - self._period
         self._last_wake = now
         prev_mode = self.node.mode
-        out = self.node.tick(now)
+        sampled_at, act_at = self._sample_and_act_times(now)
+        if math.isnan(sampled_at):
+            out = self.node.tick(now)
+            state_age = self.node.state_age(now)  # from receipt: the best we know unsynced
+        else:
+            out = self.node.tick(now, sampled_at=sampled_at, act_at=act_at)
+            state_age = now - sampled_at
         if out is None:
             return
         timing = TickTiming(
@@ -724,11 +792,19 @@ class GuidanceService:
             deadline=deadline,
             lateness=lateness,
             jitter=jitter,
-            state_age=self.node.state_age(now),
+            state_age=state_age,
             missed=missed,
             overruns=self.node.overruns,
+            time_to_act=act_at - now,
         )
         self._emit(out, now, timing, prev_mode)
+
+    def _sample_and_act_times(self, now: float) -> tuple[float, float]:
+        """On our clock [s]: when the latest state was sampled, and when a setpoint sent now
+        will act (it acts on arrival); NaN until the clocks are synced (TIMESYNC)."""
+        if self._latest_time is None or not self.clock.synced:
+            return math.nan, math.nan
+        return self.clock.to_local(self._latest_time), now + self.clock.one_way
 
     # Outgoing -------------------------------------------------------------------------------
 
@@ -800,6 +876,12 @@ class GuidanceService:
         if self._arm_pending and self.node.vehicle_connected and now >= self._next_arm:
             self._next_arm = now + ARM_RETRY_PERIOD
             self._send_arm()
+        if self.node.vehicle_connected and not self.options.lockstep:
+            ts1 = self.clock.poll(now)
+            if ts1 is not None:
+                self._send(self.link.mav.timesync_encode(0, ts1), "timesync")
+            if self._interval_pending and now >= self._next_interval:
+                self._request_state_rate(now)
         if self.options.status_rate > 0.0 and now >= self._next_status:
             self._next_status = now + 1.0 / self.options.status_rate
             self._send_status(self._node_now(now))
@@ -816,6 +898,33 @@ class GuidanceService:
             dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, system_status
         )
         self._send(msg, "heartbeat")
+
+    def _request_state_rate(self, now: float) -> None:
+        """Ask for ODOMETRY at the control rate (MAV_CMD_SET_MESSAGE_INTERVAL), so that one
+        state comes per tick and the phase lock can put the tick just after it."""
+        if self._interval_tries >= INTERVAL_TRIES:
+            self._interval_pending = False
+            self._reports.add(
+                "state rate request unanswered",
+                f"no COMMAND_ACK after {INTERVAL_TRIES} tries; using the vehicle's own rate",
+            )
+            return
+        self._next_interval = now + INTERVAL_RETRY_PERIOD
+        msg = self.link.mav.command_long_encode(
+            self._target[0],
+            self._target[1],
+            dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+            min(self._interval_tries, 255),  # confirmation: 0 first, then retransmissions
+            float(dialect.MAVLINK_MSG_ID_ODOMETRY),
+            1e6 * self._period,  # param2: interval [us]
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        self._interval_tries += 1
+        self._send(msg, "state rate request")
 
     def _send_arm(self) -> None:
         confirmation = min(self._arm_attempts, 255)  # 0 first, incremented on retransmission
@@ -837,6 +946,13 @@ class GuidanceService:
 
     def _send_status(self, now: float) -> None:
         status = self.node.status(now)
+        if not self.options.lockstep and self.clock.synced and self._latest_time is not None:
+            status = dataclasses.replace(
+                status,
+                state_age=max(0.0, now - self.clock.to_local(self._latest_time)),
+                time_to_act=self.clock.one_way,
+                clock_offset=self.clock.offset,
+            )
         if self.peer is not None:
             status = dataclasses.replace(
                 status,
@@ -954,6 +1070,8 @@ def main(
             "rejected_signature": node.rejected_signature,
             "signing": signature_counts(service.link),
             "peer": None if service.peer is None else service.peer.figures(),
+            "timesync": dataclasses.asdict(service.clock.figures()),
+            "phase_error_ms": service.phase.error * MS_PER_S,
             "failsafe_events": node.failsafe_events,
             "setpoints": node.seq,
             "resends": service.resends,

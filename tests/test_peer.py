@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import select
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -31,9 +32,13 @@ from protocol.mavlink import (
     open_link,
     peer_binding,
 )
-from protocol.peer import Admission, DropReason, PeerBinding, PeerRule
+from protocol.peer import Admission, DropReason, PeerBinding, PeerRule, format_address
 from protocol.signing import enable_signing, new_signed_mav
-from protocol.types import VesselState
+from protocol.types import GuidanceStatus, VesselState
+from service.config import load_guidance
+from service.runtime import GuidanceService, LinkSettings, ServiceOptions
+from service.telemetry.schema import status_sample
+from tests.conftest import PAPER
 
 VEHICLE = (1, 1)  # (system, component)
 SERVICE = (1, 191)
@@ -379,3 +384,53 @@ def test_tcpin_holds_back_an_unproven_connection_and_closes_it_after_the_timeout
             vehicle.close()
     finally:
         link.close()
+
+
+def test_the_service_logs_announces_and_reports_its_peer() -> None:
+    """The service listening (udpin): the vehicle's HEARTBEAT makes it the peer; the change is
+    logged, announced to the vehicle in a STATUSTEXT, and carried by the status that the zenoh
+    publisher sends (``peer``, ``peer_changes``, ``peer_dropped``); a stranger after it is
+    logged once and counted."""
+    lines: list[str] = []
+    statuses: list[GuidanceStatus] = []
+    service = GuidanceService(
+        load_guidance(PAPER),
+        LinkSettings("udpin:127.0.0.1:0"),
+        ServiceOptions(arm=False, status_rate=20.0),
+        log=lines.append,
+    )
+    service.on_status.append(statuses.append)
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    stranger = Stranger()
+    stranger_at = format_address(stranger_address(stranger))
+    texts: list[str] = []
+    try:
+        thread.start()
+        port = bound_address(service.link)[1]
+        with _vehicle(port) as vehicle:
+            end = time.monotonic() + 3.0
+            while not (statuses and statuses[-1].peer_dropped >= 3):
+                assert time.monotonic() < end, f"no peer in the status: {statuses[-1:]}"
+                _beat(vehicle)
+                stranger.send(_heartbeat(VEHICLE), ("127.0.0.1", port))
+                texts += [m.text for m in _drain(vehicle, 0.05) if m.get_type() == "STATUSTEXT"]
+            me = f"127.0.0.1:{bound_address_of(vehicle)[1]}"
+    finally:
+        stop.set()
+        thread.join(5.0)
+        service.close()
+        received = stranger.count()
+        stranger.close()
+    status = statuses[-1]
+    assert (status.peer, status.peer_changes) == (me, 1)
+    sample = status_sample(status)
+    assert (sample["peer"], sample["peer_changes"]) == (me, 1)
+    assert sample["peer_dropped"] == status.peer_dropped >= 3
+    assert f"guidance: MAVLink peer is {me} (a HEARTBEAT from system 1, component 1)" in lines
+    assert [line for line in lines if "not the peer are dropped" in line] == [
+        "guidance: MAVLink datagrams from an address that is not the peer are dropped (first "
+        f"from {stranger_at}; further ones counted)"
+    ]
+    assert any(text.startswith("guidance: MAVLink peer is") for text in texts), texts
+    assert received == 0

@@ -190,7 +190,14 @@ class Vehicle:
         with self._lock:
             self.received.append(Received(now, msg))
         kind = msg.get_type()
-        if kind == "COMMAND_LONG" and msg.command == dialect.MAV_CMD_COMPONENT_ARM_DISARM:
+        if kind == "COMMAND_LONG" and msg.command == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.send(  # the state rate the service asks for: granted, as an autopilot does
+                self.link.mav.command_ack_encode(
+                    msg.command, dialect.MAV_RESULT_ACCEPTED, 0, 0,
+                    msg.get_srcSystem(), msg.get_srcComponent(),
+                )
+            )  # fmt: skip
+        elif kind == "COMMAND_LONG" and msg.command == dialect.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self.ack_results.pop(0) if len(self.ack_results) > 1 else self.ack_results[0]
             if result == dialect.MAV_RESULT_ACCEPTED:
                 self.armed = msg.param1 == 1.0
@@ -266,6 +273,15 @@ def serving(
         assert not thread.is_alive()
 
 
+def arm_commands(vehicle: Vehicle) -> list[Received]:
+    """The ARM/DISARM COMMAND_LONGs the vehicle received (not the state rate request)."""
+    return [
+        r
+        for r in vehicle.messages("COMMAND_LONG")
+        if r.msg.command == dialect.MAV_CMD_COMPONENT_ARM_DISARM
+    ]
+
+
 def tracking_setpoints(vehicle: Vehicle) -> list[tuple[float, ForceSetpoint, Any]]:
     return [s for s in vehicle.setpoints() if not s[1].failsafe]
 
@@ -294,14 +310,14 @@ def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
         )
         assert (msg.get_srcSystem(), msg.get_srcComponent()) == (1, SERVICE_COMPONENT)
         time.sleep(0.4)  # states flow, but no vehicle heartbeat: nothing may happen
-        assert vehicle.messages("COMMAND_LONG") == []
+        assert vehicle.messages("COMMAND_LONG") == []  # no arming, no state rate request
         assert vehicle.setpoints() == []
         assert service.node.mode == GuidanceMode.WAITING_FOR_VEHICLE
 
         vehicle.heartbeats = True
-        commands = wait_until(lambda: len(vehicle.messages("COMMAND_LONG")) >= 2, 2.0)
+        commands = wait_until(lambda: len(arm_commands(vehicle)) >= 2, 2.0)
         assert commands, "the ARM command was not retried after DENIED"
-        first, second = vehicle.messages("COMMAND_LONG")[:2]
+        first, second = arm_commands(vehicle)[:2]
         for r in (first, second):
             assert r.msg.command == dialect.MAV_CMD_COMPONENT_ARM_DISARM
             assert r.msg.param1 == 1.0
@@ -312,7 +328,8 @@ def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
         assert wait_until(lambda: len(tracking_setpoints(vehicle)) > 5, 2.0)
         n_commands = len(vehicle.messages("COMMAND_LONG"))
         time.sleep(0.6)
-        assert len(vehicle.messages("COMMAND_LONG")) == n_commands  # acknowledged: no more
+        # Arming and the state rate request are both acknowledged: no more commands.
+        assert len(vehicle.messages("COMMAND_LONG")) == n_commands
     assert sum("DENIED" in line for line in lines) == 1, lines
     assert any("accepted" in line for line in lines)
 
@@ -322,7 +339,7 @@ def test_no_arm_option_sends_no_command(config, vehicles):
     vehicle = vehicles(streaming=True)
     with serving(config, vehicle, arm=False) as (service, _):
         assert wait_until(lambda: len(vehicle.setpoints()) > 20, 3.0)
-        assert vehicle.messages("COMMAND_LONG") == []
+        assert arm_commands(vehicle) == []
         assert not service.node.vehicle_armed
         # A disarmed vehicle applies no force, so the service commands none.
         assert all(sp.surge == sp.sway == sp.yaw == 0.0 for _, sp, _ in vehicle.setpoints())
@@ -356,7 +373,17 @@ def test_setpoints_at_the_configured_rate_with_context(config, vehicles):
         ref = config.reference(t_ref)
         assert ref.pos[0] == pytest.approx(ctx.ref_x, abs=1e-5)
         assert ref.pos[1] == pytest.approx(ctx.ref_y, abs=1e-5)
-        assert all(math.isfinite(b) for b in (ctx.bhat_surge, ctx.bhat_sway, ctx.bhat_yaw))
+        # ... and the force is eq. 26 (independent matrix form, paper gains typed in) at the
+        # state the vehicle sent, that reference and the estimate the context carries.
+        b_hat = np.array([ctx.bhat_surge, ctx.bhat_sway, ctx.bhat_yaw])
+        sent = decode_odometry(encode_odometry(new_mav(1, 1), vehicle.state(sp.state_time_s)))
+        iref = ind.Reference(np.array(ref.pos), np.array(ref.vel), np.array(ref.acc))
+        expected = ind.law(
+            ind.PAPER_C1, ind.PAPER_C2, np.array([sent.x, sent.y, sent.psi]),
+            np.array([sent.u, sent.v, sent.r]), iref, b_hat,
+        )  # fmt: skip
+        got = (sp.surge, sp.sway, sp.yaw)
+        assert got == pytest.approx(tuple(expected), rel=1e-4, abs=1e-3), "tau is not eq. 26"
     assert any(s.mode == GuidanceMode.TRACKING for s in statuses)
     # Hooks see every tick; lateness is measured against the deadline.
     assert len(timings) >= len(window)
@@ -500,10 +527,13 @@ def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles)
     # No burst: after the late tick the next one waits for a future deadline.
     after = [t.wake for t in timings[20:50]]
     assert all(b - a > 0.2 * period for a, b in itertools.pairwise(after))
-    # No drift: every deadline stays on the grid start + k T.
-    for t in timings:
-        k = (t.deadline - timings[0].deadline) / period
-        assert abs(k - round(k)) < 1e-6
+    # No drift: deadlines stay on the grid start + k T, which only the phase lock moves, by at
+    # most its step per state arrival (two arrivals per tick at the vehicle's 200 Hz): a late
+    # tick does not push the schedule back.
+    nudge = 2 * service.phase.max_step  # [s] per tick, at most
+    for a, b in itertools.pairwise(timings):
+        k = (b.deadline - a.deadline) / period
+        assert abs(k - round(k)) * period <= nudge * max(1, round(k)) + 1e-9
 
 
 # Lockstep -------------------------------------------------------------------------------------

@@ -55,8 +55,11 @@ field             unit    meaning
 ``failsafe``      bool    the setpoint is a zero-force failsafe
 ``saturated``     bool    the law asked for more than the actuator limits
 ``overruns``      \\-      control deadlines missed since start
-``state_age``     s       age of the state when the tick used it
+``state_age``     s       age of the state when the tick used it: since the vehicle sampled it
+                          once TIMESYNC has synced the clocks (real time), else since receipt
 ``lateness``      s       how late the tick ran after its deadline
+``time_to_act``   s       from the tick to the moment its force acts on the vehicle (half the
+                          TIMESYNC round trip; 0 in lockstep; null before the clocks are synced)
 ================= ======= =====================================================================
 
 ``vessel/<sysid>/guidance/status``
@@ -73,7 +76,8 @@ field                 unit   meaning
 ``vehicle_connected`` bool   MAVLink link health: the vehicle's HEARTBEAT is current
 ``state_valid``       bool   the latest state is valid and fresh
 ``saturated``         bool   the latest setpoint was clipped
-``state_age``         s      age of the latest state (null before the first)
+``state_age``         s      age of the latest state (null before the first; since sampling once
+                             the clocks are synced)
 ``overruns``          \\-     control deadlines missed since start
 ``ticks``             \\-     control ticks since start
 ``rejected``          \\-     MAVLink messages rejected since start
@@ -88,7 +92,9 @@ field                 unit   meaning
 Then ``peer`` (the MAVLink peer's ``host:port``, null before one has proven itself or on a
 serial link; a change is published at once), ``peer_changes`` [-] (times it was set or
 replaced) and ``peer_dropped`` [-] (datagrams and messages the peer rule dropped: strangers and
-senders that have not proven themselves; see `protocol.peer`).
+senders that have not proven themselves; see `protocol.peer`), ``time_to_act`` [s] (half the
+TIMESYNC round trip) and ``clock_offset`` [s] (the vehicle's clock minus the service's; both null
+until TIMESYNC has answered).
 
 ``vessel/<sysid>/sim/state`` and ``vessel/<sysid>/sim/disturbance``
 -------------------------------------------------------------------
@@ -143,7 +149,7 @@ TELEMETRY_FIELDS: tuple[tuple[str, str], ...] = (
     ("tau_surge", "N"), ("tau_sway", "N"), ("tau_yaw", "N m"),
     ("bhat_surge", "N"), ("bhat_sway", "N"), ("bhat_yaw", "N m"),
     ("failsafe", "bool"), ("saturated", "bool"),
-    ("overruns", "-"), ("state_age", "s"), ("lateness", "s"),
+    ("overruns", "-"), ("state_age", "s"), ("lateness", "s"), ("time_to_act", "s"),
 )  # fmt: skip
 """``(name, unit)`` of each field of a guidance telemetry sample, in order."""
 
@@ -153,6 +159,7 @@ STATUS_FIELDS: tuple[tuple[str, str], ...] = (
     ("state_valid", "bool"), ("saturated", "bool"),
     ("state_age", "s"), ("overruns", "-"), ("ticks", "-"), ("rejected", "-"),
     ("rejected_signature", "-"), ("peer", "-"), ("peer_changes", "-"), ("peer_dropped", "-"),
+    ("time_to_act", "s"), ("clock_offset", "s"),
     ("telemetry_sent", "-"), ("telemetry_dropped", "-"), ("telemetry_unsent", "-"),
     ("zenoh_peers", "-"),
 )  # fmt: skip
@@ -215,6 +222,7 @@ class _Timing(Protocol):
     lateness: float
     state_age: float
     overruns: int
+    time_to_act: float
 
 
 def tick_sample(
@@ -225,6 +233,7 @@ def tick_sample(
     state_age: float = _NAN,
     overruns: int = 0,
     tau_applied: Sequence[float] | None = None,
+    time_to_act: float = _NAN,
 ) -> dict[str, Any]:
     """The telemetry sample of one tick (without ``seq``, which the publisher adds).
 
@@ -240,6 +249,8 @@ def tick_sample(
         Deadlines missed since start.
     tau_applied : (3,), optional
         Force the vehicle applied [N, N, N m], where known.
+    time_to_act : float
+        From the tick to the moment its force acts on the vehicle [s] (NaN: unknown).
     """
     st = out.state
     sp = out.setpoint
@@ -277,6 +288,7 @@ def tick_sample(
     s["overruns"] = overruns
     s["state_age"] = _opt(state_age)
     s["lateness"] = _opt(lateness)
+    s["time_to_act"] = _opt(time_to_act)
     return s
 
 
@@ -288,6 +300,7 @@ def tick_sample_from_timing(out: TickOutput, now: float, timing: _Timing) -> dic
         lateness=timing.lateness,
         state_age=timing.state_age,
         overruns=timing.overruns,
+        time_to_act=timing.time_to_act,
     )
 
 
@@ -310,6 +323,8 @@ def status_sample(status: GuidanceStatus) -> dict[str, Any]:
         "peer": status.peer,
         "peer_changes": status.peer_changes,
         "peer_dropped": status.peer_dropped,
+        "time_to_act": _opt(status.time_to_act),
+        "clock_offset": _opt(status.clock_offset),
     }
 
 

@@ -1,0 +1,90 @@
+"""The real-time SITL through the project's relay with 50 ms each way: time alignment (TIMESYNC)
+and prediction keep it tracking (issue 11).
+
+Before prediction, every cell of the fault study at 50 ms each way diverged to tens of metres:
+the state is 5 periods old at use and the force acts 5 periods after the tick, far past the
+3-period limit of the linearised loop. Here the service syncs to the vehicle's clock, asks for
+one state per tick, and predicts the state to the moment its force acts.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from plant_sim.relay import Impairments, RelayConfig
+from plant_sim.scenario import load_scenario
+from plant_sim.sitl import run_sitl
+from service.model import rotation
+from service.timeseries import Timeseries
+from tests.conftest import CYBERSHIP2, PAPER
+
+DELAY = 0.05  # [s] each way
+RUN = 30.0  # [s] on the wall clock
+STEADY_FROM = 10.0  # [s] the transient of a near-converged start is over by then
+# [m] position RMS bound: the undelayed loop holds ~6 mm on this scenario; the study's target
+# with prediction at 50 ms each way is within 2x of that in process. On the wall clock the
+# relay's scheduling and the TIMESYNC estimate's error (half the path asymmetry, ~1 ms here)
+# add a little; 2 cm still tells tracking (mm) from divergence (m) by three orders.
+RMS_BOUND = 0.02
+
+
+def _near_converged(tmp_path: Path) -> Path:
+    """The paper's scenario, started on the reference at its velocity with the observer at
+    b(0), so that 30 s show the steady loop rather than the 60 s transient."""
+    doc = yaml.safe_load(PAPER.read_text())
+    doc["vessel"] = str(CYBERSHIP2)
+    doc["simulation"]["duration"] = RUN
+    doc["simulation"]["steady_window"] = [STEADY_FROM, RUN]
+    path = tmp_path / "delay.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    paper = load_scenario(path)
+    ref = paper.guidance.reference(0.0)
+    doc["simulation"]["initial_state"] = {
+        "eta": [float(v) for v in ref.pos],
+        "nu": [float(v) for v in rotation(ref.pos[2]).T @ np.asarray(ref.vel)],
+    }
+    doc["guidance"]["initial_b_hat"] = [float(v) for v in paper.disturbance()(0.0)]
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.mark.slow
+def test_realtime_sitl_through_50_ms_each_way_tracks_with_prediction(tmp_path: Path) -> None:
+    path = _near_converged(tmp_path)
+    scenario = replace(load_scenario(path), path=path)
+    out = tmp_path / "out"
+    svc, veh = out / "service_stats.json", out / "vehicle_stats.json"
+    summary, _ = run_sitl(
+        scenario,
+        out,
+        realtime=True,
+        relay=RelayConfig.symmetric(Impairments(delay=DELAY), seed=1),
+        extra_service=["--no-telemetry", "--stats", str(svc)],
+        extra_vehicle=["--no-telemetry", "--stats", str(veh)],
+        timeout=RUN + 60.0,
+    )
+    s, v = json.loads(svc.read_text()), json.loads(veh.read_text())
+    ts = Timeseries.read_csv(out / "timeseries.csv")
+    steady = ts["t"] >= STEADY_FROM
+    e = np.hypot(ts["x"] - ts["x_d"], ts["y"] - ts["y_d"])[steady]
+    rms = float(np.sqrt(np.mean(e**2)))
+    print(
+        f"\n50 ms each way: steady RMS {rms * 1e3:.2f} mm, max {e.max() * 1e3:.2f} mm; "
+        f"state age p50 {s['state_age']['p50_ms']:.1f} ms, time to act p50 "
+        f"{s['time_to_act']['p50_ms']:.1f} ms; timesync {s['timesync']}; "
+        f"failsafes {s['failsafe_events']}, vehicle timeouts {v['timeouts']}"
+    )
+    # The service saw the delay: the state is at least the 50 ms path old at use, and its
+    # force acts half the 100 ms round trip after the tick (relay jitter 0, so within 5 ms).
+    assert s["timesync"]["synced"]
+    assert s["state_age"]["p50_ms"] >= 50.0
+    assert s["time_to_act"]["p50_ms"] == pytest.approx(50.0, abs=5.0)
+    assert s["failsafe_events"] == 0 and v["timeouts"] == 0
+    assert rms < RMS_BOUND, f"steady position RMS {rms:.4f} m through 50 ms each way"
+    assert summary["steady_rms"]["position_m"] < RMS_BOUND

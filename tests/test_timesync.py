@@ -1,0 +1,213 @@
+"""The vehicle's clock (TIMESYNC) and the tick's phase lock (`service.timesync`).
+
+Sans-IO on a fake clock first: the offset and the one-way delay from round trips with known
+delays, replays ignored, the schedule pulled just after the state's arrival. Then real sockets:
+the SITL vehicle answers TIMESYNC with the clock it stamps ODOMETRY with, and honours
+MAV_CMD_SET_MESSAGE_INTERVAL; the service answers a vehicle's TIMESYNC request.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import random
+import select
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from plant_sim.serve import ServeSettings, VehicleServer
+from protocol.mavlink import GUIDANCE_COMPONENT, bound_address, dialect, open_link
+from service.config import load_guidance
+from service.runtime import GuidanceService, LinkSettings
+from service.timesync import NS_PER_S, ClockSync, PhaseLock
+from tests.conftest import PAPER
+
+OFFSET = 1234.5678  # [s] the vehicle's clock minus ours in the fake-clock tests
+
+
+def _round_trip(sync: ClockSync, now: float, up: float, down: float) -> float:
+    """One request at ``now`` (or when the next is due) answered over ``up`` and ``down`` [s];
+    returns the answer time."""
+    now = max(now, sync.next_wakeup())
+    ts1 = sync.poll(now)
+    assert ts1 is not None
+    tc1 = round((now + up + OFFSET) * NS_PER_S)  # the vehicle reads its clock on receipt
+    assert sync.receive(tc1, ts1, now + up + down)
+    return now + up + down
+
+
+def test_symmetric_delays_give_the_offset_and_half_the_round_trip() -> None:
+    sync = ClockSync()
+    assert not sync.synced and math.isnan(sync.offset) and math.isnan(sync.one_way)
+    now = 10.0
+    for _ in range(12):
+        now = _round_trip(sync, now, 0.05, 0.05) + 0.2
+    assert sync.synced
+    assert sync.offset == pytest.approx(OFFSET, abs=1e-9)  # ns rounding of tc1 and ts1
+    assert sync.one_way == pytest.approx(0.05, abs=1e-9)
+    assert sync.to_local(OFFSET + 42.0) == pytest.approx(42.0, abs=1e-9)
+
+
+def test_queueing_jitter_is_filtered_by_the_least_delayed_sample() -> None:
+    """Jitter adds to the delay, never subtracts: the least-delayed round trip of the window
+    carries the smallest asymmetry, so the offset is within half the jitter of the truth even
+    when the median round trip is far from the minimum."""
+    rng = random.Random(3)
+    sync = ClockSync()
+    now = 0.0
+    for _ in range(40):
+        up, down = 0.01 + rng.uniform(0, 0.01), 0.01 + rng.uniform(0, 0.01)
+        now = _round_trip(sync, now, up, down) + 0.1
+    assert abs(sync.offset - OFFSET) < 0.005  # at most half the 10 ms jitter, by construction
+    assert 0.01 < sync.one_way < 0.02
+
+
+def test_an_answer_to_no_request_of_ours_is_ignored() -> None:
+    sync = ClockSync()
+    ts1 = sync.poll(1.0)
+    assert ts1 is not None
+    assert not sync.receive(round(OFFSET * NS_PER_S), ts1 + 1, 1.1), "an unknown ts1 was used"
+    assert not sync.receive(round(OFFSET * NS_PER_S), ts1, 3.5), "an answer 2.5 s late was used"
+    assert not sync.receive(0, ts1, 1.1), "tc1 = 0 is a request, not an answer"
+    assert sync.ignored == 3 and not sync.synced
+    assert sync.receive(round((1.05 + OFFSET) * NS_PER_S), ts1, 1.1)
+    assert not sync.receive(round((1.05 + OFFSET) * NS_PER_S), ts1, 1.2), "a replay was used"
+
+
+def test_requests_come_fast_at_first_then_once_a_second_and_again_after_a_reset() -> None:
+    sync = ClockSync()
+    grid = [t / 100 + 0.005 for t in range(300)]  # polled every 10 ms, between due times
+    times = [t for t in grid if sync.poll(t) is not None]
+    assert len(times) == 12
+    fast = [b - a for a, b in itertools.pairwise(times[:11])]  # each of the first 10 ...
+    slow = [b - a for a, b in itertools.pairwise(times[10:])]  # ... is followed after 0.1 s
+    assert all(0.099 < d < 0.111 for d in fast), fast  # 0.1 s, to the next 10 ms poll
+    assert all(0.999 < d < 1.011 for d in slow), slow
+    sync.reset()
+    assert sync.poll(3.001) is not None and sync.next_wakeup() == pytest.approx(3.101)
+
+
+def test_the_phase_lock_puts_the_tick_just_after_the_arrival_at_a_fixed_rate() -> None:
+    period = 0.01  # [s] ticks
+    lock = PhaseLock(lead=4e-4, gain=0.2, max_step=2e-4)
+    origin = 0.0037  # ticks at 3.7 ms + k 10 ms; states arrive at 0.0 + k 10 ms (+ jitter)
+    rng = random.Random(1)
+    for k in range(300):
+        origin += lock.on_arrival(k * period + rng.uniform(0, 1e-4), origin, period)
+    phase = origin % period
+    assert phase == pytest.approx(4e-4 + 5e-5, abs=1e-4), "not 0.4 ms after the mean arrival"
+    # A stream twice as fast: the tick locks just after one of the states.
+    lock2 = PhaseLock()
+    origin = 0.0037
+    for k in range(600):
+        origin += lock2.on_arrival(k * 0.005, origin, period)
+    assert origin % 0.005 == pytest.approx(4e-4, abs=5e-5)
+
+
+def test_the_phase_lock_leaves_an_irregular_stream_alone() -> None:
+    lock = PhaseLock()
+    shifts = [lock.on_arrival(k * 0.007, 0.0, 0.01) for k in range(50)]  # 7 ms: no fraction
+    assert shifts == [0.0] * 50
+
+
+# Real sockets ------------------------------------------------------------------------------
+
+
+def _wait_for(link: Any, kind: str, timeout: float = 3.0) -> Any:
+    end = time.monotonic() + timeout
+    while (remaining := end - time.monotonic()) > 0:
+        select.select([link.fd], [], [], remaining)
+        while (msg := link.recv_msg()) is not None:
+            if msg.get_type() == kind:
+                return msg
+    raise AssertionError(f"no {kind} within {timeout} s")
+
+
+def test_the_sitl_vehicle_answers_timesync_and_honours_the_state_interval(paper) -> None:
+    server = VehicleServer(paper, ServeSettings("udpin:127.0.0.1:0", duration=30.0))
+    host, port = bound_address(server.link)
+    stop = threading.Event()
+    thread = threading.Thread(target=server.run, args=(stop,), daemon=True)
+    guidance = open_link(f"udpout:{host}:{port}", source_system=1, source_component=191)
+    try:
+        thread.start()
+        guidance.mav.heartbeat_send(
+            dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0
+        )
+        first = _wait_for(guidance, "ODOMETRY")
+        t1 = time.monotonic()
+        guidance.mav.timesync_send(0, 777)
+        answer = _wait_for(guidance, "TIMESYNC")
+        t3 = time.monotonic()
+        assert answer.ts1 == 777
+        # tc1 is the clock ODOMETRY is stamped with: between the first state and the next.
+        later = _wait_for(guidance, "ODOMETRY")
+        assert first.time_usec * 1000 <= answer.tc1 <= later.time_usec * 1000 + (t3 - t1) * 1e9
+        guidance.mav.command_long_send(
+            1, 1, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+            float(dialect.MAVLINK_MSG_ID_ODOMETRY), 20_000.0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+        ack = _wait_for(guidance, "COMMAND_ACK")
+        assert (ack.command, ack.result) == (
+            dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+            dialect.MAV_RESULT_ACCEPTED,
+        )
+        stamps = []
+        while len(stamps) < 20:
+            stamps.append(_wait_for(guidance, "ODOMETRY").time_usec)
+        intervals = sorted(b - a for a, b in itertools.pairwise(stamps[5:]))
+        assert intervals[len(intervals) // 2] == pytest.approx(20_000, abs=1_000)
+        guidance.mav.command_long_send(
+            1, 1, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+            float(dialect.MAVLINK_MSG_ID_ODOMETRY), -1.0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+        assert _wait_for(guidance, "COMMAND_ACK").result == dialect.MAV_RESULT_DENIED
+    finally:
+        stop.set()
+        thread.join(5.0)
+        guidance.close()
+    assert not thread.is_alive()
+
+
+def test_the_service_answers_a_vehicles_timesync_request() -> None:
+    vehicle = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1)
+    host, port = bound_address(vehicle)
+    service = GuidanceService(
+        load_guidance(PAPER), LinkSettings(f"udpout:{host}:{port}"), log=lambda line: None
+    )
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    try:
+        thread.start()
+        hb = _wait_for(vehicle, "HEARTBEAT")  # makes the service the vehicle link's peer
+        assert hb.get_srcComponent() == GUIDANCE_COMPONENT
+        vehicle.mav.heartbeat_send(
+            dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, 0, 0, 0
+        )
+        before = time.monotonic()
+        vehicle.mav.timesync_send(0, 4242)
+        while True:
+            msg = _wait_for(vehicle, "TIMESYNC")
+            if msg.tc1 != 0:
+                break
+            # The service's own request, once it saw the vehicle: answer it as ArduPilot does.
+            vehicle.mav.timesync_send(round(time.monotonic() * 1e9), msg.ts1)
+        after = time.monotonic()
+        assert msg.ts1 == 4242
+        assert before * 1e9 <= msg.tc1 <= after * 1e9  # the service's monotonic clock [ns]
+        end = time.monotonic() + 3.0
+        while not service.clock.synced:  # answer its requests with a clock 100 s ahead
+            assert time.monotonic() < end, "the service never synced to the vehicle's answers"
+            select.select([vehicle.fd], [], [], 0.05)
+            while (m := vehicle.recv_msg()) is not None:
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    vehicle.mav.timesync_send(round((time.monotonic() + 100.0) * 1e9), m.ts1)
+        assert service.clock.offset == pytest.approx(100.0, abs=0.005)
+    finally:
+        stop.set()
+        thread.join(5.0)
+        service.close()
+        vehicle.close()
