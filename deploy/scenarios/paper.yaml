@@ -19,6 +19,15 @@ guidance:
     semi_axes: [4.0, 2.5]               # [m]
     rate: 0.02                          # [rad/s]
   initial_b_hat: [0.0, 0.0, 0.0]        # observer estimate at the start [N, N, N m]
+  # Delayed link (issue 11): when the runtime knows when a state was sampled and when the
+  # force will act, the law runs on the state predicted to that moment (nominal model, forces
+  # already sent, b_hat held) and the observer on the sample times. On: without it the loop at
+  # 100 Hz is unstable once the state is 30 ms old when its force acts (about 15 ms each way);
+  # with it the linearised loop stays stable up to the clip, with the model right or 20 % off.
+  # Lockstep (no delay) is the same run with it on or off, to the last bit.
+  prediction:
+    enabled: true
+    max_horizon: 0.5                    # [s] longest prediction; longer ones are clipped
   # actuator_limits: {surge: 10.0, sway: 10.0, yaw: 5.0}   # [N, N, N m]; off in the paper
 
 simulation:
