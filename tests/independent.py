@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 from scipy.integrate import solve_ivp
 
 # --- CyberShip II, Skjetne, Smogeli, Fossen (2004), typed in (control.md's table) -------------
@@ -340,3 +341,63 @@ def predict_paper_figures(dt: float = 0.01) -> Figures:
     pos_err = np.hypot(eta_e[:, 0], eta_e[:, 1])
     e = np.column_stack([eta_e[:, 0], eta_e[:, 1], wrap(eta_e[:, 2])])
     return figures_of(t, pos_err, e, tau, bt)
+
+
+def linear_sampled_loop(rate: float, delay: int = 0) -> np.ndarray:
+    """The one-period map of the paper's loop linearised at rest, written out by hand.
+
+    At nu = 0 the Coriolis term is quadratic and the |.| damping terms have zero slope, so the
+    plant is eta_dot = nu, M nu_dot = -D(0) nu + tau. Linearised at rest about a reference at
+    rest, eq. 21 gives chi1 = -C1 eta, chi1_dot = -C1 nu, and eq. 26
+    tau = D(0) nu - M C1 nu - eta - C2 (nu + C1 eta) - b_hat. The observer (eqs. 7-8, sampled
+    with its bracket w = -D(0) nu + tau + K0 M nu held) keeps beta. The plant is discretised
+    with the zero-order hold; the controller sees the state ``delay`` periods old. State:
+    (x_k, x_{k-1}, ..., x_{k-delay}, beta_k), x = (eta, nu).
+    """
+    t = 1.0 / rate
+    m = mass_matrix()
+    m_inv = np.linalg.inv(m)
+    d0 = damping_matrix(np.zeros(3))
+    c1, c2, k0 = PAPER_C1, PAPER_C2, PAPER_K0
+    eye, zero = np.eye(3), np.zeros((3, 3))
+    a = np.block([[zero, eye], [zero, -m_inv @ d0]])
+    b = np.vstack([zero, m_inv])
+    aug = np.zeros((9, 9))
+    aug[:6, :6], aug[:6, 6:] = a * t, b * t
+    e = scipy.linalg.expm(aug)
+    ad, bd = e[:6, :6], e[:6, 6:]
+    # tau = kx x_used + kb beta,  with b_hat = beta + K0 M nu_used
+    kx = np.hstack([-eye - c2 @ c1, d0 - m @ c1 - c2 - k0 @ m])
+    kb = -eye
+    phi = scipy.linalg.expm(-k0 * t)
+    # beta' = phi beta + (phi - I) (-D(0) nu + tau + K0 M nu)
+    wx = np.hstack([zero, -d0 + k0 @ m]) + kx
+    bx, bb = (phi - eye) @ wx, phi + (phi - eye) @ kb
+    n = 6 * (delay + 1) + 3
+    used = slice(6 * delay, 6 * delay + 6)
+    closed = np.zeros((n, n))
+    closed[:6, :6] = ad
+    closed[:6, used] += bd @ kx
+    closed[:6, n - 3 :] = bd @ kb
+    for j in range(1, delay + 1):
+        closed[6 * j : 6 * j + 6, 6 * (j - 1) : 6 * j] = np.eye(6)
+    closed[n - 3 :, used] = bx
+    closed[n - 3 :, n - 3 :] = bb
+    return closed
+
+
+def slowest_stable_rate(delay: int = 0, lo: float = 5.0, hi: float = 500.0) -> float:
+    """The rate [Hz] at which the spectral radius of :func:`linear_sampled_loop` crosses 1
+    (bisection to 1e-4 relative; unstable at ``lo``, stable at ``hi``)."""
+
+    def radius(f: float) -> float:
+        return float(np.max(np.abs(np.linalg.eigvals(linear_sampled_loop(f, delay)))))
+
+    assert radius(lo) > 1.0 > radius(hi)
+    while hi - lo > 1e-4 * hi:
+        mid = 0.5 * (lo + hi)
+        if radius(mid) < 1.0:
+            hi = mid
+        else:
+            lo = mid
+    return hi

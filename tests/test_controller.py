@@ -21,7 +21,7 @@ from service.observer import DisturbanceObserver
 from service.reference import Ellipse, ReferencePoint
 from service.sample_rate import rate_limits, spectral_radius
 from tests import independent as ind
-from tests.conftest import CYBERSHIP2
+from tests.conftest import CYBERSHIP2, examples
 
 DIAG = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -57,7 +57,7 @@ def _model():
 MODEL = _model()
 
 
-@settings(max_examples=200)
+@settings(max_examples=examples(200))
 @given(states, times, st.sampled_from([C1, C1_FULL]))
 def test_chi1_dot_matches_finite_difference(x, t, c1):
     """chi1_dot (analytic, no acceleration needed) against a central difference along the
@@ -76,7 +76,7 @@ def test_chi1_dot_matches_finite_difference(x, t, c1):
     np.testing.assert_allclose(analytic, numeric, rtol=1e-6, atol=1e-8)
 
 
-@settings(max_examples=200)
+@settings(max_examples=examples(200))
 @given(states, forces, forces, forces, st.sampled_from([K0, K0_FULL]))
 def test_observer_identity(x, beta, tau, b, k0):
     """b_hat_dot = K0 (b - b_hat) (eq. 10) with the true acceleration, no acceleration measured."""
@@ -134,7 +134,7 @@ def _v2_and_derivative(x, b_hat, t, c1=C1, k0=K0):
     return v2, v2_dot, eq27
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(states, forces, times, st.sampled_from([C1, C1_FULL]))
 def test_lyapunov_v2_decreases_without_disturbance(x, b_hat, t, c1):
     """With b = 0, dV2/dt equals eq. 27 exactly (the law cancels every other term) and is
@@ -198,18 +198,32 @@ def test_saturation_clips_and_observer_sees_applied_force():
 
 
 def test_rate_limits_of_paper_gains():
-    """control.md: unstable below about 22 Hz (ZOH) and 44 Hz (one sample of delay)."""
+    """The slowest stable rates against tests/independent.py's hand-linearised loop (paper
+    gains and Skjetne's values typed in there; control.md says about 22 Hz and 44 Hz)."""
     lim = rate_limits(MODEL, C1, C2, K0)
-    assert 20.0 < lim.zoh < 24.0
-    assert 42.0 < lim.one_sample_delay < 48.0
+    # The project bisects to 1e-3 and returns the stable end; the reference to 1e-4.
+    for name, got, delay in (("zoh", lim.zoh, 0), ("one_sample_delay", lim.one_sample_delay, 1)):
+        exp = ind.slowest_stable_rate(delay)
+        assert exp * (1 - 2e-4) <= got <= exp * (1 + 1.2e-3), (
+            f"rate limit {name} moved: {got:.4f} Hz, independent {exp:.4f} Hz"
+        )
+    # The spectral radius itself, on both sides of the limits and with older states.
+    for rate in (0.9 * lim.zoh, 1.1 * lim.zoh, 30.0, 100.0, 250.0):
+        for delay in (0, 1, 2, 3):
+            got = spectral_radius(MODEL, C1, C2, K0, rate, delay=delay)
+            exp = float(np.max(np.abs(np.linalg.eigvals(ind.linear_sampled_loop(rate, delay)))))
+            assert got == pytest.approx(exp, rel=1e-7), (
+                f"spectral radius at {rate:.1f} Hz, delay {delay}: {got} vs independent {exp}"
+            )
     assert spectral_radius(MODEL, C1, C2, K0, 0.9 * lim.zoh) > 1.0
     assert spectral_radius(MODEL, C1, C2, K0, 1.1 * lim.zoh) < 1.0
-    assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=1) < 1.0
     # At 100 Hz the loop stands a state two periods old, not three (the fault study's finding).
     assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=2) < 1.0
     assert spectral_radius(MODEL, C1, C2, K0, 100.0, delay=3) > 1.0
     # The default 100 Hz keeps at least 2x over the one-sample-delay limit.
     assert 2.0 * lim.one_sample_delay <= 100.0
+    with pytest.raises(ValueError, match="delay must be a whole number of periods"):
+        spectral_radius(MODEL, C1, C2, K0, 100.0, delay=-1)
 
 
 def test_rate_limit_predicts_divergence_of_the_nonlinear_loop():

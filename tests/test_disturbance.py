@@ -148,3 +148,36 @@ def test_batch_seeds_differ_per_part():
 def test_bad_disturbance_names_the_field(spec, match):
     with pytest.raises(ConfigError, match=match):
         disturbance_from_list(spec, "d", 0.01)
+
+
+def test_gauss_markov_across_blocks():
+    """Knots come in blocks of 2048: the process is continuous across a block boundary (each
+    block starts at the last knot of the one before, with the same one-step statistics), and
+    any earlier block can be asked for again."""
+    dt, n = 0.01, GaussMarkov._BLOCK
+    # A long correlation time: one step moves the process by q = sigma sqrt(1 - a^2), 0.6 %
+    # of sigma, so a block that started anywhere else would show as a jump of ~sigma.
+    g = GaussMarkov((500.0, 500.0, 500.0), (1.0, 1.0, 1.0), seed=21, dt=dt)
+    q = math.sqrt(1.0 - math.exp(-2.0 * dt / 500.0))
+    for boundary in (1, 2, 3):
+        t_b = boundary * n * dt
+        left, at = np.array(g(t_b - 1e-9)), np.array(g(t_b))
+        np.testing.assert_allclose(at, left, atol=1e-6, err_msg=f"jump at block {boundary}")
+        step = np.array(g(t_b + dt)) - math.exp(-dt / 500.0) * at
+        assert np.all(np.abs(step) < 6.0 * q), f"one step after block {boundary}: {step}"
+    # Blocks 4 then 2, then 0: regenerated, the same values.
+    h = GaussMarkov((500.0, 500.0, 500.0), (1.0, 1.0, 1.0), seed=21, dt=dt)
+    late, mid, early = h(4.5 * n * dt), h(2.5 * n * dt), h(0.5 * n * dt)
+    assert (late, mid, early) == (g(4.5 * n * dt), g(2.5 * n * dt), g(0.5 * n * dt))
+
+
+def test_gauss_markov_axes_are_independent():
+    """Each axis draws its own normal numbers: across seeds the first values (and values
+    later on) of two axes are uncorrelated (200 seeds: |r| < 4 / sqrt(200) = 0.28)."""
+    for t in (0.0, 3.0):
+        x = np.array(
+            [GaussMarkov((1.0, 1.0, 1.0), (1.0, 2.0, 3.0), s, 0.01)(t) for s in range(200)]
+        )
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            r = float(np.corrcoef(x[:, i], x[:, j])[0, 1])
+            assert abs(r) < 0.28, f"axes {i} and {j} correlated at t = {t}: r = {r:.3f}"

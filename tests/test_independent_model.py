@@ -35,7 +35,7 @@ from service.model import (
 from service.observer import DisturbanceObserver
 from service.reference import Ellipse, ReferencePoint
 from tests import independent as ind
-from tests.conftest import CYBERSHIP2
+from tests.conftest import CYBERSHIP2, examples
 
 MODEL = load_vessel(CYBERSHIP2)
 RTOL = 1e-12  # rounding: the two forms add the same terms in different orders
@@ -82,22 +82,25 @@ def test_vessel_file_is_skjetne_2004():
         "N_v": ind.N_V, "N_vv": ind.N_AVV, "N_rv": ind.N_ARV,
         "N_r": ind.N_R, "N_vr": ind.N_AVR, "N_rr": ind.N_ARR,
     }  # fmt: skip
+    model = load_vessel(CYBERSHIP2)
     for name, value in expected.items():
-        assert getattr(MODEL, name) == value, f"cybership2.yaml: {name} = {getattr(MODEL, name)}"
+        assert getattr(model, name) == value, f"cybership2.yaml: {name} = {getattr(model, name)}"
 
 
 def test_mass_matrix_and_its_inverse():
-    close(mass_matrix(MODEL), ind.mass_matrix(), "M")
+    model = load_vessel(CYBERSHIP2)  # derived entries are computed on construction
+    close(mass_matrix(model), ind.mass_matrix(), "M")
+    close((model.m11, model.m22, model.m23, model.m33), (25.8, 33.8, 23.8 * 0.046, 2.76), "m_ij")
     inv = np.array(
-        [[MODEL.inv11, 0, 0], [0, MODEL.inv22, MODEL.inv23], [0, MODEL.inv23, MODEL.inv33]]
+        [[model.inv11, 0, 0], [0, model.inv22, model.inv23], [0, model.inv23, model.inv33]]
     )
     close(inv, np.linalg.inv(ind.mass_matrix()), "M^-1")
     # M a, component form
     a = np.array([0.3, -1.2, 2.5])
-    close(mass_times(MODEL, *a), ind.mass_matrix() @ a, "M a")
+    close(mass_times(model, *a), ind.mass_matrix() @ a, "M a")
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(velocities)
 def test_coriolis_matrix_entries(nu):
     """C(nu) entry by entry (not only its skew-symmetry), and C(nu) nu."""
@@ -106,7 +109,7 @@ def test_coriolis_matrix_entries(nu):
     assert np.array(nu) @ expected @ np.array(nu) == pytest.approx(0.0, abs=1e-9)
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(velocities)
 def test_damping_matrix_entries(nu):
     """D(nu) entry by entry at negative and large velocities (the |.| and u^2 terms)."""
@@ -119,7 +122,7 @@ def test_damping_matrix_entries(nu):
     )
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(velocities)
 def test_hydrodynamic_force_and_acceleration(nu):
     """n(nu) = C(nu) nu + D(nu) nu and nu_dot of eq. 2, component form against matrix form."""
@@ -128,7 +131,7 @@ def test_hydrodynamic_force_and_acceleration(nu):
     close(body_acceleration(MODEL, *nu, *f), ind.acceleration(np.array(nu), f), "nu_dot")
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(velocities)
 def test_damping_dissipates_where_the_model_says_it_must(nu):
     """nu^T D(nu) nu > 0 wherever the symmetric part of the independent D(nu) is positive
@@ -194,7 +197,7 @@ def _ref(r) -> tuple[ReferencePoint, ind.Reference]:
     return ReferencePoint(pos, vel, acc), ind.Reference(np.array(pos), np.array(vel), np.array(acc))
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(poses, velocities, references, matrix_entries)
 def test_chi1_and_its_derivative(eta, nu, r, c1_entries):
     """chi1 (eq. 21), chi1_dot and the wrapped eta_e, for a full SPD C1."""
@@ -208,7 +211,7 @@ def test_chi1_and_its_derivative(eta, nu, r, c1_entries):
     assert (c, s) == pytest.approx((math.cos(eta[2]), math.sin(eta[2])))
 
 
-@settings(max_examples=300)
+@settings(max_examples=examples(300))
 @given(poses, velocities, references, forces, matrix_entries, matrix_entries)
 def test_eq26_tau(eta, nu, r, b_hat, c1_entries, c2_entries):
     """tau of eq. 26 and chi_e = nu - chi1, for full SPD C1 and C2."""
@@ -221,7 +224,7 @@ def test_eq26_tau(eta, nu, r, b_hat, c1_entries, c2_entries):
     close(out.chi_e, np.array(nu) - chi1, "chi_e")
 
 
-@settings(max_examples=200)
+@settings(max_examples=examples(200))
 @given(velocities, forces, forces, matrix_entries)
 def test_observer_eqs_7_and_8(nu, beta, tau, k0_entries):
     """b_hat (eq. 7), beta_dot (eq. 8) and one sampled period, for a full SPD K0.
@@ -242,9 +245,13 @@ def test_observer_eqs_7_and_8(nu, beta, tau, k0_entries):
     w = -ind.hydro_force(v) + f + k0 @ ind.mass_matrix() @ v
     expected = scipy.linalg.expm(-k0 * period) @ (b + w) - w
     close(obs.propagate(beta, nu, tau), expected, "beta after one period", atol=1e-8)
+    # Starting the estimate at b_hat0 (here the tau sample): beta = b_hat0 - K0 M nu (eq. 7).
+    beta0 = obs.initial_beta(nu, tau)
+    close(beta0, f - k0 @ ind.mass_matrix() @ v, "initial beta", atol=1e-9)
+    close(obs.estimate(beta0, nu), f, "estimate at the initial beta", atol=1e-9)
 
 
-@settings(max_examples=200)
+@settings(max_examples=examples(200))
 @given(poses, velocities, references, forces)
 def test_controller_step_composes_the_equations(eta, nu, r, beta):
     """One GuidanceController.step at the paper's gains with limits: b_hat from eq. 7, tau from

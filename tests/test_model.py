@@ -21,7 +21,7 @@ from service.model import (
     wrap_angle,
 )
 from service.validation import ConfigError
-from tests.conftest import CYBERSHIP2_ALT
+from tests.conftest import CYBERSHIP2_ALT, examples
 
 speeds = st.floats(-2.0, 2.0, allow_nan=False)
 rates = st.floats(-1.5, 1.5, allow_nan=False)
@@ -58,7 +58,7 @@ def test_coriolis_is_skew_symmetric_and_does_no_work(u, v, r):
     assert nu @ c @ nu == pytest.approx(0.0, abs=1e-10)
 
 
-@settings(max_examples=200)
+@settings(max_examples=examples(200))
 @given(speeds, speeds, rates)
 def test_component_form_matches_matrix_form(u, v, r):
     from tests.conftest import CYBERSHIP2
@@ -130,3 +130,63 @@ def test_bad_vessel_file_names_the_field(tmp_path):
     bad.write_text(text)
     with pytest.raises(ConfigError, match=r"added_mass: M must be symmetric"):
         load_vessel(bad)
+
+
+def _vessel_doc():
+    import yaml
+
+    from tests.conftest import CYBERSHIP2
+
+    return yaml.safe_load(CYBERSHIP2.read_text())
+
+
+def _set(section, key, value):
+    return lambda d: {**d, section: {**d[section], key: value}}
+
+
+def _drop(section, key):
+    return lambda d: {**d, section: {k: v for k, v in d[section].items() if k != key}}
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: "x", "P: expected a mapping, got a string ('x')"),
+        (lambda d: {k: v for k, v in d.items() if k != "damping"},
+         "P.damping: missing required field"),
+        (lambda d: {**d, "rigid_body": 3}, "P.rigid_body: expected a mapping, got int (3)"),
+        (lambda d: {**d, "added_mass": 3}, "P.added_mass: expected a mapping, got int (3)"),
+        (lambda d: {**d, "damping": 3}, "P.damping: expected a mapping, got int (3)"),
+        (lambda d: {**d, "colour": 1}, "P.colour: unknown field (expected one of: added_mass,"),
+        (_drop("rigid_body", "xg"), "P.rigid_body.xg: missing required field"),
+        (_set("added_mass", "N_vdot", 0.5),
+         "P.added_mass: M must be symmetric: Y_rdot must equal N_vdot"),
+        (_set("added_mass", "X_udot", 30.0),
+         "P.added_mass: the inertia matrix M is not positive definite"),
+        (_drop("added_mass", "N_rdot"), "P.added_mass.N_rdot: missing required field"),
+        (_set("damping", "N_rr", "a"), "P.damping.N_rr: expected a number"),
+        (_set("rigid_body", "Iz", 0.0), "P.rigid_body.Iz: must be positive"),
+        (_set("rigid_body", "m", -1.0), "P.rigid_body.m: must be positive"),
+        (_set("rigid_body", "xg", "a"), "P.rigid_body.xg: expected a number"),
+        (lambda d: {**d, "name": 3}, "P.name: expected a string, got int (3)"),
+        (lambda d: {**d, "source": 3}, "P.source: expected a string, got int (3)"),
+    ],
+)  # fmt: skip
+def test_vessel_mapping_errors_name_the_path(change, message):
+    with pytest.raises(ConfigError) as info:
+        from service.model import vessel_from_mapping
+
+        vessel_from_mapping(change(_vessel_doc()), "P")
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_vessel_mapping_defaults_and_scaled_name():
+    from service.model import vessel_from_mapping
+
+    doc = _vessel_doc()
+    del doc["name"], doc["source"]
+    p = vessel_from_mapping(doc)
+    assert (p.name, p.source) == ("vessel", "")
+    named = vessel_from_mapping(_vessel_doc())
+    assert named.name == "CyberShip II (Skjetne 2004)" and "Skjetne" in named.source
+    assert named.scaled(1.3).name == "CyberShip II (Skjetne 2004) x1.3"

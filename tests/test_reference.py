@@ -11,14 +11,22 @@ from hypothesis import strategies as st
 
 from service.reference import Circle, Ellipse, StraightLine, WaypointPath
 from service.validation import ConfigError
+from tests.conftest import examples
 
-WAYPOINTS = WaypointPath([(0, 0), (5, 1), (8, 6), (4, 10), (-2, 7)], speed=0.2)
+WAYPOINT_POINTS = [(0, 0), (5, 1), (8, 6), (4, 10), (-2, 7)]
+
+
+def _waypoints() -> WaypointPath:
+    return WaypointPath(WAYPOINT_POINTS, speed=0.2)
+
+
+# Factories, so each test builds its reference (mutation testing sees the constructors run).
 REFERENCES = {
-    "ellipse": Ellipse(center=(0.0, 2.5), semi_axes=(4.0, 2.5), rate=0.02),
-    "circle": Circle(center=(1.0, -2.0), radius=3.0, rate=-0.05, phase0=0.3),
-    "line": StraightLine(start=(1.0, 2.0), course=0.4, speed=0.3, heading=1.0),
-    "waypoints": WAYPOINTS,
-    "waypoints_fixed_heading": WaypointPath(
+    "ellipse": lambda: Ellipse(center=(0.0, 2.5), semi_axes=(4.0, 2.5), rate=0.02),
+    "circle": lambda: Circle(center=(1.0, -2.0), radius=3.0, rate=-0.05, phase0=0.3),
+    "line": lambda: StraightLine(start=(1.0, 2.0), course=0.4, speed=0.3, heading=1.0),
+    "waypoints": _waypoints,
+    "waypoints_fixed_heading": lambda: WaypointPath(
         [(0, 0), (3, 2), (6, 0)], times=[0.0, 30.0, 70.0], heading=0.5
     ),
 }
@@ -29,10 +37,10 @@ def _central(f, t, h):
 
 
 @pytest.mark.parametrize("name", list(REFERENCES))
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(t=st.floats(0.5, 400.0))
 def test_derivatives_match_finite_differences(name, t):
-    ref = REFERENCES[name]
+    ref = REFERENCES[name]()
     h = 1e-4  # [s]
     vel = _central(lambda s: ref(s).pos, t, h)
     acc = _central(lambda s: ref(s).vel, t, h)
@@ -46,7 +54,7 @@ def test_derivatives_match_finite_differences(name, t):
 
 
 def test_paper_ellipse_is_eq_38():
-    ref = REFERENCES["ellipse"]
+    ref = REFERENCES["ellipse"]()
     for t in (0.0, 10.0, 123.4, 399.0):
         x, y, psi = ref(t).pos
         assert x == pytest.approx(4 * math.sin(0.02 * t))
@@ -55,15 +63,15 @@ def test_paper_ellipse_is_eq_38():
 
 
 def test_heading_stays_continuous_past_two_pi():
-    ref = REFERENCES["ellipse"]
+    ref = REFERENCES["ellipse"]()
     psi = [ref(t).pos[2] for t in np.arange(300.0, 330.0, 0.5)]
     assert max(psi) > 2 * math.pi
     assert np.all(np.diff(psi) > 0)
 
 
 def test_waypoint_path_passes_through_points_and_is_c2():
-    ref = WAYPOINTS
-    for t, p in zip(ref._spline.x, [(0, 0), (5, 1), (8, 6), (4, 10), (-2, 7)], strict=True):
+    ref = _waypoints()
+    for t, p in zip(ref._spline.x, WAYPOINT_POINTS, strict=True):
         assert ref(float(t)).pos[:2] == pytest.approx(p, abs=1e-9)
     # C2 across the end: straight continuation with zero acceleration (natural spline).
     te = ref.duration
@@ -82,3 +90,109 @@ def test_waypoint_path_rejects_bad_input():
         WaypointPath([(0, 0), (1, 0)], times=[1.0, 1.0])
     with pytest.raises(ConfigError, match="stops"):
         WaypointPath([(0, 0), (1, 0), (0, 0)], times=[0.0, 1.0, 2.0])
+
+
+def test_circle_line_and_ellipse_are_their_formulas():
+    """Positions as well as derivatives (finite differences cannot see an offset)."""
+    c = Circle(center=(1.0, -2.0), radius=3.0, rate=-0.05, phase0=0.3)
+    line = StraightLine(start=(1.0, 2.0), course=0.4, speed=0.3, heading=1.0)
+    e = Ellipse(center=(1.0, -1.5), semi_axes=(3.0, 2.0), rate=0.05, heading0=0.7)
+    for t in (0.0, 7.5, 100.0):
+        th, w = 0.3 - 0.05 * t, -0.05
+        cos, sin = math.cos(th), math.sin(th)
+        got = c(t)
+        assert got.pos == pytest.approx((1.0 + 3 * cos, -2.0 + 3 * sin, th - math.pi / 2))
+        assert got.vel == pytest.approx((-3 * w * sin, 3 * w * cos, w))
+        assert got.acc == pytest.approx((-3 * w * w * cos, -3 * w * w * sin, 0.0))
+        got = line(t)
+        vx, vy = 0.3 * math.cos(0.4), 0.3 * math.sin(0.4)
+        assert got.pos == pytest.approx((1.0 + vx * t, 2.0 + vy * t, 1.0))
+        assert got.vel == pytest.approx((vx, vy, 0.0))
+        assert got.acc == (0.0, 0.0, 0.0)
+        w = 0.05
+        got = e(t)
+        sw, cw = math.sin(w * t), math.cos(w * t)
+        assert got.pos == pytest.approx((1.0 + 3 * sw, -1.5 - 2 * cw, 0.7 + w * t))
+        assert got.vel == pytest.approx((3 * w * cw, 2 * w * sw, w))
+        assert got.acc == pytest.approx((-3 * w * w * sw, 2 * w * w * cw, 0.0))
+    # Counter-clockwise circles head along +90 deg from the radius, clockwise ones -90 deg.
+    assert Circle((0.0, 0.0), 1.0, 0.1)(0.0).pos[2] == pytest.approx(math.pi / 2)
+
+
+def test_waypoint_path_ends_times_and_extrapolation():
+    pts = [(1.0, 2.0), (4.0, 6.0), (4.5, 6.0), (8.0, 3.0)]  # 5 m, 0.5 m, 4.6 m chords
+    ref = WaypointPath(pts, times=[10.0, 40.0, 50.0, 80.0])  # times start at 10 s: shifted
+    assert ref.duration == pytest.approx(70.0)
+    for t, p in zip((0.0, 30.0, 40.0, 70.0), pts, strict=True):
+        assert ref(t).pos[:2] == pytest.approx(p, abs=1e-9), f"waypoint at {t} s"
+    # Natural ends: zero acceleration at both ends.
+    assert ref(0.0).acc[:2] == pytest.approx((0.0, 0.0), abs=1e-12)
+    assert ref(70.0).acc[:2] == pytest.approx((0.0, 0.0), abs=1e-12)
+    # Outside, a straight line at the end velocity, before the start and after the end.
+    for t, t0 in ((-12.0, 0.0), (95.0, 70.0)):
+        p0, v0 = np.array(ref(t0).pos[:2]), np.array(ref(t0).vel[:2])
+        got = ref(t)
+        assert got.pos[:2] == pytest.approx(tuple(p0 + v0 * (t - t0)), abs=1e-9)
+        assert got.vel[:2] == pytest.approx(tuple(v0), abs=1e-12)
+        assert got.acc == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    # Waypoints closer than a metre are fine.
+    assert WaypointPath([(0.0, 0.0), (0.3, 0.0), (0.3, 0.2)], speed=0.1).duration == (
+        pytest.approx(5.0)
+    )
+    # A fixed heading is kept, with zero derivatives.
+    fixed = WaypointPath(pts, speed=0.2, heading=0.5)
+    assert fixed(12.0).pos[2] == 0.5 and fixed(12.0).vel[2] == 0.0 == fixed(12.0).acc[2]
+
+
+def test_waypoint_heading_along_the_path():
+    """Straight stretches along an axis, a slow path and sharp zigzags are legitimate; heading
+    follows atan2(y_dot, x_dot) continuously over several turns."""
+    along_x = WaypointPath([(0.0, 0.0), (5.0, 0.0), (10.0, 0.0)], speed=0.1)
+    assert along_x(30.0).pos[2] == pytest.approx(0.0, abs=1e-12)
+    slow = WaypointPath([(0.0, 0.0), (1.0, 1.0), (2.0, 0.0)], speed=0.005)
+    assert slow.duration > 500.0
+    zigzag = WaypointPath([(0.5 * i, 0.8 * (i % 2)) for i in range(12)], speed=0.1)
+    for ref in (slow, zigzag):
+        for t in np.linspace(0.0, ref.duration, 37):
+            p = ref(float(t))
+            speed = math.hypot(p.vel[0], p.vel[1])
+            direction = (math.cos(p.pos[2]), math.sin(p.pos[2]))
+            assert direction == pytest.approx((p.vel[0] / speed, p.vel[1] / speed), abs=1e-9)
+    # Twice around a square of 20 m sides at 0.1 m/s (t_end = 1600 s): east, north, west,
+    # south, twice, so the heading winds up by 3.5 pi without a jump (the spline's ends add a
+    # little).
+    square = [(0.0, 0.0), (20.0, 0.0), (20.0, 20.0), (0.0, 20.0)]
+    loop = WaypointPath([*square, *square, (0.0, 0.0)], speed=0.1)
+    psi = np.array([loop(float(t)).pos[2] for t in np.linspace(0.0, loop.duration, 4000)])
+    assert np.max(np.abs(np.diff(psi))) < 0.2, "heading jumps along the loop"
+    assert psi[-1] - psi[0] == pytest.approx(3.5 * math.pi, abs=0.6), "heading does not wind"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"waypoints": [(0, 0)], "speed": 1.0},
+         "waypoints: expected a list of at least 2 [x, y] points"),
+        ({"waypoints": [0.0, 1.0, 2.0], "speed": 1.0},
+         "waypoints: expected a list of at least 2 [x, y] points"),
+        ({"waypoints": [(0, 0, 0), (1, 1, 1)], "speed": 1.0},
+         "waypoints: expected a list of at least 2 [x, y] points"),
+        ({"waypoints": [(0, 0), (1, 1)]},
+         "speed: a positive speed is needed when no times are given"),
+        ({"waypoints": [(0, 0), (1, 1)], "speed": 0.0},
+         "speed: a positive speed is needed when no times are given"),
+        ({"waypoints": [(0, 0), (0, 0), (1, 1)], "speed": 1.0},
+         "waypoints: consecutive waypoints must differ"),
+        ({"waypoints": [(0, 0), (1, 0)], "times": [1.0, 1.0]},
+         "times: expected one strictly increasing time per waypoint"),
+        ({"waypoints": [(0, 0), (1, 0)], "times": [1.0, 2.0, 3.0]},
+         "times: expected one strictly increasing time per waypoint"),
+        ({"waypoints": [(0, 0), (1, 0), (0, 0)], "times": [0.0, 1.0, 2.0]},
+         "heading: the path stops near t = 1.01 s, so heading along it is undefined;"
+         " give a fixed heading"),
+    ],
+)  # fmt: skip
+def test_waypoint_path_errors_name_the_field(kwargs, message):
+    with pytest.raises(ConfigError) as info:
+        WaypointPath(**kwargs)
+    assert str(info.value) == message

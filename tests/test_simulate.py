@@ -177,4 +177,7 @@ def test_without_matplotlib_figures_are_skipped_with_a_note(tmp_path):
     notes = [line for line in proc.stdout.splitlines() if "matplotlib is not installed" in line]
     assert len(notes) == 1
     assert not list((tmp_path / "o").glob("*.png"))
-    assert (tmp_path / "o" / "timeseries.csv").exists()
+    # The run itself is whole without matplotlib: 5 s at 100 Hz, both ends included.
+    ts = Timeseries.read_csv(tmp_path / "o" / "timeseries.csv")
+    assert len(ts) == 501, f"timeseries rows without matplotlib: {len(ts)}"
+    assert ts["t"][-1] == pytest.approx(5.0)

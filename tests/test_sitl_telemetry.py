@@ -10,10 +10,12 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 import zenoh
 
 from service.telemetry.client import query_config
+from tests import independent as ind
 from tests.conftest import ROOT
 from tests.sitl_helpers import scenario_file
 
@@ -76,8 +78,26 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     seqs = [s["seq"] for s in tel]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost on loopback
     last = tel[-1]
-    for field in ("t", "x", "y", "psi", "u", "v", "r", "x_d", "x_e", "bhat_surge", "state_age"):
-        assert isinstance(last[field], float), field
+    assert last["x_e"] == pytest.approx(last["x"] - last["x_d"], abs=1e-9), "x_e != x - x_d"
+    assert last["y_e"] == pytest.approx(last["y"] - last["y_d"], abs=1e-9), "y_e != y - y_d"
+    assert 0.0 <= last["state_age"] < 0.1, f"state_age {last['state_age']} s"
+    # The simulator publishes the paper's b(t) on its clock (tests/independent.py, typed in).
+    dist = snapshot["disturbance"]
+    b_true = ind.paper_disturbance(np.array([d["t"] for d in dist]))
+    b_sent = np.array([[d["b_surge"], d["b_sway"], d["b_yaw"]] for d in dist])
+    np.testing.assert_allclose(b_sent, b_true, atol=1e-9, err_msg="sim/disturbance is not b(t)")
+    # The estimate tracks it: b~ starts below 5 N (|b| < 5 N on every axis, b_hat(0) = 0) and
+    # decays as exp(-K0 t_ref); what is left is the filter error of the paper's sinusoids, at
+    # most sum A w / sqrt(K0^2 + w^2) per axis (0.095 N, 0.243 N, 0.065 N m); a state up to a
+    # period old adds little. Band: the transient plus 1.5 times the filter error.
+    late = [s for s in tel if s["t_ref"] > 1.5]
+    assert len(late) > 100, f"too few telemetry samples after 1.5 s: {len(late)}"
+    b_at = ind.paper_disturbance(np.array([s["t"] for s in late]))
+    transient = 5.0 * np.exp(-2.0 * np.array([s["t_ref"] for s in late]))
+    for i, (axis, bound) in enumerate((("surge", 0.095), ("sway", 0.243), ("yaw", 0.065))):
+        err = np.abs(np.array([s[f"bhat_{axis}"] for s in late]) - b_at[:, i])
+        worst = float(np.max(err - transient))
+        assert worst < 1.5 * bound, f"telemetry bhat_{axis} is {worst:.3f} beyond its band"
     assert snapshot["status"] and snapshot["status"][-1]["mode"] == "TRACKING"
     assert len(snapshot["state"]) > 250 and len(snapshot["disturbance"]) > 250
     assert any("vessel/1/guidance/alive" in a for a in alive)
