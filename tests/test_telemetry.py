@@ -116,6 +116,21 @@ def guidance_ticks(paper: Scenario, n: int, period: float = 1.0 / RATE) -> Itera
         yield out
 
 
+def wait_matched(publisher: Any, key_expr: str, timeout: float) -> bool:
+    """Wait until a subscriber's interest in ``key_expr`` has reached ``publisher``'s session
+    (zenoh's matching status of a probe publisher there), instead of sleeping."""
+    deadline = time.monotonic() + timeout
+    while publisher._session is None:  # the background thread opens it
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    probe = publisher._session.declare_publisher(key_expr)
+    try:
+        return wait_until(lambda: probe.matching_status.matching, timeout)
+    finally:
+        probe.undeclare()
+
+
 def expected(sample: dict[str, Any]) -> dict[str, Any]:
     """What a subscriber decodes from a published sample (NaN -> null)."""
     return {
@@ -224,7 +239,9 @@ def test_every_field_arrives_with_its_key(paper: Scenario, endpoint: str) -> Non
         with tel, sim:
             assert tel.wait_ready(2.0) and sim.wait_ready(2.0)
             assert wait_for_peers(sub, 2.0, count=2)
-            time.sleep(0.2)  # the subscriber's declaration reaches both
+            # the subscriber's declaration has reached both
+            assert wait_matched(tel, "vessel/7/guidance/telemetry", 2.0)
+            assert wait_matched(sim, "vessel/7/sim/state", 2.0)
             published = []
             node_status = []
             for k, out in enumerate(guidance_ticks(paper, 20)):
@@ -526,7 +543,7 @@ def test_watch_once_in_a_table(endpoint: str) -> None:
         TelemetryPublisher(5, settings=connect(endpoint)) as tel,
     ):
         assert tel.wait_ready(2.0) and wait_for_peers(s, 2.0)
-        time.sleep(0.1)
+        assert wait_matched(tel, "vessel/5/guidance/telemetry", 2.0)  # the watcher subscribed
         tel.publish_tick({"t": 2.0, "x": 1.5, "y": -0.25})
         out = io.StringIO()
         table = watch(w, out, once=True, tty=False)
