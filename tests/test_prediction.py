@@ -76,7 +76,7 @@ def test_lockstep_times_are_bit_identical(paper):
     undelayed loop is the in-process simulation's."""
     plain = _lockstep(paper, "none")
     assert _lockstep(paper, "equal") == plain
-    ts = simulate(paper)
+    ts = simulate(dataclasses.replace(paper, duration=TICKS * paper.guidance.period))
     assert np.array_equal(np.array(plain)[:, 0], ts["x"][:TICKS])
     assert np.array_equal(np.array(plain)[:, 6], ts["tau_surge"][:TICKS])
 
