@@ -34,7 +34,7 @@ nominal model scaled by 0.8 and 1.2 at 50 ms. Each row prints the RMS and worst 
 the deviation (RMS, worst) from the undelayed twin (the same loop with no delay and no loss from
 the same start), the spectral radius the linearised analysis predicts for the cell's state age
 at action (``h = 2 d``; ``service.sample_rate.delayed_spectral_radius``, truth and nominal as in
-the cell), the worst prediction error, failsafes and vehicle timeouts. It is fast (about two
+the cell), the worst prediction error, failsafes and vehicle timeouts. It is fast (about three
 minutes) and deterministic; the targets of issue 11 are judged on it.
 """
 

@@ -73,11 +73,11 @@ def test_delay_limits(paper):
     assert "with prediction" in paper.delay_report()
 
 
-def _cell(tmp_path: Path) -> Scenario:
+def _cell(tmp_path: Path, scale: float = 1.0) -> Scenario:
     sys.path.insert(0, str(PAPER.parents[2] / "bench"))
     from study_faults import cell_scenario
 
-    return load_scenario(cell_scenario(tmp_path, 35.0, 10.0))
+    return load_scenario(cell_scenario(tmp_path, 35.0, 10.0, True, scale))
 
 
 def _worst_late(s: Scenario, link: Link, prediction: bool) -> tuple[float, float]:
@@ -94,15 +94,16 @@ def test_the_simulation_shows_the_analysis_boundary(tmp_path):
     over 25-35 s within 1.2x of that over 2-6 s, the start's transient included); where it says
     unstable it grows, at least 3x, until the nonlinear damping bounds it (radius 1.007 at
     15 ms: a cycle of about 5 cm; 1.05 at 275 ms with prediction: tens of metres)."""
-    s = _cell(tmp_path)
-    cases = [  # (one-way delay [s], prediction, stable by the analysis)
-        (0.010, False, True), (0.015, False, False),
-        (0.260, True, True), (0.275, True, False),
+    cases = [  # (one-way delay [s], prediction, nominal scale, stable by the analysis)
+        (0.010, False, 1.0, True), (0.015, False, 1.0, False),
+        (0.260, True, 1.0, True), (0.275, True, 1.0, False),
+        (0.250, True, 0.8, True), (0.260, True, 0.8, False), (0.260, True, 1.2, True),
     ]  # fmt: skip
-    for delay, prediction, stable in cases:
-        assert (_radius(s, 2 * delay, prediction) < 1.0) == stable
+    for delay, prediction, scale, stable in cases:
+        s = _cell(tmp_path, scale)
+        assert (_radius(s, 2 * delay, prediction, scale) < 1.0) == stable
         early, late = _worst_late(s, Link.symmetric(delay), prediction)
         if stable:
-            assert late <= 1.2 * early, (delay, prediction, early, late)
+            assert late <= 1.2 * early, (delay, prediction, scale, early, late)
         else:
-            assert late > 3.0 * early, (delay, prediction, early, late)
+            assert late > 3.0 * early, (delay, prediction, scale, early, late)
