@@ -343,7 +343,13 @@ def predict_paper_figures(dt: float = 0.01) -> Figures:
     return figures_of(t, pos_err, e, tau, bt)
 
 
-def linear_sampled_loop(rate: float, delay: int = 0) -> np.ndarray:
+def linear_sampled_loop(
+    rate: float,
+    delay: int = 0,
+    c1: np.ndarray = PAPER_C1,
+    c2: np.ndarray = PAPER_C2,
+    k0: np.ndarray = PAPER_K0,
+) -> np.ndarray:
     """The one-period map of the paper's loop linearised at rest, written out by hand.
 
     At nu = 0 the Coriolis term is quadratic and the |.| damping terms have zero slope, so the
@@ -358,7 +364,6 @@ def linear_sampled_loop(rate: float, delay: int = 0) -> np.ndarray:
     m = mass_matrix()
     m_inv = np.linalg.inv(m)
     d0 = damping_matrix(np.zeros(3))
-    c1, c2, k0 = PAPER_C1, PAPER_C2, PAPER_K0
     eye, zero = np.eye(3), np.zeros((3, 3))
     a = np.block([[zero, eye], [zero, -m_inv @ d0]])
     b = np.vstack([zero, m_inv])
@@ -386,12 +391,19 @@ def linear_sampled_loop(rate: float, delay: int = 0) -> np.ndarray:
     return closed
 
 
-def slowest_stable_rate(delay: int = 0, lo: float = 5.0, hi: float = 500.0) -> float:
+def loop_radius(rate: float, delay: int = 0, **gains: np.ndarray) -> float:
+    """Spectral radius of :func:`linear_sampled_loop`."""
+    return float(np.max(np.abs(np.linalg.eigvals(linear_sampled_loop(rate, delay, **gains)))))
+
+
+def slowest_stable_rate(
+    delay: int = 0, lo: float = 5.0, hi: float = 500.0, **gains: np.ndarray
+) -> float:
     """The rate [Hz] at which the spectral radius of :func:`linear_sampled_loop` crosses 1
     (bisection to 1e-4 relative; unstable at ``lo``, stable at ``hi``)."""
 
     def radius(f: float) -> float:
-        return float(np.max(np.abs(np.linalg.eigvals(linear_sampled_loop(f, delay)))))
+        return loop_radius(f, delay, **gains)
 
     assert radius(lo) > 1.0 > radius(hi)
     while hi - lo > 1e-4 * hi:

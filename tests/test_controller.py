@@ -250,3 +250,17 @@ def test_rate_limit_predicts_divergence_of_the_nonlinear_loop():
     slow, fast = sorted(finals)
     assert finals[slow] > 1.0 or not math.isfinite(finals[slow])
     assert finals[fast] < 0.05
+
+
+def test_rate_limit_scan_edges():
+    """A limit between the scan's two highest rates (3750 and 5000 Hz) is still found by
+    bisection, and gains no scanned rate can hold give an infinite limit. C2 = 23700 puts the
+    hand-linearised loop's limit at 4354 Hz; C2 = 1e6 leaves it unstable even at 5000 Hz."""
+    c2 = diag(23700.0, 23700.0, 23700.0)
+    got = rate_limits(MODEL, C1, c2, K0).zoh
+    exp = ind.slowest_stable_rate(0, lo=1000.0, hi=20000.0, c2=np.array(c2))
+    assert exp * (1 - 2e-4) <= got <= exp * (1 + 1.2e-3), f"limit {got} Hz, independent {exp}"
+    huge = diag(1e6, 1e6, 1e6)
+    assert ind.loop_radius(5000.0, 0, c2=np.array(huge)) > 1.0
+    lim = rate_limits(MODEL, C1, huge, K0)
+    assert lim.zoh == math.inf and lim.one_sample_delay == math.inf

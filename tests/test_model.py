@@ -164,6 +164,8 @@ def _drop(section, key):
         (_set("added_mass", "X_udot", 30.0),
          "P.added_mass: the inertia matrix M is not positive definite"),
         (_drop("added_mass", "N_rdot"), "P.added_mass.N_rdot: missing required field"),
+        (_set("added_mass", "X_udot", "a"), "P.added_mass.X_udot: expected a number"),
+        (_drop("damping", "N_rr"), "P.damping.N_rr: missing required field"),
         (_set("damping", "N_rr", "a"), "P.damping.N_rr: expected a number"),
         (_set("rigid_body", "Iz", 0.0), "P.rigid_body.Iz: must be positive"),
         (_set("rigid_body", "m", -1.0), "P.rigid_body.m: must be positive"),
@@ -190,3 +192,44 @@ def test_vessel_mapping_defaults_and_scaled_name():
     named = vessel_from_mapping(_vessel_doc())
     assert named.name == "CyberShip II (Skjetne 2004)" and "Skjetne" in named.source
     assert named.scaled(1.3).name == "CyberShip II (Skjetne 2004) x1.3"
+
+
+def _with_added_mass(**changes):
+    from service.model import vessel_from_mapping
+
+    doc = _vessel_doc()
+    for key, value in changes.items():
+        section = "rigid_body" if key in ("m", "Iz", "xg") else "added_mass"
+        doc[section][key] = value
+    return vessel_from_mapping(doc, "P")
+
+
+def test_mass_matrix_with_cross_added_mass():
+    """Y_rdot = N_vdot != 0 (zero for CyberShip II, so a sign slip there hides): M's m23 is
+    m xg - Y_rdot, and M^-1 is its inverse."""
+    p = _with_added_mass(Y_rdot=-0.5, N_vdot=-0.5)
+    assert p.m23 == pytest.approx(23.8 * 0.046 + 0.5)
+    m = mass_matrix(p)
+    inv = np.array([[p.inv11, 0, 0], [0, p.inv22, p.inv23], [0, p.inv23, p.inv33]])
+    np.testing.assert_allclose(inv @ m, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("changes", "positive"),
+    [
+        ({"X_udot": 23.8}, False),  # m11 = 0
+        ({"X_udot": 23.3}, True),  # m11 = 0.5
+        ({"Y_vdot": 23.8}, False),  # m22 = 0
+        ({"Y_vdot": 23.3, "xg": 0.0}, True),  # m22 = 0.5
+        ({"N_rdot": 1.76, "xg": 0.0}, False),  # m33 = 0, m23 = 0: det = 0
+        ({"N_rdot": 1.74, "xg": 0.0}, True),  # det = 33.8 * 0.02 = 0.676
+        ({"N_rdot": 1.74}, False),  # det = 0.676 - (23.8 * 0.046)^2 < 0
+    ],
+)
+def test_mass_matrix_must_be_positive_definite(changes, positive):
+    if positive:
+        p = _with_added_mass(**changes)
+        assert np.all(np.linalg.eigvalsh(mass_matrix(p)) > 0.0)
+    else:
+        with pytest.raises(ConfigError, match=r"^P\.added_mass: the inertia matrix M is not"):
+            _with_added_mass(**changes)
