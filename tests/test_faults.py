@@ -561,7 +561,8 @@ def test_a_2_s_outage_gives_zero_force_a_failsafe_and_both_recover(tmp_path, pro
     assert json.loads((out / "stats.json").read_text())["timeouts"] == 1
     counts = json.loads((tmp_path / "relay.json").read_text())["counts"]
     assert counts["to_vehicle"]["dropped_outage"] > 150  # 2 s of 100 Hz setpoints
-    assert counts["to_service"]["dropped_outage"] > 300  # 2 s of 200 Hz states
+    # 2 s of states at 100 Hz, the control rate the service asks the vehicle for
+    assert counts["to_service"]["dropped_outage"] > 150
 
 
 # Process faults ------------------------------------------------------------------------------
@@ -708,7 +709,8 @@ def test_sigint_and_sigterm_stop_either_process_with_its_outputs_whole(
     ts = read_record(out)
     assert abs(ts["t"][-1] - t_stop) <= PERIOD + 1e-9  # rows up to the stop, none lost
     counts = read_tlog(out / "vehicle.tlog")
-    assert counts["ODOMETRY"] >= 150 * t_stop  # 200 Hz
+    # 200 Hz until the service asks for its control rate, 100 Hz from then on
+    assert counts["ODOMETRY"] >= 75 * t_stop
     assert counts["UNKNOWN_52100"] > 0  # the setpoints received (not in pymavlink's dialect)
     if first == "service":
         # The service's last word was a failsafe setpoint: zero force at once, no timeout.

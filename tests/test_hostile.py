@@ -1248,7 +1248,8 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
     assert v["peer"]["changes"] == 1, "the strangers changed the vehicle's peer"
     assert v["timeouts"] == 0, "the vehicle fell into its setpoint timeout"
     assert v["setpoints_rejected"] == v["messages_rejected"] == 0
-    assert s["rejected"] == 0 and s["failsafe_events"] == 0
+    assert s["rejected"] == 0, f"the service rejected {s['rejected']} messages: {s['errors']}"
+    assert s["failsafe_events"] == 0, "the service failed safe"
     # The service's ticks: on time (measured p99 lateness ~0.2 ms; half a period is the bound)
     # and at the configured rate over the run (the vehicle ran REALTIME_RUN s of it).
     assert s["overruns"] == 0

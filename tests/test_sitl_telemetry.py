@@ -78,8 +78,15 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     seqs = [s["seq"] for s in tel]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost on loopback
     last = tel[-1]
-    assert last["x_e"] == pytest.approx(last["x"] - last["x_d"], abs=1e-9), "x_e != x - x_d"
-    assert last["y_e"] == pytest.approx(last["y"] - last["y_d"], abs=1e-9), "y_e != y - y_d"
+    # The law's error: of the state predicted to the moment the force acts, once the clocks
+    # are synced (real time, prediction on by default); of the measured state before.
+    x, y = (last["x"], last["y"]) if last["x_p"] is None else (last["x_p"], last["y_p"])
+    assert last["x_p"] is not None, "no prediction in a real-time SITL after 4 s"
+    assert last["x_e"] == pytest.approx(x - last["x_d"], abs=1e-9), "x_e != x_p - x_d"
+    assert last["y_e"] == pytest.approx(y - last["y_d"], abs=1e-9), "y_e != y_p - y_d"
+    # Predicted over the ~1 ms from sampling to action on loopback: within 1 cm of measured.
+    assert abs(last["x_p"] - last["x"]) < 0.01 and abs(last["y_p"] - last["y"]) < 0.01
+    assert 0.0 <= last["horizon"] < 0.02, f"horizon {last['horizon']} s on loopback"
     assert 0.0 <= last["state_age"] < 0.1, f"state_age {last['state_age']} s"
     # The simulator publishes the paper's b(t) on its clock (tests/independent.py, typed in).
     dist = snapshot["disturbance"]

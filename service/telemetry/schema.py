@@ -38,10 +38,15 @@ field             unit    meaning
 ``psi``           rad     heading, not wrapped
 ``u``, ``v``      m/s     surge and sway speed (body)
 ``r``             rad/s   yaw rate
-``x_d``, ``y_d``  m       reference position (null in failsafe)
+``x_d``, ``y_d``  m       reference position the law ran on, at ``t_ref`` (null in failsafe); with
+                          prediction, at the moment the force acts
 ``psi_d``         rad     reference heading, not wrapped (null in failsafe)
-``x_e``, ``y_e``  m       tracking error ``x - x_d``, ``y - y_d`` (null in failsafe)
+``x_e``, ``y_e``  m       tracking error the law ran on: ``x - x_d``, ``y - y_d``, or with
+                          prediction ``x_p - x_d``, ``y_p - y_d`` (null in failsafe)
 ``psi_e``         rad     heading error wrapped to (-pi, pi] (null in failsafe)
+``x_p``, ``y_p``  m       with prediction, the position predicted to the moment the force acts
+                          (`service.prediction`), else null
+``psi_p``         rad     predicted heading, or null
 ``tau_cmd_surge`` N       commanded surge force: the setpoint sent (saturated; 0 in failsafe
                           and while disarmed)
 ``tau_cmd_sway``  N       commanded sway force
@@ -60,6 +65,8 @@ field             unit    meaning
 ``lateness``      s       how late the tick ran after its deadline
 ``time_to_act``   s       from the tick to the moment its force acts on the vehicle (half the
                           TIMESYNC round trip; 0 in lockstep; null before the clocks are synced)
+``horizon``       s       what the law predicted the state over, from its sampling to the moment
+                          the force acts (null without prediction; `service.prediction`)
 ================= ======= =====================================================================
 
 ``vessel/<sysid>/guidance/status``
@@ -145,11 +152,13 @@ TELEMETRY_FIELDS: tuple[tuple[str, str], ...] = (
     ("x", "m"), ("y", "m"), ("psi", "rad"), ("u", "m/s"), ("v", "m/s"), ("r", "rad/s"),
     ("x_d", "m"), ("y_d", "m"), ("psi_d", "rad"),
     ("x_e", "m"), ("y_e", "m"), ("psi_e", "rad"),
+    ("x_p", "m"), ("y_p", "m"), ("psi_p", "rad"),
     ("tau_cmd_surge", "N"), ("tau_cmd_sway", "N"), ("tau_cmd_yaw", "N m"),
     ("tau_surge", "N"), ("tau_sway", "N"), ("tau_yaw", "N m"),
     ("bhat_surge", "N"), ("bhat_sway", "N"), ("bhat_yaw", "N m"),
     ("failsafe", "bool"), ("saturated", "bool"),
     ("overruns", "-"), ("state_age", "s"), ("lateness", "s"), ("time_to_act", "s"),
+    ("horizon", "s"),
 )  # fmt: skip
 """``(name, unit)`` of each field of a guidance telemetry sample, in order."""
 
@@ -272,6 +281,11 @@ def tick_sample(
         s["x_e"], s["y_e"], s["psi_e"] = step.eta_e
     else:
         s["x_d"] = s["y_d"] = s["psi_d"] = s["x_e"] = s["y_e"] = s["psi_e"] = None
+    p = out.predicted
+    if p is not None:
+        s["x_p"], s["y_p"], s["psi_p"] = p.x, p.y, p.psi
+    else:
+        s["x_p"] = s["y_p"] = s["psi_p"] = None
     s["tau_cmd_surge"] = sp.surge
     s["tau_cmd_sway"] = sp.sway
     s["tau_cmd_yaw"] = sp.yaw
@@ -289,6 +303,7 @@ def tick_sample(
     s["state_age"] = _opt(state_age)
     s["lateness"] = _opt(lateness)
     s["time_to_act"] = _opt(time_to_act)
+    s["horizon"] = _opt(out.horizon)
     return s
 
 
