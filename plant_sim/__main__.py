@@ -133,6 +133,7 @@ def main_simulate(scenario_path: Path, out_dir: Path) -> int:
     print(format_summary(s))
     for line in notes:
         print(line)
+    print(scenario.delay_report())
     return 0
 
 
@@ -255,6 +256,7 @@ def main_sitl(
     print(format_summary(s))
     for line in notes:
         print(line)
+    print(scenario.delay_report())  # after the run: a second of linear algebra
     return 0
 
 
