@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import select
 import subprocess
 import sys
 import time
@@ -9,9 +10,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
+from plant_sim.scenario import load_scenario
 from protocol.mavlink import open_link
+from service.model import rotation
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 
@@ -28,6 +32,36 @@ def scenario_file(tmp_path: Path, name: str = "s.yaml", **changes: Any) -> Path:
     path = tmp_path / name
     path.write_text(yaml.safe_dump(doc))
     return path
+
+
+def near_reference(tmp_path: Path, duration: float, name: str = "s.yaml") -> Path:
+    """The paper's scenario started on the reference, at its velocity, with the observer at
+    b(0): the steady state within seconds (see tests/test_sitl.py)."""
+    paper = load_scenario(PAPER)
+    ref = paper.guidance.reference(0.0)
+    nu = rotation(ref.pos[2]).T @ np.asarray(ref.vel)
+    return scenario_file(
+        tmp_path,
+        name,
+        simulation__duration=duration,
+        simulation__initial_state={
+            "eta": [float(v) for v in ref.pos],
+            "nu": [float(v) for v in nu],
+        },
+        guidance__initial_b_hat=[float(v) for v in paper.disturbance()(0.0)],
+        simulation__steady_window=[min(10.0, duration / 2), duration],
+    )
+
+
+def receive(link: Any, kind: str, timeout: float = 2.0) -> Any:
+    """The next message of type ``kind`` on a link from `protocol.mavlink.open_link`."""
+    end = time.monotonic() + timeout
+    while (remaining := end - time.monotonic()) > 0:
+        select.select([link.fd], [], [], remaining)
+        while (msg := link.recv_msg()) is not None:
+            if msg.get_type() == kind:
+                return msg
+    raise AssertionError(f"no {kind} within {timeout} s")
 
 
 def start(args: list[str], log: Path) -> subprocess.Popen[bytes]:

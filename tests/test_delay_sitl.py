@@ -15,14 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.scenario import load_scenario
 from plant_sim.sitl import run_sitl
-from service.model import rotation
 from service.timeseries import Timeseries
-from tests.conftest import CYBERSHIP2, PAPER
+from tests.sitl_helpers import near_reference
 
 DELAY = 0.05  # [s] each way
 RUN = 30.0  # [s] on the wall clock
@@ -34,29 +32,9 @@ STEADY_FROM = 10.0  # [s] the transient of a near-converged start is over by the
 RMS_BOUND = 0.02
 
 
-def _near_converged(tmp_path: Path) -> Path:
-    """The paper's scenario, started on the reference at its velocity with the observer at
-    b(0), so that 30 s show the steady loop rather than the 60 s transient."""
-    doc = yaml.safe_load(PAPER.read_text())
-    doc["vessel"] = str(CYBERSHIP2)
-    doc["simulation"]["duration"] = RUN
-    doc["simulation"]["steady_window"] = [STEADY_FROM, RUN]
-    path = tmp_path / "delay.yaml"
-    path.write_text(yaml.safe_dump(doc))
-    paper = load_scenario(path)
-    ref = paper.guidance.reference(0.0)
-    doc["simulation"]["initial_state"] = {
-        "eta": [float(v) for v in ref.pos],
-        "nu": [float(v) for v in rotation(ref.pos[2]).T @ np.asarray(ref.vel)],
-    }
-    doc["guidance"]["initial_b_hat"] = [float(v) for v in paper.disturbance()(0.0)]
-    path.write_text(yaml.safe_dump(doc))
-    return path
-
-
 @pytest.mark.slow
 def test_realtime_sitl_through_50_ms_each_way_tracks_with_prediction(tmp_path: Path) -> None:
-    path = _near_converged(tmp_path)
+    path = near_reference(tmp_path, RUN)
     scenario = replace(load_scenario(path), path=path)
     out = tmp_path / "out"
     svc, veh = out / "service_stats.json", out / "vehicle_stats.json"

@@ -39,10 +39,8 @@ from plant_sim.sitl import free_udp_port, run_sitl
 from plant_sim.twin import ideal_twin
 from protocol.mavlink import dialect, open_link
 from service.cli import run
-from service.model import rotation
 from service.timeseries import Timeseries, tracking_errors
-from tests.conftest import PAPER
-from tests.sitl_helpers import scenario_file, start
+from tests.sitl_helpers import near_reference, start
 
 pytestmark = pytest.mark.slow  # real-time SITL under faults and a UDP relay on the wall clock
 
@@ -295,25 +293,6 @@ def test_relay_config_round_trips_through_its_command_line():
 
 
 # -- Real processes ---------------------------------------------------------------------------
-
-
-def near_reference(tmp_path: Path, duration: float, name: str = "s.yaml") -> Path:
-    """The paper's scenario started on the reference, at its velocity, with the observer at
-    b(0): the steady state within seconds (see tests/test_sitl.py)."""
-    paper = load_scenario(PAPER)
-    ref = paper.guidance.reference(0.0)
-    nu = rotation(ref.pos[2]).T @ np.asarray(ref.vel)
-    return scenario_file(
-        tmp_path,
-        name,
-        simulation__duration=duration,
-        simulation__initial_state={
-            "eta": [float(v) for v in ref.pos],
-            "nu": [float(v) for v in nu],
-        },
-        guidance__initial_b_hat=[float(v) for v in paper.disturbance()(0.0)],
-        simulation__steady_window=[min(10.0, duration / 2), duration],
-    )
 
 
 @pytest.fixture

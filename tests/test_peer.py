@@ -39,6 +39,7 @@ from service.config import load_guidance
 from service.runtime import GuidanceService, LinkSettings, ServiceOptions
 from service.telemetry.schema import status_sample
 from tests.conftest import PAPER
+from tests.sitl_helpers import receive
 
 VEHICLE = (1, 1)  # (system, component)
 SERVICE = (1, 191)
@@ -200,16 +201,6 @@ def _drain(link: Any, seconds: float) -> list[Any]:
     return out
 
 
-def _wait_for(link: Any, kind: str, timeout: float = 2.0) -> Any:
-    end = time.monotonic() + timeout
-    while (remaining := end - time.monotonic()) > 0:
-        select.select([link.fd], [], [], remaining)
-        while (msg := link.recv_msg()) is not None:
-            if msg.get_type() == kind:
-                return msg
-    raise AssertionError(f"no {kind} within {timeout} s")
-
-
 @pytest.fixture
 def listening() -> Iterator[Any]:
     """A service-side udpin link that follows the vehicle (1/1), with a 0.3 s peer timeout."""
@@ -249,7 +240,7 @@ def test_a_stranger_gets_nothing_back_and_cannot_change_where_we_send(listening)
         assert stranger.count() == 0
         with _vehicle(address[1]) as vehicle:
             _beat(vehicle)
-            assert _wait_for(listening, "HEARTBEAT").get_srcSystem() == 1
+            assert receive(listening, "HEARTBEAT").get_srcSystem() == 1
             assert peer_binding(listening).peer == bound_address_of(vehicle)
             # The stranger now sends valid frames under the vehicle's own ids, many times.
             for _ in range(50):
@@ -292,7 +283,7 @@ def test_a_peer_that_restarts_on_a_new_port_is_followed_after_the_timeout(listen
     binding = peer_binding(listening)
     with _vehicle(address[1]) as first:
         _beat(first)
-        _wait_for(listening, "HEARTBEAT")
+        receive(listening, "HEARTBEAT")
         old = binding.peer
         with _vehicle(address[1]) as second:  # the restarted vehicle, on a new port
             _beat(second)
@@ -301,7 +292,7 @@ def test_a_peer_that_restarts_on_a_new_port_is_followed_after_the_timeout(listen
             assert [m.get_type() for m in got] == ["PEER_DROPPED"]
             time.sleep(0.35)  # the old one is silent for longer than the 0.3 s timeout
             _beat(second)
-            _wait_for(listening, "HEARTBEAT")
+            receive(listening, "HEARTBEAT")
             assert binding.peer == bound_address_of(second) != old
             assert binding.changes == 2
             _beat(listening)
@@ -321,7 +312,7 @@ def test_on_a_signed_link_only_a_signed_proof_binds(listening) -> None:
         _beat(listening)
         assert stranger.count() == 0
         stranger.send(_heartbeat(VEHICLE, key=KEY), address)
-        _wait_for(listening, "HEARTBEAT")
+        receive(listening, "HEARTBEAT")
         assert peer_binding(listening).peer == stranger_address(stranger)
     finally:
         stranger.close()
@@ -334,12 +325,12 @@ def test_a_sending_link_takes_datagrams_from_its_destination_only() -> None:
             stranger = Stranger()
             try:
                 _beat(sender)  # binds the sender's socket to a port, and proves it the peer
-                _wait_for(listener, "HEARTBEAT")
+                receive(listener, "HEARTBEAT")
                 stranger.send(_heartbeat(VEHICLE), bound_address_of(sender))
                 got = _drain(sender, 0.1)
                 assert [m.get_type() for m in got] == ["PEER_DROPPED"]
                 _beat(listener)
-                assert _wait_for(sender, "HEARTBEAT").get_srcSystem() == 1
+                assert receive(sender, "HEARTBEAT").get_srcSystem() == 1
             finally:
                 stranger.close()
     finally:

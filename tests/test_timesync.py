@@ -14,7 +14,6 @@ import random
 import select
 import threading
 import time
-from typing import Any
 
 import pytest
 
@@ -24,6 +23,7 @@ from service.config import load_guidance
 from service.runtime import GuidanceService, LinkSettings
 from service.timesync import NS_PER_S, ClockSync, PhaseLock
 from tests.conftest import PAPER
+from tests.sitl_helpers import receive
 
 OFFSET = 1234.5678  # [s] the vehicle's clock minus ours in the fake-clock tests
 
@@ -116,16 +116,6 @@ def test_the_phase_lock_leaves_an_irregular_stream_alone() -> None:
 # Real sockets ------------------------------------------------------------------------------
 
 
-def _wait_for(link: Any, kind: str, timeout: float = 3.0) -> Any:
-    end = time.monotonic() + timeout
-    while (remaining := end - time.monotonic()) > 0:
-        select.select([link.fd], [], [], remaining)
-        while (msg := link.recv_msg()) is not None:
-            if msg.get_type() == kind:
-                return msg
-    raise AssertionError(f"no {kind} within {timeout} s")
-
-
 def test_the_sitl_vehicle_answers_timesync_and_honours_the_state_interval(paper) -> None:
     server = VehicleServer(paper, ServeSettings("udpin:127.0.0.1:0", duration=30.0))
     host, port = bound_address(server.link)
@@ -137,34 +127,34 @@ def test_the_sitl_vehicle_answers_timesync_and_honours_the_state_interval(paper)
         guidance.mav.heartbeat_send(
             dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0
         )
-        first = _wait_for(guidance, "ODOMETRY")
+        first = receive(guidance, "ODOMETRY")
         t1 = time.monotonic()
         guidance.mav.timesync_send(0, 777)
-        answer = _wait_for(guidance, "TIMESYNC")
+        answer = receive(guidance, "TIMESYNC")
         t3 = time.monotonic()
         assert answer.ts1 == 777
         # tc1 is the clock ODOMETRY is stamped with: between the first state and the next.
-        later = _wait_for(guidance, "ODOMETRY")
+        later = receive(guidance, "ODOMETRY")
         assert first.time_usec * 1000 <= answer.tc1 <= later.time_usec * 1000 + (t3 - t1) * 1e9
         guidance.mav.command_long_send(
             1, 1, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
             float(dialect.MAVLINK_MSG_ID_ODOMETRY), 20_000.0, 0, 0, 0, 0, 0,
         )  # fmt: skip
-        ack = _wait_for(guidance, "COMMAND_ACK")
+        ack = receive(guidance, "COMMAND_ACK")
         assert (ack.command, ack.result) == (
             dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
             dialect.MAV_RESULT_ACCEPTED,
         )
         stamps = []
         while len(stamps) < 20:
-            stamps.append(_wait_for(guidance, "ODOMETRY").time_usec)
+            stamps.append(receive(guidance, "ODOMETRY").time_usec)
         intervals = sorted(b - a for a, b in itertools.pairwise(stamps[5:]))
         assert intervals[len(intervals) // 2] == pytest.approx(20_000, abs=1_000)
         guidance.mav.command_long_send(
             1, 1, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
             float(dialect.MAVLINK_MSG_ID_ODOMETRY), -1.0, 0, 0, 0, 0, 0,
         )  # fmt: skip
-        assert _wait_for(guidance, "COMMAND_ACK").result == dialect.MAV_RESULT_DENIED
+        assert receive(guidance, "COMMAND_ACK").result == dialect.MAV_RESULT_DENIED
     finally:
         stop.set()
         thread.join(5.0)
@@ -182,7 +172,7 @@ def test_the_service_answers_a_vehicles_timesync_request() -> None:
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
     try:
         thread.start()
-        hb = _wait_for(vehicle, "HEARTBEAT")  # makes the service the vehicle link's peer
+        hb = receive(vehicle, "HEARTBEAT")  # makes the service the vehicle link's peer
         assert hb.get_srcComponent() == GUIDANCE_COMPONENT
         vehicle.mav.heartbeat_send(
             dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, 0, 0, 0
@@ -190,7 +180,7 @@ def test_the_service_answers_a_vehicles_timesync_request() -> None:
         before = time.monotonic()
         vehicle.mav.timesync_send(0, 4242)
         while True:
-            msg = _wait_for(vehicle, "TIMESYNC")
+            msg = receive(vehicle, "TIMESYNC")
             if msg.tc1 != 0:
                 break
             # The service's own request, once it saw the vehicle: answer it as ArduPilot does.
