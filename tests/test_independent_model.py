@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.backstepping import BacksteppingLaw, backstepping, stabilising_function
-from service.controller import GuidanceController
+from service.controller import NO_LIMITS, GuidanceController, saturate
 from service.model import (
     body_acceleration,
     coriolis_damping_force,
@@ -266,6 +266,8 @@ def test_controller_step_composes_the_equations(eta, nu, r, beta):
     b_hat = np.array(beta) + ind.PAPER_K0 @ ind.mass_matrix() @ v
     requested = ind.law(ind.PAPER_C1, ind.PAPER_C2, np.array(eta), v, iref, b_hat)
     close(out.b_hat, b_hat, "b_hat", atol=1e-9)
+    e_exp, _, _ = ind.chi1_and_derivative(ind.PAPER_C1, np.array(eta), v, iref)
+    close(out.eta_e, e_exp, "eta_e", atol=1e-9)
     close(out.tau_requested, requested, "tau requested", atol=1e-8)
     applied = np.clip(requested, -np.array(limits), np.array(limits))
     close(out.tau, applied, "tau applied", atol=1e-8)
@@ -301,8 +303,21 @@ def test_first_command_of_the_paper_scenario(paper):
 
 
 def test_component_forms_accept_a_batch():
-    """The batch (array) path of the component code equals the matrix form per vessel."""
+    """The batch (array) path of the component code equals the matrix form per vessel: the
+    force, the vessel's derivative (the NumPy branch of the heading's cos/sin) and saturation
+    with a different limit per axis."""
     rng = np.random.default_rng(7)
     nu = rng.uniform(-3.0, 3.0, size=(50, 3))
     got = np.column_stack(coriolis_damping_force(MODEL, nu[:, 0], nu[:, 1], nu[:, 2]))
     close(got, ind.hydro_force(nu), "batch C nu + D nu")
+    psi = rng.uniform(-7.0, 7.0, size=50)
+    force = rng.uniform(-20.0, 20.0, size=(50, 3))
+    state = (rng.uniform(-5, 5, 50), rng.uniform(-5, 5, 50), psi, nu[:, 0], nu[:, 1], nu[:, 2])
+    d = np.column_stack(vessel_derivative(MODEL, state, tuple(force.T)))
+    close(d[:, :3], ind.mv(ind.rotation(psi), nu), "batch eta_dot")
+    close(d[:, 3:], ind.acceleration(nu, force), "batch nu_dot")
+    limits = (3.0, 5.0, 7.0)
+    clipped = np.column_stack(saturate(tuple(force.T), limits))
+    close(clipped, np.clip(force, -np.array(limits), np.array(limits)), "batch saturation")
+    assert saturate((4.0, -6.0, 7.5), limits) == (3.0, -5.0, 7.0)
+    assert saturate((1.0, 2.0, 3.0), NO_LIMITS) == (1.0, 2.0, 3.0)
