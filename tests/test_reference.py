@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.reference import Circle, Ellipse, StraightLine, WaypointPath
+from service.reference import Circle, Ellipse, StraightLine, WaypointPath, reference_from_mapping
 from service.validation import ConfigError
 from tests.conftest import examples
 
@@ -195,4 +195,106 @@ def test_waypoint_heading_along_the_path():
 def test_waypoint_path_errors_name_the_field(kwargs, message):
     with pytest.raises(ConfigError) as info:
         WaypointPath(**kwargs)
+    assert str(info.value) == message
+
+
+@pytest.mark.parametrize(
+    ("section", "expected"),
+    [
+        ({"type": "ellipse", "center": [1, 2], "semi_axes": [3, 4], "rate": 0.1, "heading0": 0.5},
+         Ellipse(center=(1.0, 2.0), semi_axes=(3.0, 4.0), rate=0.1, heading0=0.5)),
+        ({"type": "ellipse", "center": [1, 2], "semi_axes": [3, 4], "rate": 0.1},
+         Ellipse(center=(1.0, 2.0), semi_axes=(3.0, 4.0), rate=0.1, heading0=0.0)),
+        ({"type": "circle", "center": [1, 2], "radius": 3, "rate": -0.1, "phase0": 0.2},
+         Circle(center=(1.0, 2.0), radius=3.0, rate=-0.1, phase0=0.2)),
+        ({"type": "circle", "center": [1, 2], "radius": 3, "rate": 0.1},
+         Circle(center=(1.0, 2.0), radius=3.0, rate=0.1, phase0=0.0)),
+        ({"type": "line", "start": [1, 2], "course": 0.3, "speed": 0.5},
+         StraightLine(start=(1.0, 2.0), course=0.3, speed=0.5, heading=0.3)),
+        ({"type": "line", "start": [1, 2], "course": 0.3, "speed": 0.0, "heading": 1.0},
+         StraightLine(start=(1.0, 2.0), course=0.3, speed=0.0, heading=1.0)),
+    ],
+)  # fmt: skip
+def test_reference_from_yaml_section(section, expected):
+    assert reference_from_mapping(section, "P") == expected
+
+
+def test_waypoints_from_yaml_section():
+    pts = [[0.0, 0.0], [4.0, 3.0], [8.0, 0.0]]
+    cases = [
+        ({"points": pts, "speed": 0.5}, WaypointPath(pts, speed=0.5)),
+        ({"points": pts, "times": [5, 15, 25]}, WaypointPath(pts, times=[5, 15, 25])),
+        ({"points": pts, "speed": 0.5, "heading": 0.7}, WaypointPath(pts, 0.5, heading=0.7)),
+        ({"points": pts, "speed": 0.5, "heading": "path"}, WaypointPath(pts, speed=0.5)),
+    ]
+    for extra, direct in cases:
+        ref = reference_from_mapping({"type": "waypoints", **extra}, "P")
+        for t in (0.0, 3.3, 9.9, 17.0, 40.0):
+            got, exp = ref(t), direct(t)
+            np.testing.assert_allclose(np.array(got), np.array(exp), atol=1e-12, err_msg=f"{t} s")
+
+
+@pytest.mark.parametrize(
+    ("section", "message"),
+    [
+        ("x", "P: expected a mapping, got a string ('x')"),
+        ({"center": [0, 0]}, "P.type: expected a string, got nothing"),
+        ({"type": "spiral"},
+         "P.type: expected one of ellipse, circle, line, waypoints, got 'spiral'"),
+        ({"type": "ellipse", "center": [1, 2], "semi_axes": [3, 4]},
+         "P.rate: missing required field"),
+        ({"type": "ellipse", "center": [1], "semi_axes": [3, 4], "rate": 1},
+         "P.center: expected 2 numbers, got 1"),
+        ({"type": "ellipse", "center": [1, 2], "semi_axes": [3, -4], "rate": 0.1},
+         "P.semi_axes[1]: must be positive, got -4"),
+        ({"type": "ellipse", "center": [1, 2], "semi_axes": [3, 4], "rate": "a"},
+         "P.rate: expected a number, got a string ('a')"),
+        ({"type": "ellipse", "center": [1, 2], "semi_axes": [3, 4], "rate": 0.1, "heading0": "a"},
+         "P.heading0: expected a number, got a string ('a')"),
+        ({"type": "circle", "center": [1, 2], "radius": 3, "rate": 0}, "P.rate: must not be zero"),
+        ({"type": "circle", "center": [1, 2], "radius": 3, "rate": "a"},
+         "P.rate: expected a number, got a string ('a')"),
+        ({"type": "circle", "center": [1, 2], "radius": -3, "rate": 1},
+         "P.radius: must be positive, got -3"),
+        ({"type": "circle", "center": [1, 2, 3], "radius": 3, "rate": 1},
+         "P.center: expected 2 numbers, got 3"),
+        ({"type": "circle", "center": [1, 2], "radius": 3, "rate": 1, "phase0": "a"},
+         "P.phase0: expected a number, got a string ('a')"),
+        ({"type": "circle", "center": [1, 2], "radius": 3, "rate": 1, "speed": 1},
+         "P.speed: unknown field (expected one of: center, phase0, radius, rate, type)"),
+        ({"type": "line", "start": [1, 2], "course": 0.3, "speed": -1},
+         "P.speed: must not be negative, got -1"),
+        ({"type": "line", "start": [1], "course": 0.3, "speed": 1},
+         "P.start: expected 2 numbers, got 1"),
+        ({"type": "line", "start": [1, 2], "course": "a", "speed": 1},
+         "P.course: expected a number, got a string ('a')"),
+        ({"type": "line", "start": [1, 2], "course": 0.3, "speed": 1, "heading": "a"},
+         "P.heading: expected a number, got a string ('a')"),
+        ({"type": "line", "start": [1, 2], "course": 0.3, "speed": 1, "colour": 1},
+         "P.colour: unknown field (expected one of: course, heading, speed, start, type)"),
+        ({"type": "waypoints", "points": 3},
+         "P.points: expected a list of at least 2 [x, y] points"),
+        ({"type": "waypoints", "points": [[0, 0]], "speed": 1},
+         "P.points: expected a list of at least 2 [x, y] points"),
+        ({"type": "waypoints", "points": [[0, 0], [1]], "speed": 1},
+         "P.points[1]: expected 2 numbers, got 1"),
+        ({"type": "waypoints", "points": [[0, 0], [1, 1]]},
+         "P.speed: missing: give speed or times"),
+        ({"type": "waypoints", "points": [[0, 0], [1, 1]], "speed": 0},
+         "P.speed: must be positive, got 0"),
+        ({"type": "waypoints", "points": [[0, 0], [1, 1]], "times": [0]},
+         "P.times: expected 2 numbers, got 1"),
+        ({"type": "waypoints", "points": [[0, 0], [1, 1]], "times": [0, 0]},
+         "P.times: expected one strictly increasing time per waypoint"),
+        ({"type": "waypoints", "points": [[0, 0], [0, 0], [1, 1]], "speed": 1},
+         "P.waypoints: consecutive waypoints must differ"),
+        ({"type": "waypoints", "points": [[0, 0], [1, 1]], "speed": 1, "heading": "x"},
+         "P.heading: expected a number, got a string ('x')"),
+        ({"type": "waypoints", "points": [[0, 0], [1, 1]], "speed": 1, "rate": 1},
+         "P.rate: unknown field (expected one of: heading, points, speed, times, type)"),
+    ],
+)  # fmt: skip
+def test_reference_section_errors_name_the_field(section, message):
+    with pytest.raises(ConfigError) as info:
+        reference_from_mapping(section, "P")
     assert str(info.value) == message
