@@ -181,3 +181,50 @@ def test_gauss_markov_axes_are_independent():
         for i, j in ((0, 1), (0, 2), (1, 2)):
             r = float(np.corrcoef(x[:, i], x[:, j])[0, 1])
             assert abs(r) < 0.28, f"axes {i} and {j} correlated at t = {t}: r = {r:.3f}"
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        (["x"], "P[0]: expected a mapping, got a string ('x')"),
+        ([{"type": "none", "x": 1}], "P[0].x: unknown field (expected one of: type)"),
+        ([{"type": "sinusoids", "colour": 1}],
+         "P[0].colour: unknown field (expected one of: bias, terms, type)"),
+        ([{"type": "sinusoids", "bias": [1, 2]}], "P[0].bias: expected 3 numbers, got 2"),
+        ([{"type": "sinusoids", "terms": 3}], "P[0].terms: expected a mapping, got int (3)"),
+        ([{"type": "sinusoids", "terms": {"heave": []}}],
+         "P[0].terms.heave: unknown field (expected one of: surge, sway, yaw)"),
+        ([{"type": "sinusoids", "terms": {"sway": 3}}],
+         "P[0].terms.sway: expected a list of [amplitude, omega, phase] triples"),
+        ([{"type": "sinusoids", "terms": {"yaw": [[1, 2, 3], [1, 2]]}}],
+         "P[0].terms.yaw[1]: expected 3 numbers, got 2"),
+        ([{"type": "gauss_markov", "sigma": [1, 1, 1]}],
+         "P[0].time_constant: missing required field"),
+        ([{"type": "gauss_markov", "time_constant": [1, 0, 1], "sigma": [1, 1, 1]}],
+         "P[0].time_constant[1]: must be positive, got 0"),
+        ([{"type": "gauss_markov", "time_constant": [1, 1, 1], "sigma": [1, -1, 1]}],
+         "P[0].sigma[1]: must not be negative, got -1"),
+        ([{"type": "gauss_markov", "time_constant": [1, 1, 1], "sigma": [1, 1, 1], "seed": -1}],
+         "P[0].seed: must be at least 0, got -1"),
+        ([{"type": "none"}, {"type": "gauss_markov", "time_constant": [1, 1, 1], "sigma": [1, 1, 1],
+          "seed": 1.5}], "P[1].seed"),
+    ],
+)  # fmt: skip
+def test_disturbance_errors_name_the_field(spec, message):
+    with pytest.raises(ConfigError) as info:
+        disturbance_from_list(spec, "P", 0.01)
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_disturbance_parts_build_what_they_say():
+    """Defaults and values of each part, against direct construction."""
+    terms_only = disturbance_from_list(
+        [{"type": "sinusoids", "terms": {"sway": [[2.0, 0.5, 0.1]]}}], "P", 0.01
+    )
+    assert terms_only(1.0) == pytest.approx((0.0, 2.0 * math.sin(0.6), 0.0), abs=1e-15)
+    spec = {"type": "gauss_markov", "time_constant": [1.0, 2.0, 3.0], "sigma": [0.5, 1.0, 1.5]}
+    for seed_spec, seed in (({}, 0), ({"seed": 0}, 0), ({"seed": 4}, 4)):
+        got = disturbance_from_list([{**spec, **seed_spec}], "P", 0.01)
+        direct = GaussMarkov((1.0, 2.0, 3.0), (0.5, 1.0, 1.5), seed, 0.01)
+        for t in (0.0, 0.123, 30.0):
+            assert got(t) == direct(t), f"gauss_markov {seed_spec} at {t} s"

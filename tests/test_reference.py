@@ -298,3 +298,18 @@ def test_reference_section_errors_name_the_field(section, message):
     with pytest.raises(ConfigError) as info:
         reference_from_mapping(section, "P")
     assert str(info.value) == message
+
+
+def test_waypoint_timing_from_speed_and_short_paths():
+    """Knot times are chord / speed from 0 (a 5 m chord at 0.5 m/s takes 10 s); after a path
+    shorter than a second the line continues from its end."""
+    ref = WaypointPath([(0.0, 0.0), (3.0, 4.0), (3.0, 6.0)], speed=0.5)
+    assert ref.duration == pytest.approx(14.0)
+    for t, p in ((0.0, (0.0, 0.0)), (10.0, (3.0, 4.0)), (14.0, (3.0, 6.0))):
+        assert ref(t).pos[:2] == pytest.approx(p, abs=1e-12), f"waypoint at {t} s"
+    short = WaypointPath([(0.0, 0.0), (1.0, 0.0)], times=[0.0, 0.5])
+    end, v_end = np.array(short(0.5).pos[:2]), np.array(short(0.5).vel[:2])
+    assert short(0.8).pos[:2] == pytest.approx(tuple(end + 0.3 * v_end), abs=1e-12)
+    # Repeated points with times make the path stop: heading along it is refused.
+    with pytest.raises(ConfigError, match=r"^heading: the path stops near t = 12\.2 s"):
+        WaypointPath([(0, 0), (1, 0), (1, 0), (2, 0)], times=[0, 10, 20, 30])
