@@ -252,6 +252,8 @@ def test_every_field_arrives_with_its_key(paper: Scenario, endpoint: str) -> Non
                 published.append(s)
             node = GuidanceNode(paper.guidance)
             node.on_vehicle_heartbeat(armed=True)
+            # The publisher counts its peers once a poll period (it saw none at open).
+            assert wait_until(lambda: tel.stats().peers >= 1, 3.0), "no zenoh peer counted"
             st = schema.status_sample(node.status(1.0))
             tel.publish_status(st)
             node_status.append(st)
