@@ -1309,6 +1309,7 @@ class StreamingVehicle:
         self.link.close()
 
 
+@pytest.mark.slow
 def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config):
     """About 10^5 garbage datagrams a second (60 kB random, empty, no-magic runs, datagrams of
     300 bad frames) for 1.5 s. The drain stops at each deadline (`_drain(until)`), and the
