@@ -491,6 +491,10 @@ class GuidanceService:
                 if not self.options.lockstep:
                     wake = min(wake, self._deadline(self._k))
                 self._wait(wake)
+                if self.peer is not None and self.peer.peer is None:
+                    # No peer yet: poll even when nothing is readable, so that the peer rule
+                    # can close a tcpin connection that stays silent and unproven.
+                    self._drain(wake)
                 now = time.monotonic()
                 if not self.options.lockstep and now >= self._deadline(self._k):
                     self._realtime_tick(now)

@@ -425,3 +425,38 @@ def test_the_service_logs_announces_and_reports_its_peer() -> None:
     ]
     assert any(text.startswith("guidance: MAVLink peer is") for text in texts), texts
     assert received == 0
+
+
+def test_a_silent_stranger_on_tcpin_is_closed_and_the_vehicle_then_gets_through() -> None:
+    """A stranger connects to the service's tcpin port first and says nothing: pymavlink
+    would hold that connection for good (and the vehicle's wait in the backlog). The peer rule
+    closes it after the timeout; the vehicle's connection then proves itself."""
+    service = GuidanceService(
+        load_guidance(PAPER),
+        LinkSettings("tcpin:127.0.0.1:0"),
+        ServiceOptions(arm=False, heartbeat_timeout=0.3),
+        log=lambda line: None,
+    )
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    try:
+        thread.start()
+        address = bound_address(service.link)
+        stranger = socket.create_connection(address, timeout=2.0)
+        vehicle = socket.create_connection(address, timeout=2.0)  # waits in the backlog
+        try:
+            stranger.settimeout(2.0)
+            assert stranger.recv(65536) == b"", "the silent stranger was not closed"
+            end = time.monotonic() + 3.0
+            while not (service.peer is not None and service.peer.peer is not None):
+                assert time.monotonic() < end, "the vehicle's connection never proved itself"
+                vehicle.sendall(_heartbeat(VEHICLE))
+                time.sleep(0.05)
+            assert service.node.vehicle_connected
+        finally:
+            stranger.close()
+            vehicle.close()
+    finally:
+        stop.set()
+        thread.join(5.0)
+        service.close()
