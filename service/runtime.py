@@ -27,7 +27,9 @@ Time alignment (real time)
 Once the vehicle is connected the service sends TIMESYNC requests and keeps an estimate of the
 vehicle's clock (`service.timesync.ClockSync`); it asks for ODOMETRY at the control rate
 (MAV_CMD_SET_MESSAGE_INTERVAL) and nudges its tick schedule so that each tick comes just after a
-state arrives (`service.timesync.PhaseLock`: the rate stays fixed, the phase moves). Each tick
+state arrives (`service.timesync.PhaseLock`: the rate stays fixed, the phase moves); a fresh
+state that arrives less than `EARLY_TICK_WINDOW` before the deadline is ticked at once, so it
+does not wait for the timer (the tick's ``lateness`` is then slightly negative). Each tick
 then knows when its state was sampled (on our clock) and when its force will act (now plus
 half the median round trip), passes both to the node, which predicts the state to that moment,
 and reports both figures (``state_age`` since sampling and ``time_to_act``) in telemetry, status
@@ -121,6 +123,11 @@ LOCKSTEP_RESEND_AFTER = 0.04  # [s] wall: a repeated, answered state older than 
 VEHICLE_RESTART_STATES = 5  # [-]
 VEHICLE_RESTART_CONFIRM = 0.15  # [s] wall ... for this long at least (a burst is a forgery)
 MAX_WAIT = 0.05  # [s] longest single wait, so a stop request is seen promptly
+# [s] a fresh state this close before the tick's deadline is used at once: the tick comes early
+# rather than leave the state waiting (the deadlines keep the fixed rate; the phase lock keeps
+# them just after the states) ...
+EARLY_TICK_WINDOW = 1.0e-3
+EARLY_TICK_SPACING = 0.5  # [periods] ... but never sooner than this after the previous tick
 MAX_DRAIN = 1000  # [-] messages handled per wake-up before the schedule is checked again
 EMPTY_WAKEUPS_BEFORE_BACKOFF = 8  # [-] readable-but-empty wake-ups in a row before backing off
 BACKOFF = 1.0e-3  # [s] pause after that many (e.g. a closed TCP peer), to avoid spinning
@@ -462,6 +469,7 @@ class GuidanceService:
         self._answer: Any = None  # the GUIDANCE_FORCE_SETPOINT that answered it
         self._answer_sent = -math.inf  # monotonic time the answer was (re)sent [s]
         self._empty_wakeups = 0
+        self._fresh_state = False  # real time: a state arrived since the last tick
 
     # Public API -----------------------------------------------------------------------------
 
@@ -496,7 +504,7 @@ class GuidanceService:
                     # can close a tcpin connection that stays silent and unproven.
                     self._drain(wake)
                 now = time.monotonic()
-                if not self.options.lockstep and now >= self._deadline(self._k):
+                if not self.options.lockstep and (now >= self._deadline(self._k) or self._early()):
                     self._realtime_tick(now)
         finally:
             self._stop_setpoint()
@@ -552,6 +560,8 @@ class GuidanceService:
                 return
             if self._drain(until) > 0:
                 self._empty_wakeups = 0
+                if not self.options.lockstep and self._early():
+                    return
             else:
                 self._empty_wakeups += 1
                 if self._empty_wakeups >= EMPTY_WAKEUPS_BEFORE_BACKOFF:
@@ -709,6 +719,7 @@ class GuidanceService:
         elif self.node.on_state(state, now):
             self._latest_receipt = now
             self._latest_time = state.time_s
+            self._fresh_state = True
             self._start += self.phase.on_arrival(now, self._start, self._period)
 
     def _vehicle_restarted(self, time_s: float, latest: float) -> None:
@@ -768,7 +779,19 @@ class GuidanceService:
 
     # Real time ------------------------------------------------------------------------------
 
+    def _early(self) -> bool:
+        """Whether to tick now, before the deadline: a fresh state is in, the deadline is less
+        than `EARLY_TICK_WINDOW` away, and the previous tick was at least `EARLY_TICK_SPACING`
+        periods ago."""
+        now = time.monotonic()
+        return (
+            self._fresh_state
+            and self._deadline(self._k) - now <= EARLY_TICK_WINDOW
+            and not now - self._last_wake < EARLY_TICK_SPACING * self._period
+        )
+
     def _realtime_tick(self, now: float) -> None:
+        self._fresh_state = False
         deadline = self._deadline(self._k)
         lateness = now - deadline
         # Index of the next deadline strictly after now; the ones between are skipped.

@@ -38,7 +38,13 @@ from protocol.mavlink import bound_address, dialect, new_mav, open_link, peer_bi
 from protocol.types import ForceSetpoint, GuidanceMode, GuidanceSetpointFlags, VesselState
 from service.__main__ import main as cli_main
 from service.config import GuidanceConfig, load_guidance
-from service.runtime import GuidanceService, LinkSettings, ServiceOptions, TickTiming
+from service.runtime import (
+    EARLY_TICK_WINDOW,
+    GuidanceService,
+    LinkSettings,
+    ServiceOptions,
+    TickTiming,
+)
 from tests import independent as ind
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
@@ -385,9 +391,10 @@ def test_setpoints_at_the_configured_rate_with_context(config, vehicles):
         got = (sp.surge, sp.sway, sp.yaw)
         assert got == pytest.approx(tuple(expected), rel=1e-4, abs=1e-3), "tau is not eq. 26"
     assert any(s.mode == GuidanceMode.TRACKING for s in statuses)
-    # Hooks see every tick; lateness is measured against the deadline.
+    # Hooks see every tick; lateness is measured against the deadline: a tick runs at most
+    # EARLY_TICK_WINDOW before it, when a fresh state is already in.
     assert len(timings) >= len(window)
-    assert all(t.lateness >= 0.0 and t.state_age >= 0.0 for t in timings)
+    assert all(t.lateness >= -EARLY_TICK_WINDOW and t.state_age >= 0.0 for t in timings)
     assert service.timing.count == len(timings)
     assert float(service.timing.lateness().max()) < 0.5
 
