@@ -1158,6 +1158,19 @@ STRANGERS_AT = 3.0  # [s] after the peer is bound, the strangers show up ...
 STRANGERS_WATCH = 4.0  # [s] ... and listen this long for anything sent to them
 
 
+def _tlog_messages(path: Path) -> list[Any]:
+    """Every message of a .tlog (UNIX receive time in ``msg._timestamp``), in our dialect."""
+    log = mavutil.mavlink_connection(str(path))
+    log.mav = new_mav(255, 0)  # GUIDANCE_STATUS is not in pymavlink's default dialect
+    out = []
+    try:
+        while (msg := log.recv_msg()) is not None:
+            out.append(msg)
+    finally:
+        log.close()
+    return out
+
+
 def _strangers(count: int) -> list[socket.socket]:
     """``count`` UDP sockets on 127.0.1.1, 127.0.1.2, ...: distinct source addresses."""
     socks = []
@@ -1198,9 +1211,10 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
     if signed:
         write_new_key(tmp_path / "key")
         key_args = ["--signing-key", str(tmp_path / "key")]
+    out = tmp_path / "out"
     vehicle = _start(
         ["plant_sim", "serve", "--scenario", str(scen), "--mavlink", f"udpin:127.0.0.1:{port}",
-         "--no-telemetry", "--stats", str(vehicle_stats), *key_args],
+         "--no-telemetry", "--stats", str(vehicle_stats), "--out", str(out), *key_args],
         tmp_path / "vehicle.log",
     )  # fmt: skip
     service = _start(
@@ -1215,6 +1229,7 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
         service_port = udp_ports_of(service.pid)[0]
         strangers = _strangers(STRANGERS)
         time.sleep(STRANGERS_AT)  # the loop tracks before they come (blind wait: no event)
+        strangers_at = time.time()  # [s] UNIX, as the vehicle's .tlog stamps what it receives
         frames = {
             "vehicle": (b"\x00" * 8, pack(heartbeat(dialect.MAV_TYPE_ONBOARD_CONTROLLER), SERVICE)),
             "service": (b"\x00" * 8, pack(heartbeat(), VEHICLE)),
@@ -1252,7 +1267,17 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
     assert s["failsafe_events"] == 0, "the service failed safe"
     # The service's ticks: on time (measured p99 lateness ~0.2 ms; half a period is the bound)
     # and at the configured rate over the run (the vehicle ran REALTIME_RUN s of it).
-    assert s["overruns"] == 0
+    # Overruns while the strangers knock: from the GUIDANCE_STATUS (2 Hz) the vehicle logged
+    # just before they came to the last one (the count since start would also hold a stall of
+    # the service's start-up on a busy machine, which has nothing to do with strangers).
+    overruns = [
+        (m._timestamp, m.overruns)
+        for m in _tlog_messages(out / "vehicle.tlog")
+        if m.get_type() == "GUIDANCE_STATUS"
+    ]
+    before = [n for t, n in overruns if t <= strangers_at]
+    assert before and overruns[-1][0] > strangers_at + STRANGERS_WATCH - 1.0
+    assert overruns[-1][1] - before[-1] == 0, f"overruns while the strangers came: {overruns}"
     assert s["lateness"]["p99_ms"] < 5.0
     assert v["setpoints_accepted"] >= 0.9 * run_wall * 100
 
