@@ -675,7 +675,12 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     assert float(abs(ts["tau_surge"]).max()) < 10.0  # the 100 N setpoints never applied
     assert "disarmed" not in vehicle_log
     v = json.loads(vstats.read_text())
-    assert v["setpoints_stale"] == 0 and v["setpoints_rejected"] == 0  # seq never poisoned
+    # The seq was never poisoned: nothing rejected, and a stale setpoint only where the real
+    # service re-sent an answer (lockstep: a state it answered came again after 50 ms, when the
+    # relay thread was slow; the late original then arrives after its copy).
+    st = json.loads(sstats.read_text())
+    assert v["setpoints_rejected"] == 0
+    assert v["setpoints_stale"] <= st["resends"], (v["setpoints_stale"], st["resends"])
     assert v["signing"] == {
         "accepted": v["signing"]["accepted"],
         "unsigned": 4 * ROUNDS,
@@ -701,7 +706,6 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     assert v["peer"]["dropped"]["stranger"] == 15 * ROUNDS
 
     # The service rejected the spoofed vehicle frames and said so.
-    st = json.loads(sstats.read_text())
     assert st["signing"]["unsigned"] == 2 * ROUNDS
     assert st["signing"]["bad_signature"] == ROUNDS
     assert st["signing"]["replayed"] == 3 * ROUNDS
