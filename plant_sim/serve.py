@@ -50,7 +50,7 @@ from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol import mapping
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
-from protocol.peer import DEFAULT_PEER_TIMEOUT, DropReason, PeerRule, format_address
+from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule, format_address
 from protocol.signing import RejectedFrame, enable_signing, rejection_of, signature_counts
 from protocol.tlog import TlogWriter
 from protocol.types import GeodeticOrigin, MessageRejected
@@ -195,7 +195,7 @@ class VehicleServer:
                 self._log(text)
                 note = f"MAVLink peer {format_address(event.address)}".encode()
                 self.send(self.link.mav.statustext_encode(dialect.MAV_SEVERITY_NOTICE, note))
-            elif event.reason is not DropReason.NO_PEER:  # waiting for guidance is normal
+            else:
                 self._log(text)
 
     def _wait(self, timeout: float) -> None:

@@ -331,15 +331,10 @@ def _recv_datagram_msg(link: Any) -> Any:
             link.datagram = (source, admission)
             if not data:
                 msg = dialect.MAVLink_bad_data(bytearray(), "empty datagram")
-                delivered = _deliver(link, msg)
-                return (
-                    delivered
-                    if delivered is not None
-                    else DroppedDatagram(source, DropReason.UNPROVEN)
-                )
+            else:
+                msg = mav.parse_char(data)
         else:
-            data = b""
-        msg = mav.parse_char(data)
+            msg = mav.parse_char(b"")
         if msg is None and mav.buf_len() > 0:
             rest = mav.buf[mav.buf_index :]
             mav.buf, mav.buf_index = bytearray(), 0
@@ -358,12 +353,10 @@ def _recv_datagram_msg(link: Any) -> Any:
 def _deliver(link: Any, msg: Any) -> Any:
     """``msg`` if the peer rule lets it through (then handed to pymavlink's bookkeeping)."""
     source, admission = link.datagram
+    if not link.peer_binding.on_message(msg, source, admission, link.peer_clock()):
+        return None
     if admission is not Admission.PEER:
-        if not link.peer_binding.on_message(msg, source, admission, link.peer_clock()):
-            return None
         link.datagram = (source, Admission.PEER)  # the rest of a proving datagram is the peer's
-    else:
-        link.peer_binding.on_message(msg, source, admission, link.peer_clock())
     link.post_message(msg)
     return msg
 

@@ -163,7 +163,6 @@ class PeerEvent:
         what = {
             DropReason.STRANGER: "datagrams from an address that is not the peer are dropped",
             DropReason.UNPROVEN: f"messages before {rule.describe()} are dropped",
-            DropReason.NO_PEER: "nothing is sent until a peer proves itself",
         }[self.reason]
         return f"MAVLink {what} (first from {format_address(self.address)}; further ones counted)"
 
@@ -248,8 +247,9 @@ class PeerBinding:
     # Reports --------------------------------------------------------------------------------
 
     def drop(self, reason: DropReason, source: Address | None) -> None:
-        """Count one drop; queue an event for the first of its reason."""
-        if self.dropped[reason] == 0:
+        """Count one drop; queue an event for the first of its reason (not for ``NO_PEER``:
+        a listening link waiting for its peer is normal, and only counted)."""
+        if self.dropped[reason] == 0 and reason is not DropReason.NO_PEER:
             self.events.append(PeerEvent("drop", source, reason=reason))
         self.dropped[reason] += 1
 

@@ -76,7 +76,7 @@ from protocol.mapping import (
     encode_guidance_status,
 )
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
-from protocol.peer import DEFAULT_PEER_TIMEOUT, DropReason, PeerRule
+from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule
 from protocol.signing import enable_signing, rejection_of, signature_counts
 from protocol.types import (
     ForceSetpoint,
@@ -599,7 +599,7 @@ class GuidanceService:
             line = f"guidance: {event.describe(self.peer.rule)}"
             if event.kind == "peer":
                 self._announce(dialect.MAV_SEVERITY_NOTICE, line)
-            elif event.reason is not DropReason.NO_PEER:  # waiting for the vehicle is normal
+            else:
                 self._log(line)
 
     def _send(self, msg: Any, what: str) -> bool:
@@ -973,11 +973,12 @@ class GuidanceService:
 
     def _send_status(self, now: float) -> None:
         status = self.node.status(now)
-        if not self.options.lockstep and self.clock.synced and self._latest_time is not None:
+        sampled_at, act_at = self._sample_and_act_times(now)
+        if not (self.options.lockstep or math.isnan(sampled_at)):
             status = dataclasses.replace(
                 status,
-                state_age=max(0.0, now - self.clock.to_local(self._latest_time)),
-                time_to_act=self.clock.one_way,
+                state_age=max(0.0, now - sampled_at),
+                time_to_act=act_at - now,
                 clock_offset=self.clock.offset,
             )
         if self.peer is not None:
@@ -1003,6 +1004,11 @@ class GuidanceService:
         """Send one failsafe setpoint (on stop)."""
         setpoint = self.node.failsafe_setpoint(self._node_now(time.monotonic()))
         self._send(self._encode_setpoint(setpoint), "setpoint")
+
+
+def _finite_or_none(value: Any) -> Any:
+    """``value``, or None for a NaN or infinite float (JSON has no NaN)."""
+    return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
 def _name(hook: object) -> str:
@@ -1097,8 +1103,11 @@ def main(
             "rejected_signature": node.rejected_signature,
             "signing": signature_counts(service.link),
             "peer": None if service.peer is None else service.peer.figures(),
-            "timesync": dataclasses.asdict(service.clock.figures()),
-            "phase_error_ms": service.phase.error * MS_PER_S,
+            "timesync": {
+                k: _finite_or_none(v)
+                for k, v in dataclasses.asdict(service.clock.figures()).items()
+            },
+            "phase_error_ms": _finite_or_none(service.phase.error * MS_PER_S),
             "failsafe_events": node.failsafe_events,
             "setpoints": node.seq,
             "resends": service.resends,
