@@ -35,15 +35,15 @@ from plant_sim.batch import batch_run  # noqa: E402
 from plant_sim.closed_loop import run_closed_loop  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import simulate, tick_count  # noqa: E402
-from service.controller import GuidanceController, StepOutput  # noqa: E402
-from service.model import (  # noqa: E402
+from service.core.controller import GuidanceController, StepOutput  # noqa: E402
+from service.core.model import (  # noqa: E402
     coriolis_matrix,
     damping_matrix,
     mass_matrix,
     rotation,
     wrap_angle,
 )
-from service.reference import ReferencePoint  # noqa: E402
+from service.core.reference import ReferencePoint  # noqa: E402
 
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
 STEP_TARGET_US = 10.0  # [us] per controller step

@@ -36,7 +36,7 @@ from study_faults import cell_scenario  # bench/ is on sys.path when run as a sc
 
 from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.sitl import END_OF_RUN, commands, free_udp_port, relay_command
-from service.timeseries import Timeseries, tracking_errors
+from service.record.timeseries import Timeseries, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
 SETTLE = 10.0  # [s] of vehicle time before errors count

@@ -14,7 +14,7 @@ started on the reference with the observer at b(0), and prints one row:
   drop counts.
 
 Before the table it prints the linearised sampled loop's spectral radius when the state used
-at a tick is d periods old (the one-sample-delay analysis of ``service.sample_rate``, extended
+at a tick is d periods old (the one-sample-delay analysis of ``service.core.sample_rate``, extended
 to d periods): a one-way delay D adds about 2 D to the state's age when its setpoint starts to
 act, so the table can be read against it.
 
@@ -33,9 +33,9 @@ zero-order hold and setpoint timeout), each with prediction off and on: one-way 
 nominal model scaled by 0.8 and 1.2 at 50 ms. Each row prints the RMS and worst position error,
 the deviation (RMS, worst) from the undelayed twin (the same loop with no delay and no loss from
 the same start), the spectral radius the linearised analysis predicts for the cell's state age
-at action (``h = 2 d``; ``service.sample_rate.delayed_spectral_radius``, truth and nominal as in
-the cell), the worst prediction error, failsafes and vehicle timeouts. It is fast (about three
-minutes) and deterministic; the targets of issue 11 are judged on it.
+at action (``h = 2 d``; ``service.core.sample_rate.delayed_spectral_radius``, truth and
+nominal as in the cell), the worst prediction error, failsafes and vehicle timeouts. It is fast
+(about three minutes) and deterministic; the targets of issue 11 are judged on it.
 """
 
 from __future__ import annotations
@@ -58,9 +58,9 @@ from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.sitl import SitlError, run_sitl
 from plant_sim.twin import ideal_twin
-from service.model import rotation
-from service.sample_rate import delayed_spectral_radius, spectral_radius
-from service.timeseries import Timeseries, TimeseriesError, tracking_errors
+from service.core.model import rotation
+from service.core.sample_rate import delayed_spectral_radius, spectral_radius
+from service.record.timeseries import Timeseries, TimeseriesError, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"

@@ -26,14 +26,14 @@ from plant_sim.simulate import simulate, tick_count
 from plant_sim.sitl import telemetry_args
 from protocol.mavlink import GUIDANCE_COMPONENT, LinkError
 from protocol.signing import SigningKeyError, load_key
-from service.cli import ArgumentParser, UsageError, output_dir, output_file, run
+from service.config.arguments import ArgumentParser, UsageError, output_dir, output_file, run
+from service.record.timeseries import format_summary
 from service.telemetry.session import (
     SessionSettings,
     TelemetryError,
     add_session_arguments,
     build_config,
 )
-from service.timeseries import format_summary
 
 SITL_TELEMETRY = "tcp/127.0.0.1:7447"  # zenoh endpoint of the SITL's guidance service
 SIGNING_KEY_HELP = (

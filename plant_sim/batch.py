@@ -4,7 +4,7 @@ Every vessel starts from the scenario's initial state and follows the same refer
 scenario's disturbance; vessels differ only in the seeds of their Gauss-Markov disturbance parts.
 State components are NumPy arrays of shape ``(n,)`` and the loop is the same
 :func:`~plant_sim.closed_loop.run_closed_loop` (and so the same
-:meth:`~service.controller.GuidanceController.step`) as a single-vessel run.
+:meth:`~service.core.controller.GuidanceController.step`) as a single-vessel run.
 
 Nothing is stored per tick: a streaming recorder keeps, per vessel, the last tick at which the
 position error was at or above the tolerance, the sums of squares of the tracking errors over
@@ -25,11 +25,11 @@ from plant_sim.closed_loop import State, run_closed_loop
 from plant_sim.disturbance import Disturbance, disturbance_from_list
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
-from service.controller import StepOutput
-from service.model import wrap_angle
-from service.reference import ReferencePoint
-from service.timeseries import POSITION_TOLERANCE
-from service.validation import ConfigError
+from protocol.types import wrap_angle
+from service.config.fields import ConfigError
+from service.core.controller import StepOutput
+from service.core.reference import ReferencePoint
+from service.record.timeseries import POSITION_TOLERANCE
 
 AXES = ("surge", "sway", "yaw")
 
@@ -51,7 +51,7 @@ class BatchResult:
     settling_time : ndarray, shape (n,)
         Time after which the position error stays below :data:`POSITION_TOLERANCE` (5 cm) [s];
         NaN where it is still at or above it at the last tick. Same definition as
-        :func:`service.timeseries.settling_time`.
+        :func:`service.record.timeseries.settling_time`.
     last_above : ndarray of int, shape (n,)
         Last tick index at which the position error was >= the tolerance; -1 if never.
     steady_count : int
@@ -105,7 +105,7 @@ class BatchResult:
         }
 
     def vessel_summary(self, i: int) -> dict[str, Any]:
-        """The figures of vessel ``i`` in the layout of :func:`service.timeseries.summary`.
+        """The figures of vessel ``i`` in the layout of :func:`service.record.timeseries.summary`.
 
         Only the keys a streaming run can fill: ``ticks``, ``settling_time_5cm_s`` (None for
         never), ``steady_window_s``, ``steady_rms``, ``steady_max_position_error_m`` and

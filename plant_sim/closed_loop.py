@@ -16,9 +16,9 @@ from typing import Any
 
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import integrate
-from service.controller import GuidanceController, StepOutput
-from service.model import VesselParameters, vessel_derivative
-from service.reference import Reference, ReferencePoint
+from service.core.controller import GuidanceController, StepOutput
+from service.core.model import VesselParameters, vessel_derivative
+from service.core.reference import Reference, ReferencePoint
 
 State = tuple[Any, ...]
 Recorder = Callable[[int, float, State, ReferencePoint, StepOutput, tuple[Any, Any, Any]], None]

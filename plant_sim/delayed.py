@@ -36,7 +36,7 @@ from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from protocol.types import VesselState
 from service.node import GuidanceNode
-from service.timeseries import COLUMNS, Timeseries
+from service.record.timeseries import COLUMNS, Timeseries
 
 NS = 1_000_000_000  # [ns/s]
 _SETPOINT, _PROBE, _TIMEOUT, _SAMPLE, _STATE, _TICK = range(6)  # event order at one instant
@@ -84,7 +84,7 @@ class DelayedRun:
     Attributes
     ----------
     timeseries : Timeseries
-        :data:`~service.timeseries.COLUMNS` at each tick: the true state at the tick, the
+        :data:`~service.record.timeseries.COLUMNS` at each tick: the true state at the tick, the
         reference at the tick (``now - t0``), the force the vehicle applies then, the true
         ``b`` and the estimate.
     horizon : ndarray

@@ -14,10 +14,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service import validation as val
-from service.validation import ConfigError
+from protocol.types import Vec3Like as Vec3
+from service.config import fields as val
+from service.config.fields import ConfigError
 
-Vec3 = tuple[Any, Any, Any]
 AXES = ("surge", "sway", "yaw")
 
 

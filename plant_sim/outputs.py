@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.scenario import Scenario
-from service.figures import matplotlib_missing, write_figures
-from service.timeseries import Timeseries, summary, write_summary
+from service.record.figures import matplotlib_missing, write_figures
+from service.record.timeseries import Timeseries, summary, write_summary
 
 
 def write_outputs(

@@ -72,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-from service.cli import UsageError, output_file
+from service.config.arguments import UsageError, output_file
 
 __all__ = [
     "DIRECTIONS",

@@ -3,7 +3,7 @@
 Schema (paths relative to the scenario file)::
 
     vessel: ../vessels/cybership2.yaml     # the truth the simulator integrates
-    guidance: {...}                         # see service.config
+    guidance: {...}                         # see service.config.guidance
     simulation:
       duration: 400.0                       # [s]
       initial_state: {eta: [x, y, psi], nu: [u, v, r]}
@@ -32,11 +32,16 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.disturbance import Disturbance, disturbance_from_list
-from service import validation as val
-from service.config import TOP_LEVEL_KEYS, GuidanceConfig, doc_vessel, guidance_from_mapping
-from service.model import VesselParameters
-from service.sample_rate import DelayLimits, delay_limits
-from service.validation import ConfigError
+from service.config import fields as val
+from service.config.fields import ConfigError
+from service.config.guidance import (
+    TOP_LEVEL_KEYS,
+    GuidanceConfig,
+    doc_vessel,
+    guidance_from_mapping,
+)
+from service.core.model import VesselParameters
+from service.core.sample_rate import DelayLimits, delay_limits
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from plant_sim.scenario import Scenario
+from plant_sim.truth import SimTruthPublisher
 from plant_sim.vehicle import SimulatedVessel
 from protocol import mapping
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
@@ -54,9 +55,8 @@ from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule, format_address
 from protocol.signing import RejectedFrame, enable_signing, rejection_of, signature_counts
 from protocol.tlog import TlogWriter
 from protocol.types import GeodeticOrigin, MessageRejected
-from service.telemetry.publisher import SimTruthPublisher
+from service.record.timeseries import TimeseriesWriter
 from service.telemetry.session import SessionSettings
-from service.timeseries import TimeseriesWriter
 
 AUTOPILOT_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again

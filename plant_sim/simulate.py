@@ -9,9 +9,9 @@ import numpy as np
 
 from plant_sim.closed_loop import Measurement, State, run_closed_loop
 from plant_sim.scenario import Scenario
-from service.controller import StepOutput
-from service.reference import ReferencePoint
-from service.timeseries import COLUMNS, Timeseries
+from service.core.controller import StepOutput
+from service.core.reference import ReferencePoint
+from service.record.timeseries import COLUMNS, Timeseries
 
 
 class TimeseriesRecorder:

@@ -27,7 +27,7 @@ from plant_sim.progress import ProgressBar
 from plant_sim.relay import RelayConfig
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
-from service.timeseries import Timeseries
+from service.record.timeseries import Timeseries
 
 POLL = 0.01  # [s] how often the vehicle's exit is checked
 STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL

@@ -19,9 +19,9 @@ import numpy as np
 
 from plant_sim.closed_loop import State, run_closed_loop
 from plant_sim.scenario import Scenario
-from service.controller import StepOutput
-from service.reference import ReferencePoint
-from service.timeseries import Timeseries
+from service.core.controller import StepOutput
+from service.core.reference import ReferencePoint
+from service.record.timeseries import Timeseries
 
 BISECTIONS = 80  # [-] steps of the reference-time search (far below 1 us on any bracket)
 SEARCH_MARGIN = 10.0  # [s] searched before 0 and after twice the duration

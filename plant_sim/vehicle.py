@@ -32,9 +32,8 @@ from plant_sim.closed_loop import plant_rhs
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
-from protocol.types import ForceSetpoint, GuidanceContext, VesselState
+from protocol.types import ForceSetpoint, GuidanceContext, Vec3, VesselState
 
-Vec3 = tuple[float, float, float]
 ZERO: Vec3 = (0.0, 0.0, 0.0)
 NAN3: Vec3 = (math.nan, math.nan, math.nan)
 RowSink = Callable[[Sequence[float]], None]
@@ -63,7 +62,7 @@ class SimulatedVessel:
     setpoint_timeout : float
         Age [s, simulated time] after which a held setpoint gives zero force.
     row_sink : callable, optional
-        Receives one row of :data:`service.timeseries.COLUMNS` per control tick.
+        Receives one row of :data:`service.record.timeseries.COLUMNS` per control tick.
     """
 
     def __init__(

@@ -91,6 +91,7 @@ from protocol.types import (
     check_mode,
     check_time,
     check_uint32,
+    wrap_angle,
 )
 
 ODOMETRY_FRAME_ID = dialect.MAV_FRAME_LOCAL_NED  # [-] frame of ODOMETRY pose
@@ -140,14 +141,6 @@ def seconds_from_usec(time_usec: int) -> float:
 def boot_ms_from_seconds(time_s: float) -> int:
     """Return *time_s* [s] as a ``time_boot_ms`` value [ms], wrapped to uint32."""
     return round(time_s * MS_PER_S) % BOOT_MS_MODULUS
-
-
-def wrap_angle(angle: float) -> float:
-    """Return *angle* [rad] wrapped to (-pi, pi]."""
-    wrapped = math.remainder(angle, 2.0 * math.pi)
-    if wrapped <= -math.pi:
-        wrapped += 2.0 * math.pi
-    return wrapped
 
 
 def quaternion_from_heading(psi: float) -> tuple[float, float, float, float]:

@@ -27,6 +27,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
+from typing import Any
+
+# The project's 3-DOF shapes, one home for both sides of the link and the maths:
+Vec3 = tuple[float, float, float]  # one vessel's (surge, sway, yaw) or (x, y, psi)
+Vec3Like = tuple[Any, Any, Any]  # the same, each component a float or an array (a batch)
+Mat3 = tuple[Vec3, Vec3, Vec3]  # a 3x3 matrix as three row tuples
 
 POSITION_LIMIT = 1.0e6  # [m] bound on |x|, |y| and on tracking errors |err_x|, |err_y|
 SPEED_LIMIT = 100.0  # [m/s] bound on each body velocity component |u|, |v|
@@ -39,6 +45,11 @@ ANGLE_WRAP_TOLERANCE = 1.0e-6  # [rad] slack on |err_psi| <= pi for float32 roun
 UINT32_MAX = 2**32 - 1  # [-] largest sequence number or counter on the wire
 ORIGIN_LATITUDE_LIMIT = 85.0  # [deg] bound on |lat0|; the flat-earth map degrades at the poles
 ALTITUDE_LIMIT = 1.0e4  # [m] bound on |alt0| of a geodetic origin
+
+
+def wrap_angle(a: Any) -> Any:
+    """Wrap an angle [rad] to (-pi, pi]; works for floats and arrays."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 class MessageRejected(ValueError):

@@ -17,8 +17,8 @@ from pathlib import Path
 from protocol.mavlink import LinkError
 from protocol.signing import SigningKeyError, load_key
 from service import runtime
-from service.cli import ArgumentParser, UsageError, output_file, run
-from service.config import load_guidance
+from service.config.arguments import ArgumentParser, UsageError, output_file, run
+from service.config.guidance import load_guidance
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
 from service.telemetry.session import SessionSettings, add_session_arguments, build_config
 

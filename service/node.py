@@ -12,9 +12,9 @@ not have). When fresh state returns, the observer is restarted from the estimate
 the new velocity (``beta = b_hat - K0 M nu``), so the force does not jump by ``K0 M`` times the
 velocity change that happened during the outage.
 
-Delayed link (issue 11, :mod:`service.prediction`): when the runtime tells a tick when its state
-was sampled (``sampled_at``) and when its force will act (``act_at``), both on the node clock,
-and ``guidance.prediction.enabled`` is set, the law runs on the state predicted from
+Delayed link (issue 11, :mod:`service.core.prediction`): when the runtime tells a tick when
+its state was sampled (``sampled_at``) and when its force will act (``act_at``), both on the node
+clock, and ``guidance.prediction.enabled`` is set, the law runs on the state predicted from
 ``sampled_at`` to ``act_at`` with the nominal model and the forces already sent, against the
 reference at ``act_at``; the observer is then kept at the sample times, with the force that was
 acting on the vehicle. Without the times (lockstep, clocks not yet synced) or with prediction
@@ -32,12 +32,13 @@ from protocol.types import (
     GuidanceMode,
     GuidanceStatus,
     GuidanceStatusFlags,
+    Vec3,
     VesselState,
 )
-from service.backstepping import backstepping
-from service.config import GuidanceConfig
-from service.controller import GuidanceController, StepOutput, saturate
-from service.prediction import (
+from service.config.guidance import GuidanceConfig
+from service.core.backstepping import backstepping
+from service.core.controller import GuidanceController, StepOutput, saturate
+from service.core.prediction import (
     ForceHistory,
     Predictor,
     SampledObserver,
@@ -45,9 +46,8 @@ from service.prediction import (
     State,
     clip_horizon,
 )
-from service.reference import ReferencePoint
+from service.core.reference import ReferencePoint
 
-Vec3 = tuple[float, float, float]
 DEFAULT_STATE_TIMEOUT_TICKS = 10  # ticks without a new valid state before failsafe
 
 
@@ -253,7 +253,7 @@ class GuidanceNode:
     def _predicted_tick(
         self, state: VesselState, fresh: bool, now: float, sampled_at: float, act_at: float
     ) -> TickOutput:
-        """The tracking tick with prediction (module notes of :mod:`service.prediction`)."""
+        """The tracking tick with prediction (module notes of :mod:`service.core.prediction`)."""
         assert self._t0 is not None
         ctrl, obs = self.controller, self.controller.observer
         nu = (state.u, state.v, state.r)

@@ -85,7 +85,7 @@ from protocol.types import (
     MessageRejected,
     VesselState,
 )
-from service.config import GuidanceConfig
+from service.config.guidance import GuidanceConfig
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
 from service.telemetry.session import SessionSettings
 from service.timesync import ClockSync, PhaseLock

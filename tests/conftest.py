@@ -9,7 +9,8 @@ import pytest
 from hypothesis import settings
 
 from plant_sim.scenario import Scenario, load_scenario
-from service.model import VesselParameters, load_vessel
+from service.config.vessel import load_vessel
+from service.core.model import VesselParameters
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"

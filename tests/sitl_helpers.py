@@ -15,7 +15,7 @@ import yaml
 
 from plant_sim.scenario import load_scenario
 from protocol.mavlink import open_link
-from service.model import rotation
+from service.core.model import rotation
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 

@@ -10,8 +10,8 @@ import pytest
 from plant_sim.batch import BatchResult, batch_run
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import simulate
-from service.timeseries import summary
-from service.validation import ConfigError
+from service.config.fields import ConfigError
+from service.record.timeseries import summary
 
 DURATION = 60.0  # [s]: long enough to settle below 5 cm, short enough for a quick test
 WINDOW = (30.0, 60.0)  # [s]

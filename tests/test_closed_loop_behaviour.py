@@ -31,8 +31,8 @@ from protocol.mapping import decode_guidance_status, encode_guidance_status
 from protocol.mavlink import new_mav
 from protocol.types import GuidanceStatusFlags, VesselState
 from service.node import GuidanceNode
+from service.record.timeseries import Timeseries, summary, tracking_errors
 from service.telemetry.schema import status_sample, tick_sample
-from service.timeseries import Timeseries, summary, tracking_errors
 from tests import independent as ind
 from tests.conftest import CYBERSHIP2_ALT
 from tests.sitl_helpers import scenario_file

@@ -9,17 +9,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.backstepping import BacksteppingLaw, backstepping, stabilising_function
-from service.controller import GuidanceController, saturate
-from service.model import (
+from protocol.types import wrap_angle
+from service.core.backstepping import BacksteppingLaw, backstepping, stabilising_function
+from service.core.controller import GuidanceController, saturate
+from service.core.model import (
     body_acceleration,
     mass_matrix,
     rotation,
-    wrap_angle,
 )
-from service.observer import DisturbanceObserver
-from service.reference import Ellipse, ReferencePoint
-from service.sample_rate import rate_limits, spectral_radius
+from service.core.observer import DisturbanceObserver
+from service.core.reference import Ellipse, ReferencePoint
+from service.core.sample_rate import rate_limits, spectral_radius
 from tests import independent as ind
 from tests.conftest import CYBERSHIP2, examples
 
@@ -49,7 +49,7 @@ forces = st.tuples(force, force, force)
 
 
 def _model():
-    from service.model import load_vessel
+    from service.config.vessel import load_vessel
 
     return load_vessel(CYBERSHIP2)
 

@@ -12,8 +12,8 @@ import pytest
 
 from plant_sim.delayed import Link, run_delayed
 from plant_sim.scenario import Scenario, load_scenario
-from service.sample_rate import delay_limits, delayed_spectral_radius, spectral_radius
-from service.timeseries import tracking_errors
+from service.core.sample_rate import delay_limits, delayed_spectral_radius, spectral_radius
+from service.record.timeseries import tracking_errors
 from tests.conftest import PAPER
 
 RATE = 100.0  # [Hz]

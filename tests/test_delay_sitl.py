@@ -19,7 +19,7 @@ import pytest
 from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.scenario import load_scenario
 from plant_sim.sitl import run_sitl
-from service.timeseries import Timeseries
+from service.record.timeseries import Timeseries
 from tests.sitl_helpers import near_reference
 
 DELAY = 0.05  # [s] each way

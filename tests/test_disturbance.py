@@ -17,7 +17,7 @@ from plant_sim.disturbance import (
     Sum,
     disturbance_from_list,
 )
-from service.validation import ConfigError
+from service.config.fields import ConfigError
 from tests import independent as ind
 
 PAPER_SPEC = [

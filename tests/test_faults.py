@@ -38,8 +38,8 @@ from plant_sim.scenario import load_scenario
 from plant_sim.sitl import free_udp_port, run_sitl
 from plant_sim.twin import ideal_twin
 from protocol.mavlink import dialect, open_link
-from service.cli import run
-from service.timeseries import Timeseries, tracking_errors
+from service.config.arguments import run
+from service.record.timeseries import Timeseries, tracking_errors
 from tests.sitl_helpers import near_reference, start
 
 pytestmark = pytest.mark.slow  # real-time SITL under faults and a UDP relay on the wall clock

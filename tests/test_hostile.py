@@ -74,9 +74,9 @@ from protocol.types import (
     MessageRejected,
     VesselState,
 )
-from service.config import GuidanceConfig, load_guidance
+from service.config.guidance import GuidanceConfig, load_guidance
+from service.record.timeseries import Timeseries
 from service.runtime import GuidanceService, LinkSettings, ServiceOptions
-from service.timeseries import Timeseries
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 VEHICLE = (1, AUTOPILOT_COMPONENT)  # the vehicle's ids

@@ -17,23 +17,23 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.backstepping import BacksteppingLaw, backstepping, stabilising_function
-from service.controller import NO_LIMITS, GuidanceController, saturate
-from service.model import (
+from protocol.types import wrap_angle
+from service.config.vessel import load_vessel
+from service.core.backstepping import BacksteppingLaw, backstepping, stabilising_function
+from service.core.controller import NO_LIMITS, GuidanceController, saturate
+from service.core.model import (
     body_acceleration,
     coriolis_damping_force,
     coriolis_matrix,
     damping_coefficients,
     damping_matrix,
-    load_vessel,
     mass_matrix,
     mass_times,
     rotation,
     vessel_derivative,
-    wrap_angle,
 )
-from service.observer import DisturbanceObserver
-from service.reference import Ellipse, ReferencePoint
+from service.core.observer import DisturbanceObserver
+from service.core.reference import Ellipse, ReferencePoint
 from tests import independent as ind
 from tests.conftest import CYBERSHIP2, examples
 

@@ -16,7 +16,7 @@ from plant_sim.simulate import simulate
 from plant_sim.sitl import free_udp_port
 from protocol import mapping
 from protocol.types import ForceSetpoint, GuidanceMode, GuidanceStatus, GuidanceStatusFlags
-from service.timeseries import Timeseries
+from service.record.timeseries import Timeseries
 from tests.sitl_helpers import Peer, scenario_file, start, stop
 
 pytestmark = pytest.mark.slow  # MAVProxy and SITL subprocesses

@@ -9,18 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.model import (
+from protocol.types import wrap_angle
+from service.config.fields import ConfigError
+from service.config.vessel import load_vessel
+from service.core.model import (
     body_acceleration,
     coriolis_damping_force,
     coriolis_matrix,
     damping_matrix,
-    load_vessel,
     mass_matrix,
     rotation,
     vessel_derivative,
-    wrap_angle,
 )
-from service.validation import ConfigError
 from tests.conftest import CYBERSHIP2_ALT, examples
 
 speeds = st.floats(-2.0, 2.0, allow_nan=False)
@@ -176,14 +176,14 @@ def _drop(section, key):
 )  # fmt: skip
 def test_vessel_mapping_errors_name_the_path(change, message):
     with pytest.raises(ConfigError) as info:
-        from service.model import vessel_from_mapping
+        from service.config.vessel import vessel_from_mapping
 
         vessel_from_mapping(change(_vessel_doc()), "P")
     assert str(info.value).startswith(message), str(info.value)
 
 
 def test_vessel_mapping_defaults_and_scaled_name():
-    from service.model import vessel_from_mapping
+    from service.config.vessel import vessel_from_mapping
 
     doc = _vessel_doc()
     del doc["name"], doc["source"]
@@ -195,7 +195,7 @@ def test_vessel_mapping_defaults_and_scaled_name():
 
 
 def _with_added_mass(**changes):
-    from service.model import vessel_from_mapping
+    from service.config.vessel import vessel_from_mapping
 
     doc = _vessel_doc()
     for key, value in changes.items():

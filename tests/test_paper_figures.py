@@ -46,7 +46,7 @@ import pytest
 
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import simulate
-from service.timeseries import Timeseries, summary, tracking_errors
+from service.record.timeseries import Timeseries, summary, tracking_errors
 from tests import independent as ind
 
 Band = tuple[float, float]  # relative (lo, hi) around the prediction, or absolute for seconds

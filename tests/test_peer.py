@@ -35,7 +35,7 @@ from protocol.mavlink import (
 from protocol.peer import Admission, DropReason, PeerBinding, PeerRule, format_address
 from protocol.signing import enable_signing, new_signed_mav
 from protocol.types import GuidanceStatus, VesselState
-from service.config import load_guidance
+from service.config.guidance import load_guidance
 from service.runtime import GuidanceService, LinkSettings, ServiceOptions
 from service.telemetry.schema import status_sample
 from tests.conftest import PAPER

@@ -19,13 +19,13 @@ from plant_sim.integrator import integrate, rk4_step
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.simulate import simulate
 from protocol.types import VesselState
-from service.config import load_guidance
-from service.model import coriolis_damping_force, mass_matrix, vessel_derivative
+from service.config.fields import ConfigError
+from service.config.guidance import load_guidance
+from service.core.model import coriolis_damping_force, mass_matrix, vessel_derivative
+from service.core.observer import DisturbanceObserver
+from service.core.prediction import ForceHistory, Predictor, SampledObserver, vessel_rk4
 from service.node import GuidanceNode
-from service.observer import DisturbanceObserver
-from service.prediction import ForceHistory, Predictor, SampledObserver, vessel_rk4
-from service.timeseries import tracking_errors
-from service.validation import ConfigError
+from service.record.timeseries import tracking_errors
 from tests.conftest import CYBERSHIP2, PAPER
 
 TICKS = 1000  # [-] 10 s at 100 Hz

@@ -9,8 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.reference import Circle, Ellipse, StraightLine, WaypointPath, reference_from_mapping
-from service.validation import ConfigError
+from service.config.fields import ConfigError
+from service.config.reference import reference_from_mapping
+from service.core.errors import ParameterError
+from service.core.reference import Circle, Ellipse, StraightLine, WaypointPath
 from tests.conftest import examples
 
 WAYPOINT_POINTS = [(0, 0), (5, 1), (8, 6), (4, 10), (-2, 7)]
@@ -84,11 +86,11 @@ def test_waypoint_path_passes_through_points_and_is_c2():
 
 
 def test_waypoint_path_rejects_bad_input():
-    with pytest.raises(ConfigError, match="consecutive waypoints must differ"):
+    with pytest.raises(ParameterError, match="consecutive waypoints must differ"):
         WaypointPath([(0, 0), (0, 0), (1, 1)], speed=1.0)
-    with pytest.raises(ConfigError, match="strictly increasing"):
+    with pytest.raises(ParameterError, match="strictly increasing"):
         WaypointPath([(0, 0), (1, 0)], times=[1.0, 1.0])
-    with pytest.raises(ConfigError, match="stops"):
+    with pytest.raises(ParameterError, match="stops"):
         WaypointPath([(0, 0), (1, 0), (0, 0)], times=[0.0, 1.0, 2.0])
 
 
@@ -193,7 +195,7 @@ def test_waypoint_heading_along_the_path():
     ],
 )  # fmt: skip
 def test_waypoint_path_errors_name_the_field(kwargs, message):
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(ParameterError) as info:
         WaypointPath(**kwargs)
     assert str(info.value) == message
 
@@ -311,5 +313,5 @@ def test_waypoint_timing_from_speed_and_short_paths():
     end, v_end = np.array(short(0.5).pos[:2]), np.array(short(0.5).vel[:2])
     assert short(0.8).pos[:2] == pytest.approx(tuple(end + 0.3 * v_end), abs=1e-12)
     # Repeated points with times make the path stop: heading along it is refused.
-    with pytest.raises(ConfigError, match=r"^heading: the path stops near t = 12\.2 s"):
+    with pytest.raises(ParameterError, match=r"^heading: the path stops near t = 12\.2 s"):
         WaypointPath([(0, 0), (1, 0), (1, 0), (2, 0)], times=[0, 10, 20, 30])

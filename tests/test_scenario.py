@@ -11,8 +11,8 @@ import pytest
 import yaml
 
 from plant_sim.scenario import load_scenario
-from service.config import load_guidance
-from service.validation import ConfigError
+from service.config.fields import ConfigError
+from service.config.guidance import load_guidance
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 

@@ -37,7 +37,7 @@ from protocol.mapping import (
 from protocol.mavlink import bound_address, dialect, new_mav, open_link, peer_binding
 from protocol.types import ForceSetpoint, GuidanceMode, GuidanceSetpointFlags, VesselState
 from service.__main__ import main as cli_main
-from service.config import GuidanceConfig, load_guidance
+from service.config.guidance import GuidanceConfig, load_guidance
 from service.runtime import (
     EARLY_TICK_WINDOW,
     GuidanceService,

@@ -41,11 +41,11 @@ from protocol.signing import (
 from protocol.signing import main as signing_main
 from protocol.types import ForceSetpoint, VesselState
 from service.__main__ import main as service_main
-from service.cli import run
-from service.config import load_guidance
+from service.config.arguments import run
+from service.config.guidance import load_guidance
 from service.node import GuidanceNode
+from service.record.timeseries import Timeseries, summary
 from service.telemetry import schema
-from service.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import scenario_file, start, stop
 

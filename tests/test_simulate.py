@@ -17,7 +17,7 @@ from scipy.integrate import solve_ivp
 from plant_sim.closed_loop import plant_rhs, run_closed_loop
 from plant_sim.integrator import integrate
 from plant_sim.simulate import simulate
-from service.timeseries import COLUMNS, Timeseries, summary, tracking_errors
+from service.record.timeseries import COLUMNS, Timeseries, summary, tracking_errors
 from tests.conftest import PAPER, ROOT
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from plant_sim.simulate import simulate
-from service.timeseries import Timeseries, summary
+from service.record.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import scenario_file
 

@@ -24,10 +24,12 @@ import pytest
 import zenoh
 
 from plant_sim.scenario import Scenario
+from plant_sim.truth import SimTruthPublisher
 from protocol.types import VesselState
-from service.cli import run
-from service.figures import FIGURE_FILES
+from service.config.arguments import run
 from service.node import GuidanceNode, TickOutput
+from service.record.figures import FIGURE_FILES
+from service.record.timeseries import COLUMNS, Timeseries
 from service.telemetry import schema
 from service.telemetry.__main__ import main
 from service.telemetry.client import (
@@ -40,7 +42,7 @@ from service.telemetry.client import (
     query_config,
     watch,
 )
-from service.telemetry.publisher import SimTruthPublisher, TelemetryPublisher, encode
+from service.telemetry.publisher import TelemetryPublisher, encode
 from service.telemetry.session import (
     SessionSettings,
     TelemetryError,
@@ -48,7 +50,6 @@ from service.telemetry.session import (
     open_session,
     wait_for_peers,
 )
-from service.timeseries import COLUMNS, Timeseries
 
 ROOT = Path(__file__).resolve().parent.parent
 PEER_LOCALHOST = ROOT / "deploy" / "zenoh" / "peer-localhost.json5"

@@ -19,7 +19,7 @@ import pytest
 
 from plant_sim.serve import ServeSettings, VehicleServer
 from protocol.mavlink import GUIDANCE_COMPONENT, bound_address, dialect, open_link
-from service.config import load_guidance
+from service.config.guidance import load_guidance
 from service.runtime import GuidanceService, LinkSettings
 from service.timesync import NS_PER_S, ClockSync, PhaseLock
 from tests.conftest import PAPER

@@ -11,7 +11,7 @@ from plant_sim.sitl import free_udp_port
 from protocol import mapping
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, GuidanceContext
-from service.timeseries import Timeseries
+from service.record.timeseries import Timeseries
 from tests.sitl_helpers import Peer, scenario_file, start, stop
 
 pytestmark = pytest.mark.slow  # the SITL vehicle as a subprocess, on the wall clock

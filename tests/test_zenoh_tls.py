@@ -32,7 +32,7 @@ import pytest
 import trustme
 import zenoh
 
-from service.cli import run
+from service.config.arguments import run
 from service.telemetry import schema
 from service.telemetry.__main__ import main
 from service.telemetry.client import Event, Watcher, query_config

@@ -1,12 +1,12 @@
-"""Zenoh telemetry of the guidance service and the simulator, and the tools that read it.
+"""Zenoh telemetry of the guidance service, and the tools that read it (and the simulator's truth).
 
 :mod:`~service.telemetry.session`
     Opening a session from a JSON5 file, ``ZENOH_CONFIG`` and flags.
 :mod:`~service.telemetry.schema`
     Key expressions, payload fields and their units, sample builders.
 :mod:`~service.telemetry.publisher`
-    :class:`TelemetryPublisher` (guidance) and :class:`SimTruthPublisher` (simulator), which
-    never block the control thread.
+    :class:`TelemetryPublisher` (guidance), which never blocks the control thread; the
+    simulator's truth publisher (``plant_sim.truth``) builds on its base.
 :mod:`~service.telemetry.client`
     The ``watch`` table, the ``record`` writer, the config query.
 
@@ -16,7 +16,6 @@
 from service.telemetry.publisher import (
     EnqueueCost,
     PublisherStats,
-    SimTruthPublisher,
     TelemetryPublisher,
 )
 from service.telemetry.schema import (
@@ -32,7 +31,6 @@ __all__ = [
     "EnqueueCost",
     "PublisherStats",
     "SessionSettings",
-    "SimTruthPublisher",
     "TelemetryError",
     "TelemetryPublisher",
     "disturbance_sample",

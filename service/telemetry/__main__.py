@@ -26,8 +26,9 @@ from types import FrameType
 
 import zenoh
 
-from service.cli import ArgumentParser, UsageError, run
-from service.figures import matplotlib_missing, write_figures
+from service.config.arguments import ArgumentParser, UsageError, run
+from service.record.figures import matplotlib_missing, write_figures
+from service.record.timeseries import Timeseries
 from service.telemetry.client import RecordWriter, Watcher, query_config, record, watch
 from service.telemetry.session import (
     SessionSettings,
@@ -37,7 +38,6 @@ from service.telemetry.session import (
     peer_count,
     zenoh_message,
 )
-from service.timeseries import Timeseries
 
 NO_PEER_NOTE_AFTER = 2.0  # [s] before "no zenoh peer" is noted on stderr
 

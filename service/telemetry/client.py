@@ -22,8 +22,8 @@ from typing import IO, Any, Self
 
 import zenoh
 
+from service.record.timeseries import COLUMNS
 from service.telemetry import schema
-from service.timeseries import COLUMNS
 
 __all__ = [
     "RECORD_COLUMNS",
@@ -44,7 +44,7 @@ RECORD_EXTRA_COLUMNS: tuple[str, ...] = (
     "tau_cmd_surge", "tau_cmd_sway", "tau_cmd_yaw",
     "failsafe", "saturated", "overruns", "state_age", "lateness",
 )  # fmt: skip
-"""Telemetry fields a recording adds after the :data:`~service.timeseries.COLUMNS`."""
+"""Telemetry fields a recording adds after the :data:`~service.record.timeseries.COLUMNS`."""
 
 RECORD_COLUMNS = COLUMNS + RECORD_EXTRA_COLUMNS
 """The header of a recording."""

@@ -1,8 +1,8 @@
-"""Publishing the guidance service's and the simulator's telemetry on zenoh, off the control path.
+"""Publishing the guidance service's telemetry on zenoh, off the control path.
 
 The control thread only calls :meth:`TelemetryPublisher.publish_tick` and
-:meth:`TelemetryPublisher.publish_status` (or :meth:`SimTruthPublisher.publish_state` and
-:meth:`SimTruthPublisher.publish_disturbance`). Each is a few hundred nanoseconds: a decimation
+:meth:`TelemetryPublisher.publish_status` (the simulator's ``plant_sim.truth`` publisher, built
+on the same `BackgroundPublisher`, calls its own ``publish_state``). Each is a few hundred nanoseconds: a decimation
 counter, a sequence number and an append to a bounded, lock-free queue. Nothing
 there touches zenoh, JSON or the network, and nothing there raises for a network problem.
 
@@ -82,9 +82,9 @@ from service.telemetry.session import (
 
 __all__ = [
     "DEFAULT_QUEUE_SIZE",
+    "BackgroundPublisher",
     "EnqueueCost",
     "PublisherStats",
-    "SimTruthPublisher",
     "TelemetryPublisher",
     "software_version",
 ]
@@ -267,7 +267,7 @@ class EnqueueCost:
     calls: int
 
 
-class _BackgroundPublisher:
+class BackgroundPublisher:
     """Session, background thread, queues and problem reporting shared by the publishers."""
 
     role = ""  # key segment: "guidance" or "sim"
@@ -501,7 +501,7 @@ class _BackgroundPublisher:
         """Called every flush period with the session open."""
 
 
-class TelemetryPublisher(_BackgroundPublisher):
+class TelemetryPublisher(BackgroundPublisher):
     """The guidance service's telemetry, status, liveliness token and config queryable.
 
     Parameters
@@ -658,74 +658,3 @@ class TelemetryPublisher(_BackgroundPublisher):
     def _discard(self) -> None:
         super()._discard()
         self._status.drain()
-
-
-class SimTruthPublisher(_BackgroundPublisher):
-    """The simulator's true state and disturbance, and its liveliness token.
-
-    Parameters are those of :class:`TelemetryPublisher` except ``config`` and
-    ``status_period``. ``decimation`` applies to both channels.
-    """
-
-    role = "sim"
-
-    def __init__(
-        self,
-        sysid: int,
-        *,
-        settings: SessionSettings | None = None,
-        session: zenoh.Session | None = None,
-        decimation: int = 1,
-        queue_size: int = DEFAULT_QUEUE_SIZE,
-        on_problem: Report | None = None,
-        flush_period: float = DEFAULT_FLUSH_PERIOD,
-        retry_period: float = DEFAULT_RETRY_PERIOD,
-        peer_grace: float = DEFAULT_PEER_GRACE,
-    ) -> None:
-        super().__init__(
-            sysid,
-            settings=settings,
-            session=session,
-            decimation=decimation,
-            queue_size=queue_size,
-            on_problem=on_problem,
-            flush_period=flush_period,
-            retry_period=retry_period,
-            peer_grace=peer_grace,
-        )
-        self._state = self._add_channel(schema.SIM_STATE, decimation)
-        self._disturbance = self._add_channel(schema.SIM_DISTURBANCE, decimation)
-
-    def publish_state(self, sample: Mapping[str, Any]) -> bool:
-        """Queue a true-state sample (:func:`~service.telemetry.schema.sim_state_sample`)."""
-        return self._state.offer(sample)
-
-    def _primary(self, sample: Mapping[str, Any]) -> bool:
-        return self.publish_state(sample)
-
-    def publish_disturbance(self, sample: Mapping[str, Any]) -> bool:
-        """Queue a true-disturbance sample (see :func:`.schema.disturbance_sample`)."""
-        return self._disturbance.offer(sample)
-
-    def publish(
-        self,
-        t: float,
-        state: Any,
-        b: Any,
-        tau_applied: Any = None,
-    ) -> None:
-        """Queue both samples of one simulator step.
-
-        Parameters
-        ----------
-        t : float
-            Simulation time [s].
-        state : (6,)
-            ``x, y, psi, u, v, r`` [m, m, rad, m/s, m/s, rad/s].
-        b : (3,)
-            True disturbance [N, N, N m].
-        tau_applied : (3,), optional
-            Force applied over the step [N, N, N m].
-        """
-        self._state.offer(schema.sim_state_sample(t, state, tau_applied))
-        self._disturbance.offer(schema.disturbance_sample(t, b))

@@ -1,7 +1,7 @@
 """Key expressions and JSON payloads of the telemetry, with their units.
 
 Every payload is one flat JSON object (``application/json``, UTF-8). Names match the columns of
-``timeseries.csv`` (:data:`service.timeseries.COLUMNS`) where the quantity is the same, so a
+``timeseries.csv`` (:data:`service.record.timeseries.COLUMNS`) where the quantity is the same, so a
 recording is written without translation. SI units; angles in radians. A value that is not
 known is ``null`` (never NaN, which JSON does not have).
 
@@ -45,7 +45,7 @@ field             unit    meaning
                           prediction ``x_p - x_d``, ``y_p - y_d`` (null in failsafe)
 ``psi_e``         rad     heading error wrapped to (-pi, pi] (null in failsafe)
 ``x_p``, ``y_p``  m       with prediction, the position predicted to the moment the force acts
-                          (`service.prediction`), else null
+                          (`service.core.prediction`), else null
 ``psi_p``         rad     predicted heading, or null
 ``tau_cmd_surge`` N       commanded surge force: the setpoint sent (saturated; 0 in failsafe
                           and while disarmed)
@@ -66,7 +66,7 @@ field             unit    meaning
 ``time_to_act``   s       from the tick to the moment its force acts on the vehicle (half the
                           TIMESYNC round trip; 0 in lockstep; null before the clocks are synced)
 ``horizon``       s       what the law predicted the state over, from its sampling to the moment
-                          the force acts (null without prediction; `service.prediction`)
+                          the force acts (null without prediction; `service.core.prediction`)
 ================= ======= =====================================================================
 
 ``vessel/<sysid>/guidance/status``

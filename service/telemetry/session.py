@@ -61,7 +61,7 @@ from typing import Any
 
 import zenoh
 
-from service.cli import UsageError
+from service.config.arguments import UsageError
 
 __all__ = [
     "CONFIG_ENV",
@@ -105,8 +105,8 @@ _SERDE = re.compile(  # serde's Message { msg: "...", location: Some(Location { 
 class TelemetryError(UsageError):
     """A zenoh session cannot be configured or opened (one line naming the file or endpoint).
 
-    It is a :class:`service.cli.UsageError`, so :func:`service.cli.run` turns it into one line
-    on stderr and exit status 2.
+    It is a :class:`service.config.arguments.UsageError`, so
+    :func:`service.config.arguments.run` turns it into one line on stderr and exit status 2.
     """
 
 

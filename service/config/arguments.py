@@ -12,8 +12,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from service.timeseries import TimeseriesError
-from service.validation import ConfigError
+from service.config.fields import ConfigError
+from service.record.timeseries import TimeseriesError
 
 EXIT_USAGE = 2
 

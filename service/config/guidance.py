@@ -8,7 +8,7 @@ truth), a ``guidance`` section (read here) and a ``simulation`` section (read by
 The rate is checked against the gains: a rate at which the sampled loop is unstable under
 zero-order hold is refused with the computed limit.
 
-``prediction`` (issue 11, :mod:`service.prediction`)::
+``prediction`` (issue 11, :mod:`service.core.prediction`)::
 
     prediction:
       enabled: true        # predict the state to the moment the force acts (default true)
@@ -26,13 +26,16 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from service import validation as val
-from service.controller import NO_LIMITS, GuidanceController
-from service.model import VesselParameters, load_vessel
-from service.prediction import DEFAULT_MAX_HORIZON, PredictionSettings
-from service.reference import Reference, reference_from_mapping
-from service.sample_rate import DelayLimits, RateLimits, delay_limits, rate_limits
-from service.validation import ConfigError, Mat3
+from protocol.types import Mat3
+from service.config import fields as val
+from service.config.fields import ConfigError
+from service.config.reference import reference_from_mapping
+from service.config.vessel import load_vessel
+from service.core.controller import NO_LIMITS, GuidanceController
+from service.core.model import VesselParameters
+from service.core.prediction import DEFAULT_MAX_HORIZON, PredictionSettings
+from service.core.reference import Reference
+from service.core.sample_rate import DelayLimits, RateLimits, delay_limits, rate_limits
 
 DEFAULT_RATE = 100.0  # [Hz]: 2.2x the 45 Hz one-sample-delay limit of the paper's gains
 RATE_MARGIN = 2.0  # recommended ratio of the rate to the one-sample-delay limit
@@ -59,7 +62,7 @@ class GuidanceConfig:
     @cached_property
     def delay_limits(self) -> DelayLimits:
         """State ages at action [s] at which the loop goes unstable, with the nominal model as
-        the plant (:func:`service.sample_rate.delay_limits`; about a second, then cached)."""
+        the plant (:func:`service.core.sample_rate.delay_limits`; about a second, then cached)."""
         return delay_limits(
             self.nominal, self.nominal, self.C1, self.C2, self.K0, self.rate,
             self.prediction.max_horizon,

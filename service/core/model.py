@@ -20,19 +20,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from service import validation as val
-from service.validation import ConfigError
+from protocol.types import Vec3Like as Vec3
+from service.core.errors import ParameterError
 
-Vec3 = tuple[Any, Any, Any]
 """Three components: floats for one vessel, arrays of shape (n,) for a batch."""
 
-_ADDED_MASS = ("X_udot", "Y_vdot", "Y_rdot", "N_vdot", "N_rdot")
-_DAMPING = (
+ADDED_MASS = ("X_udot", "Y_vdot", "Y_rdot", "N_vdot", "N_rdot")
+DAMPING = (
     "X_u", "X_uu", "X_uuu",
     "Y_v", "Y_vv", "Y_rv", "Y_r", "Y_vr", "Y_rr",
     "N_v", "N_vv", "N_rv", "N_r", "N_vr", "N_rr",
@@ -88,10 +86,10 @@ class VesselParameters:
         m32 = self.m * self.xg - self.N_vdot
         m33 = self.Iz - self.N_rdot
         if abs(m23 - m32) > 1e-12 * max(1.0, abs(m23)):
-            raise ConfigError("added_mass", "M must be symmetric: Y_rdot must equal N_vdot")
+            raise ParameterError("added_mass", "M must be symmetric: Y_rdot must equal N_vdot")
         det = m22 * m33 - m23 * m23
         if m11 <= 0.0 or m22 <= 0.0 or det <= 0.0:
-            raise ConfigError("added_mass", "the inertia matrix M is not positive definite")
+            raise ParameterError("added_mass", "the inertia matrix M is not positive definite")
         for name, value in (
             ("m11", m11), ("m22", m22), ("m23", m23), ("m33", m33),
             ("inv11", 1.0 / m11), ("inv22", m33 / det), ("inv23", -m23 / det),
@@ -104,51 +102,9 @@ class VesselParameters:
 
         Used to give the controller a nominal model that differs from the truth.
         """
-        names = ("m", "Iz", *_ADDED_MASS, *_DAMPING)
+        names = ("m", "Iz", *ADDED_MASS, *DAMPING)
         changes: dict[str, Any] = {n: getattr(self, n) * factor for n in names}
         return replace(self, name=f"{self.name} x{factor:g}", **changes)
-
-
-def load_vessel(path: Path) -> VesselParameters:
-    """Read a vessel file (see ``deploy/vessels/``).
-
-    Raises
-    ------
-    ConfigError
-        Naming the file and the field for any missing or invalid coefficient.
-    """
-    data = val.load_yaml(path)
-    try:
-        return vessel_from_mapping(data)
-    except ConfigError as exc:
-        raise exc.in_file(path) from None
-
-
-def vessel_from_mapping(data: Any, path: str = "") -> VesselParameters:
-    """Build :class:`VesselParameters` from a parsed vessel document."""
-    data = val.mapping(data, path)
-    val.check_keys(data, path, ("rigid_body", "added_mass", "damping"), ("name", "source"))
-    body = val.mapping(data["rigid_body"], val.join(path, "rigid_body"))
-    val.check_keys(body, val.join(path, "rigid_body"), ("m", "Iz", "xg"))
-    added = val.mapping(data["added_mass"], val.join(path, "added_mass"))
-    val.check_keys(added, val.join(path, "added_mass"), _ADDED_MASS)
-    damp = val.mapping(data["damping"], val.join(path, "damping"))
-    val.check_keys(damp, val.join(path, "damping"), _DAMPING)
-    values: dict[str, Any] = {
-        "m": val.number(body["m"], val.join(path, "rigid_body.m"), positive=True),
-        "Iz": val.number(body["Iz"], val.join(path, "rigid_body.Iz"), positive=True),
-        "xg": val.number(body["xg"], val.join(path, "rigid_body.xg")),
-    }
-    for key in _ADDED_MASS:
-        values[key] = val.number(added[key], val.join(path, f"added_mass.{key}"))
-    for key in _DAMPING:
-        values[key] = val.number(damp[key], val.join(path, f"damping.{key}"))
-    name = val.text(data.get("name", "vessel"), val.join(path, "name"))
-    source = val.text(data.get("source", ""), val.join(path, "source"))
-    try:
-        return VesselParameters(name=name, source=source, **values)
-    except ConfigError as exc:
-        raise ConfigError(val.join(path, exc.path), exc.message) from None
 
 
 def coriolis_damping_force(p: VesselParameters, u: Any, v: Any, r: Any) -> Vec3:
@@ -210,11 +166,6 @@ def trig(psi: Any) -> tuple[Any, Any]:
     if isinstance(psi, float):
         return math.cos(psi), math.sin(psi)
     return np.cos(psi), np.sin(psi)
-
-
-def wrap_angle(a: Any) -> Any:
-    """Wrap an angle to (-pi, pi]; works for floats and arrays."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 # Matrix forms, for tests, analysis and the benchmark's baseline.

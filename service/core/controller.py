@@ -10,17 +10,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
-from service.backstepping import BacksteppingLaw, backstepping
-from service.model import VesselParameters
-from service.observer import DisturbanceObserver
-from service.reference import ReferencePoint
-from service.validation import Mat3
-
-Vec3 = tuple[Any, Any, Any]
+from protocol.types import Mat3
+from protocol.types import Vec3Like as Vec3
+from service.core.backstepping import BacksteppingLaw, backstepping
+from service.core.model import VesselParameters
+from service.core.observer import DisturbanceObserver
+from service.core.reference import ReferencePoint
 
 NO_LIMITS: tuple[float, float, float] = (math.inf, math.inf, math.inf)
 

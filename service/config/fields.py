@@ -16,11 +16,12 @@ from typing import Any
 import numpy as np
 import yaml
 
-Vec3 = tuple[float, float, float]
-Mat3 = tuple[Vec3, Vec3, Vec3]
+from protocol.types import Mat3, Vec3
+from service.core.errors import ParameterError
+from service.core.vec3 import as_mat3
 
 
-class ConfigError(ValueError):
+class ConfigError(ParameterError):
     """A configuration value is missing or invalid.
 
     Parameters
@@ -34,10 +35,8 @@ class ConfigError(ValueError):
     """
 
     def __init__(self, path: str, message: str, source: str | None = None) -> None:
-        self.path = path
-        self.message = message
         self.source = source
-        super().__init__(self.__str__())
+        super().__init__(path, message)
 
     def __str__(self) -> str:
         where = f"{self.path}: " if self.path else ""
@@ -189,13 +188,6 @@ def spd_matrix(value: Any, path: str) -> Mat3:
     if eig[0] <= 0.0:
         raise ConfigError(path, f"must be positive definite (smallest eigenvalue {eig[0]:.6g})")
     return as_mat3(a)
-
-
-def as_mat3(a: Any) -> Mat3:
-    """Convert a 3x3 array-like into a tuple of row tuples of floats."""
-    m = np.asarray(a, dtype=float)
-    r0, r1, r2 = (tuple(float(x) for x in m[i]) for i in range(3))
-    return ((r0[0], r0[1], r0[2]), (r1[0], r1[1], r1[2]), (r2[0], r2[1], r2[2]))
 
 
 def relative_path(value: Any, path: str, base: Path) -> Path:

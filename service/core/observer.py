@@ -20,16 +20,14 @@ interval, after any saturation; otherwise the estimate absorbs the saturation er
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-from service.model import VesselParameters, coriolis_damping_force, mass_matrix
-from service.validation import Mat3, as_mat3
-from service.vec3 import matvec
-
-Vec3 = tuple[Any, Any, Any]
+from protocol.types import Mat3
+from protocol.types import Vec3Like as Vec3
+from service.core.model import VesselParameters, coriolis_damping_force, mass_matrix
+from service.core.vec3 import as_mat3, matvec
 
 
 @dataclass(frozen=True, slots=True)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.timeseries import Timeseries
+from service.record.timeseries import Timeseries
 
 FIGURE_FILES = (
     "fig1_track.png",

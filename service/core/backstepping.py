@@ -22,18 +22,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-from service.model import (
+from protocol.types import Mat3, wrap_angle
+from protocol.types import Vec3Like as Vec3
+from service.core.model import (
     VesselParameters,
     coriolis_damping_force,
     mass_times,
     trig,
-    wrap_angle,
 )
-from service.reference import ReferencePoint
-from service.validation import Mat3
-from service.vec3 import matvec
-
-Vec3 = tuple[Any, Any, Any]
+from service.core.reference import ReferencePoint
+from service.core.vec3 import matvec
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,15 +9,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from service import validation as val
-from service.validation import ConfigError
-
-Vec3 = tuple[float, float, float]
+from protocol.types import Vec3
+from service.core.errors import ParameterError
 
 
 class ReferencePoint(NamedTuple):
@@ -128,18 +126,18 @@ class WaypointPath:
     ) -> None:
         pts = np.asarray(waypoints, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
-            raise ConfigError("waypoints", "expected a list of at least 2 [x, y] points")
+            raise ParameterError("waypoints", "expected a list of at least 2 [x, y] points")
         if times is None:
             if speed is None or speed <= 0.0:
-                raise ConfigError("speed", "a positive speed is needed when no times are given")
+                raise ParameterError("speed", "a positive speed is needed when no times are given")
             chords = np.hypot(*np.diff(pts, axis=0).T)
             if np.any(chords <= 0.0):
-                raise ConfigError("waypoints", "consecutive waypoints must differ")
+                raise ParameterError("waypoints", "consecutive waypoints must differ")
             knots = np.concatenate(([0.0], np.cumsum(chords) / speed))
         else:
             knots = np.asarray(times, dtype=float)
             if knots.shape != (pts.shape[0],) or np.any(np.diff(knots) <= 0.0):
-                raise ConfigError("times", "expected one strictly increasing time per waypoint")
+                raise ParameterError("times", "expected one strictly increasing time per waypoint")
             knots = knots - knots[0]
         self._spline = CubicSpline(knots, pts, bc_type="natural")
         self._t_end = float(knots[-1])
@@ -158,7 +156,7 @@ class WaypointPath:
             slow[1:] |= np.abs(np.diff(heading_grid)) > 0.5 * math.pi
             if np.any(slow):
                 t_stop = float(grid[np.argmax(slow)])
-                raise ConfigError(
+                raise ParameterError(
                     "heading",
                     f"the path stops near t = {t_stop:.3g} s, so heading along it is undefined;"
                     " give a fixed heading",
@@ -200,69 +198,3 @@ class WaypointPath:
             (float(v[0]), float(v[1]), float(dpsi)),
             (float(a[0]), float(a[1]), float(ddpsi)),
         )
-
-
-REFERENCE_TYPES = ("ellipse", "circle", "line", "waypoints")
-
-
-def reference_from_mapping(data: Any, path: str) -> Reference:
-    """Build a reference from its scenario section.
-
-    Raises
-    ------
-    ConfigError
-        Naming the field for a missing, unknown or invalid value.
-    """
-    data = val.mapping(data, path)
-    kind = val.text(data.get("type"), val.join(path, "type"), REFERENCE_TYPES)
-    f = val.join
-
-    def pair(key: str, **bounds: Any) -> tuple[float, float]:
-        x = val.vector(data[key], f(path, key), 2, **bounds)
-        return (x[0], x[1])
-
-    if kind == "ellipse":
-        val.check_keys(data, path, ("type", "center", "semi_axes", "rate"), ("heading0",))
-        return Ellipse(
-            center=pair("center"),
-            semi_axes=pair("semi_axes", positive=True),
-            rate=val.number(data["rate"], f(path, "rate")),
-            heading0=val.number(data.get("heading0", 0.0), f(path, "heading0")),
-        )
-    if kind == "circle":
-        val.check_keys(data, path, ("type", "center", "radius", "rate"), ("phase0",))
-        rate = val.number(data["rate"], f(path, "rate"))
-        if rate == 0.0:
-            raise ConfigError(f(path, "rate"), "must not be zero")
-        return Circle(
-            center=pair("center"),
-            radius=val.number(data["radius"], f(path, "radius"), positive=True),
-            rate=rate,
-            phase0=val.number(data.get("phase0", 0.0), f(path, "phase0")),
-        )
-    if kind == "line":
-        val.check_keys(data, path, ("type", "start", "course", "speed"), ("heading",))
-        course = val.number(data["course"], f(path, "course"))
-        return StraightLine(
-            start=pair("start"),
-            course=course,
-            speed=val.number(data["speed"], f(path, "speed"), nonnegative=True),
-            heading=val.number(data.get("heading", course), f(path, "heading")),
-        )
-    val.check_keys(data, path, ("type", "points"), ("speed", "times", "heading"))
-    pts_raw = data["points"]
-    if not isinstance(pts_raw, list) or len(pts_raw) < 2:
-        raise ConfigError(f(path, "points"), "expected a list of at least 2 [x, y] points")
-    points = [val.vector(p, f(path, f"points[{i}]"), 2) for i, p in enumerate(pts_raw)]
-    speed = val.number(data["speed"], f(path, "speed"), positive=True) if "speed" in data else None
-    times = None
-    if "times" in data:
-        times = val.vector(data["times"], f(path, "times"), len(points))
-    heading_raw = data.get("heading", "path")
-    heading = None if heading_raw == "path" else val.number(heading_raw, f(path, "heading"))
-    if speed is None and times is None:
-        raise ConfigError(f(path, "speed"), "missing: give speed or times")
-    try:
-        return WaypointPath([(p[0], p[1]) for p in points], speed, times, heading)
-    except ConfigError as exc:
-        raise ConfigError(f(path, exc.path), exc.message) from None

@@ -3,9 +3,9 @@
 With the paper's gains the velocity loop is fast (about ``lambda_max(M^-1 C2) + K0``, some
 46 rad/s for CyberShip II), so zero-order hold at a low rate destabilises it long before the
 slow position loop notices. This module linearises the *implemented* closed loop (the same
-:class:`~service.controller.GuidanceController` and :mod:`service.model` code, nominal model
-as the plant) at rest about a constant reference, discretises the plant exactly with the
-zero-order hold, and finds the rate at which the spectral radius of the one-period map drops
+:class:`~service.core.controller.GuidanceController` and :mod:`service.core.model` code,
+nominal model as the plant) at rest about a constant reference, discretises the plant exactly with
+the zero-order hold, and finds the rate at which the spectral radius of the one-period map drops
 below one:
 
 * ``zoh``: the state is measured at the tick and the force applied at once (the in-process
@@ -14,7 +14,7 @@ below one:
 
 On a delayed link (issue 11) :func:`delayed_spectral_radius` takes any state age at action, a
 plant (``truth``) other than the controller's nominal model, and the loop with or without the
-prediction of :mod:`service.prediction`; :func:`delay_limits` finds the age at which each loop
+prediction of :mod:`service.core.prediction`; :func:`delay_limits` finds the age at which each loop
 goes unstable.
 """
 
@@ -29,12 +29,12 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from service.backstepping import backstepping
-from service.controller import GuidanceController
-from service.model import VesselParameters, vessel_derivative
-from service.prediction import DEFAULT_MAX_HORIZON, Predictor, SampledObserver, substeps
-from service.reference import ReferencePoint
-from service.validation import Mat3
+from service.config.fields import Mat3
+from service.core.backstepping import backstepping
+from service.core.controller import GuidanceController
+from service.core.model import VesselParameters, vessel_derivative
+from service.core.prediction import DEFAULT_MAX_HORIZON, Predictor, SampledObserver, substeps
+from service.core.reference import ReferencePoint
 
 _AT_REST = ReferencePoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 _EPS = 1e-6  # finite-difference step, in the units of each state [m, rad, m/s, N]
@@ -201,7 +201,7 @@ def delayed_spectral_radius(
     * ``prediction=False``: the undelayed node on a delayed link (law on the sampled state,
       observer advanced with its own force as if it acted at once). With ``age = d T`` this is
       :func:`spectral_radius` with ``delay=d``.
-    * ``prediction=True``: :mod:`service.prediction`: the state predicted from ``s_k`` to
+    * ``prediction=True``: :mod:`service.core.prediction`: the state predicted from ``s_k`` to
       ``s_k + min(age, max_horizon)`` with the forces already sent and ``b_hat`` held; the
       observer advanced at the sample times with the force that acted.
 
@@ -293,7 +293,7 @@ def _predicted_state(
 
     Tick ``k`` acts at 0; ``tau_(k-1-i)`` acts over ``[-(i + 1) T, -i T)``; the prediction runs
     from ``-age`` to ``-age + horizon`` through the same segments and RK4 sub-steps as
-    :class:`~service.prediction.Predictor` (each step linearised at rest from the code).
+    :class:`~service.core.prediction.Predictor` (each step linearised at rest from the code).
     """
     predictor = Predictor(nominal, period)
     start, end = -age, -age + horizon

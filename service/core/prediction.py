@@ -20,7 +20,7 @@ and ``b`` changes slowly compared with ``h``.
 Observer on sample times. The observer stays a function of what was measured: ``beta`` is kept
 at the sample time of the latest state used, and between two samples ``t_(k-1)`` and ``t_k``
 (any interval ``T_k``, which varies on a real link) eq. 8 is integrated exactly with the
-velocity part of the bracket held at ``nu(t_(k-1))`` (as :mod:`service.observer` does) and the
+velocity part of the bracket held at ``nu(t_(k-1))`` (as :mod:`service.core.observer` does) and the
 force the vehicle actually had over the interval (from the history, piecewise constant)::
 
     w(s)     = -n(nu_(k-1)) + K0 M nu_(k-1) + tau(s)
@@ -46,12 +46,11 @@ from typing import Any
 
 import numpy as np
 
-from service.model import VesselParameters, coriolis_damping_force
-from service.observer import DisturbanceObserver
-from service.validation import Mat3
-from service.vec3 import matvec
+from protocol.types import Mat3, Vec3
+from service.core.model import VesselParameters, coriolis_damping_force
+from service.core.observer import DisturbanceObserver
+from service.core.vec3 import matvec
 
-Vec3 = tuple[float, float, float]
 State = tuple[float, float, float, float, float, float]  # (x, y, psi, u, v, r)
 Segment = tuple[float, float, Vec3]  # (start [s], end [s], force acting [N, N, N m])
 Stepper = Callable[[State, float, float, float, float], State]
@@ -150,9 +149,10 @@ def substeps(length: float, max_step: float) -> int:
 def vessel_rk4(p: VesselParameters) -> Stepper:
     """One RK4 step of the vessel (eqs. 1-2) under a constant total force, on floats.
 
-    Returns ``step(x, f0, f1, f2, h)``. The derivative is :func:`service.model.vessel_derivative`
-    written out with the coefficients bound once (a prediction takes tens of steps per tick;
-    tests check it against the model's function to rounding).
+    Returns ``step(x, f0, f1, f2, h)``. The derivative is
+    :func:`service.core.model.vessel_derivative` written out with the coefficients bound once (a
+    prediction takes tens of steps per tick; tests check it against the model's function to
+    rounding).
     """
     X_u, X_uu, X_uuu = p.X_u, p.X_uu, p.X_uuu
     Y_v, Y_vv, Y_rv, Y_r, Y_vr, Y_rr = p.Y_v, p.Y_vv, p.Y_rv, p.Y_r, p.Y_vr, p.Y_rr

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from service.model import wrap_angle
+from protocol.types import wrap_angle
 
 COLUMNS: tuple[str, ...] = (
     "t",

@@ -1,0 +1,98 @@
+"""The simulator's truth on zenoh: the true state and disturbance under ``vessel/<sysid>/sim/``.
+
+The keys and payloads are the telemetry contract's (:mod:`service.telemetry.schema`); the
+background machinery (queues that never block the loop, retries, liveliness) is the guidance
+publisher's (:class:`service.telemetry.publisher.BackgroundPublisher`). Only the simulator
+publishes the truth, so the class lives here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import zenoh
+
+from service.telemetry import schema
+from service.telemetry.publisher import (
+    DEFAULT_FLUSH_PERIOD,
+    DEFAULT_PEER_GRACE,
+    DEFAULT_QUEUE_SIZE,
+    DEFAULT_RETRY_PERIOD,
+    BackgroundPublisher,
+    Report,
+)
+from service.telemetry.session import SessionSettings
+
+__all__ = ["SimTruthPublisher"]
+
+
+class SimTruthPublisher(BackgroundPublisher):
+    """The simulator's true state and disturbance, and its liveliness token.
+
+    Parameters are those of :class:`TelemetryPublisher` except ``config`` and
+    ``status_period``. ``decimation`` applies to both channels.
+    """
+
+    role = "sim"
+
+    def __init__(
+        self,
+        sysid: int,
+        *,
+        settings: SessionSettings | None = None,
+        session: zenoh.Session | None = None,
+        decimation: int = 1,
+        queue_size: int = DEFAULT_QUEUE_SIZE,
+        on_problem: Report | None = None,
+        flush_period: float = DEFAULT_FLUSH_PERIOD,
+        retry_period: float = DEFAULT_RETRY_PERIOD,
+        peer_grace: float = DEFAULT_PEER_GRACE,
+    ) -> None:
+        super().__init__(
+            sysid,
+            settings=settings,
+            session=session,
+            decimation=decimation,
+            queue_size=queue_size,
+            on_problem=on_problem,
+            flush_period=flush_period,
+            retry_period=retry_period,
+            peer_grace=peer_grace,
+        )
+        self._state = self._add_channel(schema.SIM_STATE, decimation)
+        self._disturbance = self._add_channel(schema.SIM_DISTURBANCE, decimation)
+
+    def publish_state(self, sample: Mapping[str, Any]) -> bool:
+        """Queue a true-state sample (:func:`~service.telemetry.schema.sim_state_sample`)."""
+        return self._state.offer(sample)
+
+    def _primary(self, sample: Mapping[str, Any]) -> bool:
+        return self.publish_state(sample)
+
+    def publish_disturbance(self, sample: Mapping[str, Any]) -> bool:
+        """Queue a true-disturbance sample (see :func:`.schema.disturbance_sample`)."""
+        return self._disturbance.offer(sample)
+
+    def publish(
+        self,
+        t: float,
+        state: Any,
+        b: Any,
+        tau_applied: Any = None,
+    ) -> None:
+        """Queue both samples of one simulator step.
+
+        Parameters
+        ----------
+        t : float
+            Simulation time [s].
+        state : (6,)
+            ``x, y, psi, u, v, r`` [m, m, rad, m/s, m/s, rad/s].
+        b : (3,)
+            True disturbance [N, N, N m].
+        tau_applied : (3,), optional
+            Force applied over the step [N, N, N m].
+        """
+        self._state.offer(schema.sim_state_sample(t, state, tau_applied))
+        self._disturbance.offer(schema.disturbance_sample(t, b))
