@@ -12,8 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from service.config.fields import ConfigError
-from service.record.timeseries import TimeseriesError
+from service.core.errors import ParameterError
 
 EXIT_USAGE = 2
 
@@ -55,7 +54,7 @@ def run(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None 
     """Call ``main`` and turn expected errors into one line and exit status 2."""
     try:
         return main(argv)
-    except (ConfigError, UsageError, TimeseriesError) as exc:
+    except (ParameterError, UsageError) as exc:  # ConfigError, TimeseriesError among them
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

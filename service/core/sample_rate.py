@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from service.config.fields import Mat3
+from protocol.types import Mat3
 from service.core.backstepping import backstepping
 from service.core.controller import GuidanceController
 from service.core.model import VesselParameters, vessel_derivative

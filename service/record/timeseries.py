@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from protocol.types import wrap_angle
+from service.config.arguments import UsageError
 
 COLUMNS: tuple[str, ...] = (
     "t",
@@ -31,7 +32,7 @@ COLUMNS: tuple[str, ...] = (
 POSITION_TOLERANCE = 0.05  # [m] for the summary's convergence time
 
 
-class TimeseriesError(ValueError):
+class TimeseriesError(UsageError, ValueError):
     """A recording cannot be read (names the file and what is wrong)."""
 
 

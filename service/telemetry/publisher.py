@@ -2,9 +2,9 @@
 
 The control thread only calls :meth:`TelemetryPublisher.publish_tick` and
 :meth:`TelemetryPublisher.publish_status` (the simulator's ``plant_sim.truth`` publisher, built
-on the same `BackgroundPublisher`, calls its own ``publish_state``). Each is a few hundred nanoseconds: a decimation
-counter, a sequence number and an append to a bounded, lock-free queue. Nothing
-there touches zenoh, JSON or the network, and nothing there raises for a network problem.
+on the same `BackgroundPublisher`, calls its own ``publish_state``). Each is a few hundred
+nanoseconds: a decimation counter, a sequence number and an append to a bounded, lock-free queue.
+Nothing there touches zenoh, JSON or the network, and nothing there raises for a network problem.
 
 A background thread opens the session (so a slow or failing open never delays control),
 declares the publishers, the liveliness token and the config queryable, and every
