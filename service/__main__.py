@@ -16,7 +16,7 @@ from pathlib import Path
 
 from protocol.mavlink import LinkError
 from protocol.signing import SigningKeyError, load_key
-from service import runtime
+from service import reporting, runtime
 from service.config.arguments import ArgumentParser, UsageError, output_file, run
 from service.config.guidance import load_guidance
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
@@ -190,6 +190,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: one line and exit status 2 for bad input."""
+    reporting.configure()
     return run(_main, argv)
 
 

@@ -658,7 +658,6 @@ def lockstep_service(config: GuidanceConfig) -> Iterator[GuidanceService]:
         config,
         LinkSettings(f"udpout:127.0.0.1:{port}"),
         ServiceOptions(lockstep=True),
-        log=lambda line: None,
     )
     try:
         service._handle(_wire(heartbeat(), VEHICLE), time.monotonic())
@@ -715,10 +714,10 @@ def test_service_drops_and_counts_each_hostile_state(lockstep_service, frame, co
     service = lockstep_service
     node = service.node
     before = (node.rejected, dict(service.errors))
-    held = (node._state, node._beta, node.ticks, node.seq, node.mode, service._answer)
+    held = (node._state, node._beta, node.ticks, node.seq, node.mode, service.session.answer)
     for msg in _parse_all(frame):
         service._handle(msg, time.monotonic())
-    assert (node._state, node._beta, node.ticks, node.seq, node.mode, service._answer) == held
+    assert (node._state, node._beta, node.ticks, node.seq, node.mode, service.session.answer) == held
     if counter == "rejected":
         assert node.rejected == before[0] + 1
     elif counter == "nothing":  # the lockstep vehicle repeating its state: not used again
@@ -746,7 +745,7 @@ def test_old_states_do_not_pass_for_a_vehicle_restart(lockstep_service):
     one clock, too few of them, or a burst of them are stragglers or forgeries: dropped and
     counted. (A forger who sends a slow, consistent new clock cannot be told from a restart
     without signing.)"""
-    from service.runtime import VEHICLE_RESTART_CONFIRM, VEHICLE_RESTART_STATES
+    from service.session import VEHICLE_RESTART_CONFIRM, VEHICLE_RESTART_STATES
 
     service = lockstep_service
     node = service.node
@@ -789,7 +788,7 @@ def test_a_forged_state_from_the_future_does_not_stall_lockstep(lockstep_service
 def test_realtime_service_counts_duplicated_and_backward_states(config):
     port = free_udp_port()
     with GuidanceService(
-        config, LinkSettings(f"udpout:127.0.0.1:{port}"), log=lambda line: None
+        config, LinkSettings(f"udpout:127.0.0.1:{port}")
     ) as service:
         service._handle(_wire(heartbeat(), VEHICLE), time.monotonic())
         for usec in (US, US, US // 2):  # new, duplicated, backwards
@@ -1341,7 +1340,7 @@ def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config)
     link reads a datagram only once the previous one is used up: before, the ticks stalled
     and hundreds of MB piled up in the parser, burying the real states for minutes."""
     vehicle = StreamingVehicle()
-    service = GuidanceService(config, LinkSettings(vehicle.connection), log=lambda line: None)
+    service = GuidanceService(config, LinkSettings(vehicle.connection))
     stop = threading.Event()
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
     thread.start()

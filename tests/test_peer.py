@@ -39,7 +39,7 @@ from service.config.guidance import load_guidance
 from service.runtime import GuidanceService, LinkSettings, ServiceOptions
 from service.telemetry.schema import status_sample
 from tests.conftest import PAPER
-from tests.sitl_helpers import receive
+from tests.sitl_helpers import log_lines, receive
 
 VEHICLE = (1, 1)  # (system, component)
 SERVICE = (1, 191)
@@ -382,13 +382,11 @@ def test_the_service_logs_announces_and_reports_its_peer() -> None:
     logged, announced to the vehicle in a STATUSTEXT, and carried by the status that the zenoh
     publisher sends (``peer``, ``peer_changes``, ``peer_dropped``); a stranger after it is
     logged once and counted."""
-    lines: list[str] = []
     statuses: list[GuidanceStatus] = []
     service = GuidanceService(
         load_guidance(PAPER),
         LinkSettings("udpin:127.0.0.1:0"),
         ServiceOptions(arm=False, status_rate=20.0),
-        log=lines.append,
     )
     service.on_status.append(statuses.append)
     stop = threading.Event()
@@ -396,6 +394,8 @@ def test_the_service_logs_announces_and_reports_its_peer() -> None:
     stranger = Stranger()
     stranger_at = format_address(stranger_address(stranger))
     texts: list[str] = []
+    collecting = log_lines()
+    lines = collecting.__enter__()
     try:
         thread.start()
         port = bound_address(service.link)[1]
@@ -413,6 +413,7 @@ def test_the_service_logs_announces_and_reports_its_peer() -> None:
         service.close()
         received = stranger.count()
         stranger.close()
+        collecting.__exit__(None, None, None)
     status = statuses[-1]
     assert (status.peer, status.peer_changes) == (me, 1)
     sample = status_sample(status)
@@ -435,7 +436,6 @@ def test_a_silent_stranger_on_tcpin_is_closed_and_the_vehicle_then_gets_through(
         load_guidance(PAPER),
         LinkSettings("tcpin:127.0.0.1:0"),
         ServiceOptions(arm=False, heartbeat_timeout=0.3),
-        log=lambda line: None,
     )
     stop = threading.Event()
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)

@@ -46,6 +46,7 @@ from service.runtime import (
     TickTiming,
 )
 from tests import independent as ind
+from tests.sitl_helpers import log_lines
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 VEHICLE_SYSTEM = 1
@@ -263,15 +264,13 @@ def serving(
     config: GuidanceConfig, vehicle: Vehicle, **options: Any
 ) -> Iterator[tuple[GuidanceService, list[str]]]:
     """The service in a thread against ``vehicle``; its log lines are collected."""
-    lines: list[str] = []
-    service = GuidanceService(
-        config, LinkSettings(vehicle.connection), ServiceOptions(**options), log=lines.append
-    )
+    service = GuidanceService(config, LinkSettings(vehicle.connection), ServiceOptions(**options))
     stop = threading.Event()
     thread = threading.Thread(target=service.run, args=(stop,), name="service", daemon=True)
     thread.start()
     try:
-        yield service, lines
+        with log_lines() as lines:
+            yield service, lines
     finally:
         stop.set()
         thread.join(5.0)

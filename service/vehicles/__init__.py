@@ -1,0 +1,34 @@
+"""Vehicle profiles: how each kind of vehicle's messages become the session's events, and the
+session's outputs become its messages.
+
+:mod:`~service.vehicles.codec`
+    What every MAVLink vehicle shares (HEARTBEAT, COMMAND_ACK, TIMESYNC, STATUSTEXT, signing and
+    corrupt-frame rejections) and the `VehicleCodec` a profile extends.
+:mod:`~service.vehicles.sitl`
+    Our own SITL vehicle (``plant_sim serve``): ODOMETRY in, GUIDANCE_FORCE_SETPOINT out.
+
+A profile is a codec plus the `~service.session.VehicleTraits` it declares; `profile` picks one
+by name.
+"""
+
+from __future__ import annotations
+
+from service.vehicles.codec import VehicleCodec
+from service.vehicles.sitl import SitlVehicleCodec
+
+PROFILES: dict[str, type[VehicleCodec]] = {"sitl": SitlVehicleCodec}
+
+
+def profile(name: str) -> type[VehicleCodec]:
+    """The codec class of vehicle profile ``name`` (a key of `PROFILES`).
+
+    Raises
+    ------
+    ValueError
+        Naming the profile and the known ones.
+    """
+    try:
+        return PROFILES[name]
+    except KeyError:
+        known = ", ".join(sorted(PROFILES))
+        raise ValueError(f"vehicle profile {name!r}: unknown (known: {known})") from None
