@@ -29,7 +29,7 @@ def load_vessel(path: Path) -> VesselParameters:
 def vessel_from_mapping(data: Any, path: str = "") -> VesselParameters:
     """Build :class:`VesselParameters` from a parsed vessel document."""
     data = val.mapping(data, path)
-    val.check_keys(data, path, ("rigid_body", "added_mass", "damping"), ("name", "source"))
+    val.check_keys(data, path, ("rigid_body", "added_mass", "damping"), ("name", "source", "frame"))
     body = val.mapping(data["rigid_body"], val.join(path, "rigid_body"))
     val.check_keys(body, val.join(path, "rigid_body"), ("m", "Iz", "xg"))
     added = val.mapping(data["added_mass"], val.join(path, "added_mass"))
