@@ -1,0 +1,159 @@
+"""``ardupilot-physics``: CyberShip II as ArduPilot's JSON physics, from a scenario file.
+
+::
+
+    python -m plant_sim ardupilot-physics --scenario deploy/scenarios/paper.yaml --out out/ap
+    ardurover --model JSON:127.0.0.1 -I0 ...    # sends servo packets to 127.0.0.1:9002
+
+The vessel file the scenario names must have a ``frame:`` section (:mod:`service.config.frame`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from plant_sim.ardupilot.json_backend import json_port
+from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
+from plant_sim.ardupilot.server import PhysicsServer
+from plant_sim.scenario import Scenario, load_scenario
+from service.config import fields as val
+from service.config.arguments import ArgumentParser, UsageError, output_dir
+from service.config.arguments import run as run_main
+from service.config.fields import ConfigError
+from service.config.frame import load_frame
+from service.core.thrusters import ThrusterFrame
+from service.record.timeseries import TimeseriesWriter
+
+log = logging.getLogger("plant_sim.ardupilot")
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``ardupilot-physics`` subcommand to ``subparsers`` and return its parser."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "ardupilot-physics",
+        help="be ArduPilot SITL's physics (JSON backend) for the scenario's vessel",
+        description="Answer ArduPilot's JSON SITL backend with the scenario's vessel, its "
+        "thruster frame and its disturbance; write the truth to OUT/timeseries.csv.",
+    )
+    p.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
+    p.add_argument("--out", type=Path, help="write timeseries.csv (the truth) here")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default %(default)s)")
+    p.add_argument(
+        "--port", type=int, default=json_port(0),
+        help="UDP port to bind (default %(default)s; ArduPilot -I N sends to 9002 + 10 N)",
+    )  # fmt: skip
+    p.add_argument(
+        "--rate", type=float, metavar="HZ",
+        help="rows per second of physics time in timeseries.csv (default: the guidance rate)",
+    )  # fmt: skip
+    p.add_argument(
+        "--disturbance-start", type=float, default=0.0, metavar="S",
+        help="physics time [s] at which the scenario's disturbance begins (default 0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--duration", type=float, default=math.inf, metavar="S",
+        help="stop after this much physics time [s] (default: until interrupted)",
+    )  # fmt: skip
+    p.add_argument("--quaternion", action="store_true", help="send the attitude as a quaternion")
+    return p
+
+
+def scenario_frame(scenario: Scenario) -> ThrusterFrame:
+    """The thruster frame of the scenario's vessel file.
+
+    Raises
+    ------
+    ConfigError
+        The vessel file has no ``frame`` section, or an invalid one.
+    """
+    doc = val.load_yaml(scenario.path)
+    vessel_path = val.relative_path(doc["vessel"], "vessel", scenario.path.parent)
+    frame = load_frame(vessel_path)
+    if frame is None:
+        raise ConfigError(
+            "frame", "missing: ArduPilot's physics needs the thrusters", str(vessel_path)
+        )
+    return frame
+
+
+def build_physics(
+    scenario: Scenario,
+    *,
+    disturbance_start: float = 0.0,
+    writer: TimeseriesWriter | None = None,
+    log_period: float | None = None,
+) -> OmniBoatPhysics:
+    """The scenario's vessel, frame, disturbance and initial state as physics."""
+    return OmniBoatPhysics(
+        scenario.truth,
+        scenario_frame(scenario),
+        DelayedDisturbance(scenario.disturbance(), disturbance_start),
+        (*scenario.eta0, *scenario.nu0),
+        substeps=scenario.substeps,
+        row_sink=writer.write_row if writer is not None else None,
+        log_period=scenario.guidance.period if log_period is None else log_period,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the subcommand; returns the exit status."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="ardupilot-physics: %(message)s")
+    scenario = load_scenario(args.scenario)
+    if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
+        raise UsageError(f"--rate {args.rate}: must be a positive number of rows per second")
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: not a UDP port")
+    writer = None
+    if args.out is not None:
+        writer = TimeseriesWriter(output_dir(args.out, "--out") / "timeseries.csv")
+    try:
+        physics = build_physics(
+            scenario,
+            disturbance_start=args.disturbance_start,
+            writer=writer,
+            log_period=None if args.rate is None else 1.0 / args.rate,
+        )
+        try:
+            server = PhysicsServer(
+                physics,
+                args.host,
+                args.port,
+                duration=None if math.isinf(args.duration) else args.duration,
+                quaternion=args.quaternion,
+            )
+        except OSError as exc:
+            raise UsageError(f"cannot bind {args.host}:{args.port}: {exc.strerror}") from None
+        log.info("listening on %s:%d for ArduPilot's servo packets", *server.address)
+        previous = signal.signal(signal.SIGTERM, lambda *_: server.stop())
+        try:
+            report = server.serve()
+        except KeyboardInterrupt:
+            report = server.report()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        log.info("%s", report.line())
+        for reason, count in report.bad_datagrams.items():
+            log.info("bad datagrams: %d x %s", count, reason)
+    finally:
+        if writer is not None:
+            writer.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry point (``python -m plant_sim.ardupilot``)."""
+
+    def _main(a: Any) -> int:
+        parser = ArgumentParser(prog="python -m plant_sim.ardupilot")
+        sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+        add_parser(sub)
+        return run(parser.parse_args(a))
+
+    return run_main(_main, argv if argv is not None else sys.argv[1:])

@@ -1,0 +1,174 @@
+"""Sans-IO physics of an omni CyberShip II for ArduPilot's JSON backend.
+
+Per new servo packet: the motor PWM -> thrust -> body force ``tau`` through the vessel's
+declared frame (:mod:`service.core.thrusters`), then the truth model (:mod:`service.core.model`,
+the same equations the in-process simulator integrates) with the scenario's disturbance is
+advanced by ``1 / frame_rate`` with ``tau`` held (:func:`plant_sim.closed_loop.plant_rhs`,
+RK4). The reply carries what ArduPilot's simulated sensors need, in its frames:
+
+- ``gyro`` = (0, 0, r) [rad/s], body FRD (the boat stays level: 3 DOF).
+- ``accel_body`` the specific force the accelerometer measures, body FRD [m/s^2]: the body
+  acceleration minus gravity, ``(u_dot - r v, v_dot + r u, 0) - (0, 0, g)``; a boat at rest
+  reads (0, 0, -g).
+- ``position`` (x, y, 0) [m] NED from ArduPilot's home, ``velocity`` ``R(psi) (u, v)`` and 0
+  [m/s] NED, ``attitude`` (0, 0, psi) [rad].
+
+The model's ``x`` is north, ``y`` east and ``psi`` the heading from north, so NED needs no
+conversion. The IMU sits at the model's origin (the point ``tau`` refers to).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from plant_sim.ardupilot.json_backend import FrameTracker, PhysicsState, ServoPacket
+from plant_sim.closed_loop import plant_rhs
+from plant_sim.disturbance import Disturbance
+from plant_sim.integrator import integrate
+from protocol.types import Vec3, wrap_angle
+from service.core.model import VesselParameters, body_acceleration
+from service.core.thrusters import ThrusterFrame, force_from_pwm
+
+GRAVITY = 9.80665  # [m/s^2] standard gravity, as ArduPilot's GRAVITY_MSS
+State = tuple[float, float, float, float, float, float]  # x, y [m], psi [rad], u, v [m/s], r
+RowSink = Callable[[Sequence[float]], None]
+NAN3: Vec3 = (math.nan, math.nan, math.nan)
+
+
+@dataclass
+class PhysicsCounters:
+    """What the physics has done (for the log and the report at exit)."""
+
+    frames: int = 0  # servo packets that stepped the physics
+    resends: int = 0  # servo packets answered without stepping
+    rate_changes: int = 0  # frame_rate differing from the one before
+
+
+class DelayedDisturbance:
+    """``b(t) = 0`` before ``start`` [s], the scenario's ``b(t - start)`` after.
+
+    The EKF needs a still boat to initialise; the scenario's disturbance begins when the run
+    does.
+    """
+
+    def __init__(self, disturbance: Disturbance, start: float) -> None:
+        self.disturbance = disturbance
+        self.start = start  # [s] physics time
+
+    def __call__(self, t: float) -> Vec3:
+        if t < self.start:
+            return (0.0, 0.0, 0.0)
+        b0, b1, b2 = self.disturbance(t - self.start)
+        return (float(b0), float(b1), float(b2))
+
+
+class OmniBoatPhysics:
+    """The vessel in ArduPilot's loop: servo packets in, :class:`PhysicsState` out.
+
+    Parameters
+    ----------
+    truth : VesselParameters
+        The vessel integrated.
+    frame : ThrusterFrame
+        Its thrusters; ``frame.servo_channels`` says which packet outputs drive them.
+    disturbance : Disturbance
+        ``b(t)`` [N, N, N m] in the body frame, ``t`` the physics time.
+    x0 : sequence of 6 floats
+        Initial ``(x, y, psi, u, v, r)``.
+    substeps : int
+        RK4 steps per physics frame.
+    row_sink : callable, optional
+        Receives a ``timeseries.csv`` row (``service.record.timeseries.COLUMNS``) every
+        ``log_period`` of physics time: the truth, the applied ``tau`` and the true ``b``; the
+        reference and the estimate are NaN (the physics knows neither).
+    log_period : float
+        [s] between rows.
+    """
+
+    def __init__(
+        self,
+        truth: VesselParameters,
+        frame: ThrusterFrame,
+        disturbance: Disturbance,
+        x0: Sequence[float],
+        *,
+        substeps: int = 1,
+        row_sink: RowSink | None = None,
+        log_period: float = 0.01,
+    ) -> None:
+        if len(x0) != 6:
+            raise ValueError(f"x0 needs 6 components (x, y, psi, u, v, r), got {len(x0)}")
+        self.truth = truth
+        self.frame = frame
+        self.disturbance = disturbance
+        self.x: State = tuple(float(v) for v in x0)  # type: ignore[assignment]
+        self.t = 0.0  # [s] physics time
+        self.tau: Vec3 = (0.0, 0.0, 0.0)  # [N, N, N m] held since the last frame
+        self.substeps = substeps
+        self.row_sink = row_sink
+        self.log_period = log_period
+        self._next_row = 0.0  # [s]
+        self.tracker = FrameTracker()
+        self._frame_rate: int | None = None
+        self.counters = PhysicsCounters()
+
+    def motor_pwm(self, packet: ServoPacket) -> tuple[int, ...]:
+        """The PWM [us] of each thruster, in motor order, from a servo packet."""
+        return tuple(packet.pwm[ch - 1] for ch in self.frame.servo_channels)
+
+    def on_packet(self, packet: ServoPacket) -> PhysicsState:
+        """Answer a servo packet: step by ``1 / frame_rate`` unless it repeats the last
+        ``frame_count`` (ArduPilot's re-send), then report the state."""
+        if not self.tracker.is_new(packet):
+            self.counters.resends += 1
+            return self.report()
+        if self._frame_rate is not None and packet.frame_rate != self._frame_rate:
+            self.counters.rate_changes += 1
+        self._frame_rate = packet.frame_rate
+        self.step(force_from_pwm(self.frame, self.motor_pwm(packet)), 1.0 / packet.frame_rate)
+        self.counters.frames += 1
+        return self.report()
+
+    def step(self, tau: Vec3, dt: float) -> None:
+        """Hold ``tau`` [N, N, N m] for ``dt`` [s]."""
+        self._record()
+        self.tau = tau
+        rhs = plant_rhs(self.truth, self.disturbance, tau)
+        self.x = integrate(rhs, self.t, self.x, dt, self.substeps)
+        self.t += dt
+
+    def _record(self) -> None:
+        if self.row_sink is None or self.t < self._next_row - 1e-9:
+            return
+        self._next_row += self.log_period
+        b = self.disturbance(self.t)
+        self.row_sink((self.t, *self.x, *NAN3, *self.tau, *b, *NAN3))
+
+    def body_acceleration(self) -> Vec3:
+        """``nu_dot`` [m/s^2, m/s^2, rad/s^2] now, under the held ``tau`` and ``b(t)``."""
+        _, _, _, u, v, r = self.x
+        b0, b1, b2 = self.disturbance(self.t)
+        t0, t1, t2 = self.tau
+        a = body_acceleration(self.truth, u, v, r, t0 + b0, t1 + b1, t2 + b2)
+        return (float(a[0]), float(a[1]), float(a[2]))
+
+    def specific_force(self) -> Vec3:
+        """What the accelerometer measures, body FRD [m/s^2]: acceleration minus gravity."""
+        _, _, _, u, v, r = self.x
+        u_dot, v_dot, _ = self.body_acceleration()
+        return (u_dot - r * v, v_dot + r * u, -GRAVITY)
+
+    def report(self) -> PhysicsState:
+        """The state as the JSON backend wants it (see the module docstring)."""
+        x, y, psi, u, v, r = self.x
+        c, s = math.cos(psi), math.sin(psi)
+        return PhysicsState(
+            timestamp=self.t,
+            gyro=(0.0, 0.0, r),
+            accel_body=self.specific_force(),
+            position=(x, y, 0.0),
+            velocity=(c * u - s * v, s * u + c * v, 0.0),
+            attitude=(0.0, 0.0, float(wrap_angle(psi))),
+        )

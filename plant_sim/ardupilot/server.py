@@ -1,0 +1,156 @@
+"""The UDP loop between ArduPilot's JSON backend and :class:`OmniBoatPhysics`.
+
+Binds ``127.0.0.1:9002`` by default (instance ``-I N`` of ArduPilot sends to 9002 + 10 N) and
+answers each servo packet to the address it came from. Anything else that arrives is counted
+by reason and reported once per reason through :mod:`logging`; no datagram stops the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+from plant_sim.ardupilot.json_backend import BadDatagram, build_reply, parse_servo_packet
+from plant_sim.ardupilot.physics import OmniBoatPhysics
+
+log = logging.getLogger(__name__)
+
+RECEIVE_TIMEOUT = 0.2  # [s] socket timeout, so a stop request is seen promptly
+MAX_DATAGRAM = 2048  # [bytes] larger than any servo packet; longer ones are truncated, rejected
+
+
+@dataclass
+class ServerReport:
+    """What a run of :class:`PhysicsServer` did."""
+
+    frames: int  # physics steps
+    resends: int  # re-sent servo packets answered without stepping
+    bad_datagrams: dict[str, int]  # count per reason
+    sim_time: float  # [s] physics time reached
+    wall_time: float  # [s] from the first servo packet to the end
+    peers: int  # distinct addresses that sent valid servo packets
+
+    @property
+    def speed(self) -> float:
+        """Physics time over wall time since the first packet (0 before two packets)."""
+        return self.sim_time / self.wall_time if self.wall_time > 0 else 0.0
+
+    def line(self) -> str:
+        """One line for the log."""
+        bad = sum(self.bad_datagrams.values())
+        return (
+            f"{self.frames} frames, {self.sim_time:.2f} s of physics in {self.wall_time:.2f} s "
+            f"wall ({self.speed:.1f}x), {self.resends} re-sends answered, {bad} bad datagrams, "
+            f"{self.peers} ArduPilot address(es)"
+        )
+
+
+class PhysicsServer:
+    """Serve ``physics`` on a UDP socket until :meth:`stop` or ``duration`` of physics time.
+
+    Parameters
+    ----------
+    physics : OmniBoatPhysics
+        The vessel.
+    host, port : str, int
+        Address to bind (port 0: any free port; see :attr:`address`).
+    duration : float, optional
+        [s] of physics time after which :meth:`serve` returns.
+    quaternion : bool
+        Send the attitude as a quaternion instead of Euler angles.
+    """
+
+    def __init__(
+        self,
+        physics: OmniBoatPhysics,
+        host: str = "127.0.0.1",
+        port: int = 9002,
+        *,
+        duration: float | None = None,
+        quaternion: bool = False,
+    ) -> None:
+        self.physics = physics
+        self.duration = duration
+        self.quaternion = quaternion
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.settimeout(RECEIVE_TIMEOUT)
+        self.address: tuple[str, int] = self.sock.getsockname()
+        self._stop = threading.Event()
+        self.bad: Counter[str] = Counter()
+        self._peers: set[tuple[str, int]] = set()
+        self._first_packet_wall: float | None = None
+        self._send_errors: Counter[str] = Counter()
+
+    def stop(self) -> None:
+        """Ask :meth:`serve` to return (from another thread or a signal handler)."""
+        self._stop.set()
+
+    def serve(self) -> ServerReport:
+        """Answer servo packets until stopped; returns what was done."""
+        try:
+            while not self._stop.is_set():
+                if self.duration is not None and self.physics.t >= self.duration - 1e-9:
+                    break
+                try:
+                    data, sender = self.sock.recvfrom(MAX_DATAGRAM)
+                except TimeoutError:
+                    continue
+                except OSError as exc:  # e.g. ICMP port unreachable surfacing on Linux
+                    self._count_bad(f"receive error: {exc.strerror or exc}")
+                    continue
+                self.handle(data, sender)
+        finally:
+            self.sock.close()
+        return self.report()
+
+    def handle(self, data: bytes, sender: tuple[str, int]) -> None:
+        """One datagram: reply to a servo packet, count anything else."""
+        try:
+            packet = parse_servo_packet(data)
+        except BadDatagram as exc:
+            self._count_bad(exc.reason, sender)
+            return
+        if self._first_packet_wall is None:
+            self._first_packet_wall = time.monotonic()
+        if sender not in self._peers:
+            self._peers.add(sender)
+            log.info("servo packets from %s:%d at %d Hz", sender[0], sender[1], packet.frame_rate)
+        state = self.physics.on_packet(packet)
+        try:
+            reply = build_reply(state, quaternion=self.quaternion)
+        except ValueError as exc:
+            self._count_bad(f"state not finite, no reply ({exc})")
+            return
+        try:
+            self.sock.sendto(reply, sender)
+        except OSError as exc:
+            key = f"send failed: {exc.strerror or exc}"
+            if not self._send_errors[key]:
+                log.warning("%s (to %s:%d); continuing", key, sender[0], sender[1])
+            self._send_errors[key] += 1
+
+    def _count_bad(self, reason: str, sender: tuple[str, int] | None = None) -> None:
+        if not self.bad[reason]:
+            where = f" from {sender[0]}:{sender[1]}" if sender else ""
+            log.warning("ignored a datagram%s: %s (reported once per reason)", where, reason)
+        self.bad[reason] += 1
+
+    def report(self) -> ServerReport:
+        """The figures so far."""
+        wall = (
+            0.0 if self._first_packet_wall is None else time.monotonic() - self._first_packet_wall
+        )
+        c = self.physics.counters
+        return ServerReport(
+            frames=c.frames,
+            resends=c.resends,
+            bad_datagrams=dict(self.bad),
+            sim_time=self.physics.t,
+            wall_time=wall,
+            peers=len(self._peers),
+        )
