@@ -2,17 +2,24 @@
 
 Bad input (a config file, a field, an option) ends a command with one line on stderr naming
 what is wrong and exit status 2, never a traceback.
+
+The ``type=`` helpers (`integer`, `number`, `seconds`, `checked`) raise
+`argparse.ArgumentTypeError` with ``expected WHAT, got 'TEXT'``; argparse prefixes the flag, so
+the line names both the flag and the value typed.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import NoReturn, TypeVar
 
 from service.core.errors import ParameterError
+
+T = TypeVar("T")
 
 EXIT_USAGE = 2
 
@@ -26,6 +33,80 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def checked(parse: Callable[[str], T]) -> Callable[[str], T]:
+    """``parse`` as an argparse ``type=``: its ValueError message becomes the one-line error
+    (argparse would otherwise print only "invalid value")."""
+
+    def wrapped(text: str) -> T:
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return wrapped
+
+
+def integer(low: int, high: int | None = None, *, what: str | None = None) -> Callable[[str], int]:
+    """A ``type=`` for an integer in ``[low, high]`` (no upper bound if ``high`` is None).
+
+    ``what`` describes the accepted values in the error (default "an integer in [LOW, HIGH]"
+    or "an integer >= LOW").
+    """
+    if what is None:
+        what = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+def number(
+    *,
+    low: float = 0.0,
+    high: float | None = None,
+    strict: bool = False,
+    finite: bool = True,
+    what: str | None = None,
+) -> Callable[[str], float]:
+    """A ``type=`` for a real number ``>= low`` (``> low`` if ``strict``), ``<= high`` if given.
+
+    NaN is always refused, infinity unless ``finite`` is False. ``what`` describes the accepted
+    values in the error (default "a finite number >= LOW", "> LOW" or "in [LOW, HIGH]").
+    """
+    if what is None:
+        if high is not None:
+            what = f"a number in [{low:g}, {high:g}]"
+        else:
+            what = f"a finite number {'>' if strict else '>='} {low:g}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        ok = value > low if strict else value >= low  # False for NaN
+        ok = ok and (high is None or value <= high) and (math.isfinite(value) or not finite)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+probability = number(high=1.0, what="a probability in [0, 1]")
+"""A ``type=`` for a probability in [0, 1]."""
+
+seconds = number(strict=True, what="a positive time in seconds")
+"""A ``type=`` for a finite time > 0 [s]."""
 
 
 def output_dir(path: Path, option: str) -> Path:
