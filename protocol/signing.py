@@ -548,6 +548,8 @@ def write_new_key(path: Path, *, overwrite: bool = False) -> None:
 EXIT_USAGE = 2
 
 
+# The same one-line errors as service.config.arguments.ArgumentParser, written again because the
+# wire contract imports nothing above it; three lines do not justify CLI plumbing in protocol.
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")

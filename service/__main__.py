@@ -8,48 +8,26 @@ one line on stderr and exit status 2.
 
 from __future__ import annotations
 
-import argparse
-import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.mavlink import LinkError
 from protocol.signing import SigningKeyError, load_key
 from service import reporting, runtime
-from service.config.arguments import ArgumentParser, UsageError, output_file, run
+from service.config.arguments import (
+    ArgumentParser,
+    UsageError,
+    integer,
+    number,
+    output_file,
+    run,
+)
 from service.config.guidance import load_guidance
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
 from service.telemetry.session import SessionSettings, add_session_arguments, build_config
 
 MAX_STATE_TIMEOUT_TICKS = 10**6  # [ticks] a sanity bound for --state-timeout-ticks
-
-
-def _integer(low: int, high: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"expected an integer in [{low}, {high}], got {value}")
-        return value
-
-    return parse
-
-
-def _number(*, allow_zero: bool) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(value) or value < 0.0 or (value == 0.0 and not allow_zero):
-            bound = ">= 0" if allow_zero else "> 0"
-            raise argparse.ArgumentTypeError(f"expected a finite number {bound}, got {text!r}")
-        return value
-
-    return parse
 
 
 def _parser() -> ArgumentParser:
@@ -64,28 +42,28 @@ def _parser() -> ArgumentParser:
     )
     p.add_argument(
         "--target-system",
-        type=_integer(1, 255),
+        type=integer(1, 255),
         default=runtime.DEFAULT_TARGET_SYSTEM,
         metavar="N",
         help="vehicle system id (default %(default)s)",
     )
     p.add_argument(
         "--target-component",
-        type=_integer(0, 255),
+        type=integer(0, 255),
         default=runtime.DEFAULT_TARGET_COMPONENT,
         metavar="N",
         help="vehicle component id (default %(default)s, the autopilot)",
     )
     p.add_argument(
         "--system-id",
-        type=_integer(1, 255),
+        type=integer(1, 255),
         default=None,
         metavar="N",
         help="our system id (default: the target system's)",
     )
     p.add_argument(
         "--component-id",
-        type=_integer(0, 255),
+        type=integer(0, 255),
         default=runtime.DEFAULT_COMPONENT_ID,
         metavar="N",
         help="our component id (default %(default)s, MAV_COMP_ID_ONBOARD_COMPUTER)",
@@ -105,21 +83,21 @@ def _parser() -> ArgumentParser:
     )
     p.add_argument(
         "--state-timeout-ticks",
-        type=_integer(1, MAX_STATE_TIMEOUT_TICKS),
+        type=integer(1, MAX_STATE_TIMEOUT_TICKS),
         default=DEFAULT_STATE_TIMEOUT_TICKS,
         metavar="N",
         help="ticks without a new state before failsafe (default %(default)s)",
     )
     p.add_argument(
         "--status-rate",
-        type=_number(allow_zero=True),
+        type=number(),
         default=runtime.DEFAULT_STATUS_RATE,
         metavar="HZ",
         help="GUIDANCE_STATUS rate [Hz], 0 for none (default %(default)s)",
     )
     p.add_argument(
         "--heartbeat-timeout",
-        type=_number(allow_zero=False),
+        type=number(strict=True),
         default=runtime.DEFAULT_HEARTBEAT_TIMEOUT,
         metavar="S",
         help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
@@ -128,7 +106,7 @@ def _parser() -> ArgumentParser:
     t.add_argument("--no-telemetry", action="store_true", help="do not publish on zenoh")
     t.add_argument(
         "--telemetry-decimation",
-        type=_integer(1, 10**6),
+        type=integer(1, 10**6),
         default=1,
         metavar="N",
         help="publish every N-th tick's telemetry sample (default 1: every tick)",

@@ -26,7 +26,7 @@ from types import FrameType
 
 import zenoh
 
-from service.config.arguments import ArgumentParser, UsageError, run
+from service.config.arguments import ArgumentParser, UsageError, integer, run, seconds
 from service.record.figures import matplotlib_missing, write_figures
 from service.record.timeseries import Timeseries
 from service.telemetry.client import RecordWriter, Watcher, query_config, record, watch
@@ -42,24 +42,7 @@ from service.telemetry.session import (
 NO_PEER_NOTE_AFTER = 2.0  # [s] before "no zenoh peer" is noted on stderr
 
 
-def _vessel(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a MAVLink system id, got {text!r}") from None
-    if not 0 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"expected a system id in [0, 255], got {value}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not value > 0.0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive time in seconds, got {text}")
-    return value
+_vessel = integer(0, 255, what="a system id in [0, 255]")  # a --vessel (MAVLink)
 
 
 def _parser() -> ArgumentParser:
@@ -78,20 +61,20 @@ def _parser() -> ArgumentParser:
     )
     w.add_argument(
         "--duration",
-        type=_seconds,
+        type=seconds,
         metavar="S",
         help="stop after S seconds (with --once: the longest wait, default 3)",
     )
-    w.add_argument("--refresh", type=_seconds, default=1.0, metavar="S", help="table period")
+    w.add_argument("--refresh", type=seconds, default=1.0, metavar="S", help="table period")
     add_session_arguments(w)
 
     r = sub.add_parser("record", help="write one vessel's telemetry as timeseries.csv columns")
     r.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="output file")
     r.add_argument("--vessel", type=_vessel, metavar="N", help="system id (default: the first)")
-    r.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    r.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds")
     r.add_argument(
         "--hold",
-        type=_seconds,
+        type=seconds,
         default=0.5,
         metavar="S",
         help="longest wait of a row for the simulator's disturbance sample (default 0.5)",
@@ -105,7 +88,7 @@ def _parser() -> ArgumentParser:
 
     c = sub.add_parser("config", help="print a vessel's active configuration and version")
     c.add_argument("--vessel", type=_vessel, default=1, metavar="N", help="system id (default 1)")
-    c.add_argument("--timeout", type=_seconds, default=2.0, metavar="S", help="reply timeout")
+    c.add_argument("--timeout", type=seconds, default=2.0, metavar="S", help="reply timeout")
     add_session_arguments(c)
     return p
 
