@@ -521,7 +521,9 @@ class GuidanceSession:
 
     def next_wakeup(self) -> float:
         """When :meth:`poll` next has something to do [s, wall] (sooner if an event comes)."""
-        t = min(self._next_heartbeat, self._next_status)
+        t = self._next_heartbeat
+        if self.options.status_rate > 0.0:
+            t = min(t, self._next_status)
         connected = self.node.vehicle_connected
         if connected:
             t = min(t, self._last_vehicle_heartbeat + self.options.heartbeat_timeout)
@@ -792,7 +794,7 @@ class GuidanceSession:
             self._next_heartbeat = now + HEARTBEAT_PERIOD
             box.append(Heartbeat(self._system_status()))
         connected = self.node.vehicle_connected
-        if connected and now - self._last_vehicle_heartbeat > self.options.heartbeat_timeout:
+        if connected and now - self._last_vehicle_heartbeat >= self.options.heartbeat_timeout:
             self.node.on_vehicle_lost()
             connected = False
             self.log.warning(

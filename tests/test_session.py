@@ -1,0 +1,270 @@
+"""The guidance session on a fake clock: no sockets, no sleeps, every time chosen by the test.
+
+A small driver plays timed events into :class:`service.session.GuidanceSession` and polls it at
+its own `next_wakeup` (and after each event, as the loop does), collecting what it would send.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import pytest
+
+from protocol.types import ForceSetpoint, GuidanceMode, VesselState
+from service.config.guidance import GuidanceConfig, load_guidance
+from service.core.backstepping import backstepping
+from service.core.controller import saturate
+from service.session import (
+    ARM_RETRY_PERIOD,
+    LOCKSTEP_RESEND_AFTER,
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    VEHICLE_RESTART_CONFIRM,
+    VEHICLE_RESTART_STATES,
+    Actuate,
+    Command,
+    CommandAck,
+    Event,
+    GuidanceSession,
+    Heartbeat,
+    Output,
+    Rejected,
+    ServiceOptions,
+    StateReceived,
+    Status,
+    VehicleHeartbeat,
+    VehicleText,
+    VehicleTraits,
+)
+from tests.conftest import PAPER
+
+T = 0.01  # [s] the paper scenario's control period
+LEAD = 0.002  # [s] a state arrives this long before its tick's deadline
+
+
+@pytest.fixture(scope="module")
+def config() -> GuidanceConfig:
+    return load_guidance(PAPER)
+
+
+@dataclass
+class Driver:
+    """Plays ``(time, event)`` pairs into a session and polls it when it asks to be."""
+
+    session: GuidanceSession
+    sent: list[tuple[float, Output]] = field(default_factory=list)
+    now: float = 0.0
+
+    def run(self, events: list[tuple[float, Event]], until: float) -> None:
+        queue = sorted(events, key=lambda te: te[0])
+        i = 0
+        while True:
+            wake = self.session.next_wakeup()
+            t_event = queue[i][0] if i < len(queue) else math.inf
+            t = min(wake, t_event)
+            if t > until:
+                break
+            self.now = max(self.now, t)
+            if t_event <= wake:
+                self.session.receive(queue[i][1], self.now)
+                i += 1
+            self.sent += [(self.now, out) for out in self.session.poll(self.now)]
+
+    def setpoints(self) -> list[tuple[float, ForceSetpoint, bool]]:
+        return [(t, o.setpoint, o.resend) for t, o in self.sent if isinstance(o, Actuate)]  # type: ignore[misc]
+
+    def commands(self, command: int) -> list[tuple[float, Command]]:
+        return [(t, o) for t, o in self.sent if isinstance(o, Command) and o.command == command]
+
+
+def state(t: float, x: float = 0.0, y: float = 0.0, u: float = 0.0) -> VesselState:
+    return VesselState(t, x, y, 0.0, u, 0.0, 0.0)
+
+
+def stream(t0: int, t1: int, **kw: float) -> list[tuple[float, Event]]:
+    """States of ticks t0 .. t1-1, each LEAD before its deadline, stamped with its tick time."""
+    return [(k * T - LEAD, StateReceived(state(k * T, **kw))) for k in range(max(t0, 1), t1)]
+
+
+def realtime(config: GuidanceConfig, **options: object) -> Driver:
+    opts = {"arm": False, "status_rate": 0.0, **options}
+    session = GuidanceSession(config, ServiceOptions(**opts), target=(1, 1))  # type: ignore[arg-type]
+    session.start(0.0)
+    return Driver(session)
+
+
+def test_failsafe_comes_exactly_at_the_timeout_tick_and_freezes_the_observer(config):
+    drv = realtime(config)
+    n = drv.session.node.state_timeout_ticks
+    last_state_tick = 20
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
+    events += stream(1, last_state_tick + 1)
+    drv.run(events, until=(last_state_tick + n + 5) * T + 0.5 * T)
+    sps = drv.setpoints()
+    failsafe = [i for i, (_, sp, _) in enumerate(sps) if sp.failsafe]
+    # The first setpoint answers the first state (tick 1); tick k uses the state of tick k.
+    first_tick = 1
+    assert failsafe, "no failsafe"
+    assert failsafe[0] == last_state_tick + n - first_tick, "failsafe not at tick N"
+    assert all(not sp.failsafe for _, sp, _ in sps[: failsafe[0]])
+    # Frozen: the failsafe ticks leave the observer's state alone.
+    node = drv.session.node
+    beta = node._beta
+    drv.run([], until=(last_state_tick + n + 15) * T)
+    assert node._beta == beta and node.mode == GuidanceMode.FAILSAFE
+
+
+def test_resume_restarts_the_observer_from_the_held_estimate_without_a_jump(config):
+    drv = realtime(config)
+    n = drv.session.node.state_timeout_ticks
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
+    events += stream(1, 31, u=0.1)
+    drv.run(events, until=(30 + n + 3) * T + 0.5 * T)
+    node = drv.session.node
+    assert node.mode == GuidanceMode.FAILSAFE
+    b_held = node._b_hat
+    t0 = node.reference_start
+    assert t0 is not None
+    k = 30 + n + 5  # the state comes back, at another velocity
+    back = state(k * T, x=0.05, y=-0.02, u=0.3)
+    drv.run([(k * T - LEAD, StateReceived(back))], until=k * T + 0.5 * T)
+    _, sp, _ = drv.setpoints()[-1]
+    assert node.mode == GuidanceMode.TRACKING and not sp.failsafe
+    # Expected: the law with the estimate held through the outage (beta = b_hat - K0 M nu gives
+    # back b_hat at the new velocity), at the reference time of this tick.
+    ctrl = node.controller
+    t_tick = drv.now
+    law = backstepping(
+        ctrl.law,
+        (back.x, back.y, back.psi),
+        (back.u, back.v, back.r),
+        config.reference(t_tick - t0),
+        b_held,
+    )
+    tau = saturate(law.tau, ctrl.limits)
+    assert (sp.surge, sp.sway, sp.yaw) == pytest.approx(tau, rel=1e-12, abs=1e-12)
+
+
+def test_older_and_repeated_states_are_rejected_and_counted(config):
+    drv = realtime(config)
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
+    events += stream(1, 6)
+    events += [(0.0555, StateReceived(state(0.03))), (0.0556, StateReceived(state(0.05)))]
+    drv.run(events, until=0.07)
+    assert drv.session.node.rejected == 2
+    seqs = [sp.seq for _, sp, _ in drv.setpoints()]
+    assert seqs == list(range(1, len(seqs) + 1)), "sequence numbers go up by one per setpoint"
+
+
+def test_arming_is_retried_until_the_vehicle_shows_armed_and_a_denial_is_reported_once(
+    config, caplog
+):
+    drv = realtime(config, arm=True)
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=False))]
+    events += [
+        (0.1 + 0.5 * i, CommandAck(MAV_CMD_COMPONENT_ARM_DISARM, 4, "DENIED")) for i in range(3)
+    ]
+    events += [(1.6, VehicleText(3, "PreArm: Gyros inconsistent"))]
+    events += [(1.7, CommandAck(MAV_CMD_COMPONENT_ARM_DISARM, 4, "DENIED"))]
+    events += [(2.2, VehicleHeartbeat(armed=True))]
+    with caplog.at_level("WARNING", logger="guidance"):
+        drv.run(events, until=4.0)
+    arms = drv.commands(MAV_CMD_COMPONENT_ARM_DISARM)
+    times = [t for t, _ in arms]
+    assert times[0] == 0.0 and all(t <= 2.2 for t in times), times
+    assert [c.confirmation for _, c in arms] == list(range(len(arms)))
+    assert all(
+        b - a == pytest.approx(ARM_RETRY_PERIOD) for a, b in zip(times, times[1:], strict=False)
+    )
+    assert len(arms) == 5  # at 0, 0.5, 1, 1.5, 2: then the HEARTBEAT shows it armed
+    assert drv.session.errors["arm command DENIED"] == 4
+    denied = [r.getMessage() for r in caplog.records if "arm command" in r.getMessage()]
+    assert len(denied) == 1
+
+
+def test_a_profile_mode_is_asked_for_before_arming(config):
+    traits = VehicleTraits(name="rover", state_streams=(), mode=0, mode_name="MANUAL")
+    session = GuidanceSession(config, ServiceOptions(status_rate=0.0), traits, target=(1, 1))
+    session.start(0.0)
+    drv = Driver(session)
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=False, custom_mode=4))]
+    events += [(1.2, VehicleHeartbeat(armed=False, custom_mode=0))]
+    events += [(2.5, VehicleHeartbeat(armed=True, custom_mode=0))]
+    drv.run(events, until=3.0)
+    modes = [t for t, _ in drv.commands(MAV_CMD_DO_SET_MODE)]
+    arms = [t for t, _ in drv.commands(MAV_CMD_COMPONENT_ARM_DISARM)]
+    assert modes == pytest.approx([0.0, 0.5, 1.0])
+    assert arms and min(arms) >= 1.2 and max(arms) <= 2.5
+
+
+def test_state_streams_are_asked_for_one_at_a_time(config):
+    traits = VehicleTraits(state_streams=((32, "LOCAL_POSITION_NED"), (30, "ATTITUDE")))
+    session = GuidanceSession(config, ServiceOptions(arm=False, status_rate=0.0), traits)
+    session.start(0.0)
+    drv = Driver(session)
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=False))]
+    events += [(0.7, CommandAck(MAV_CMD_SET_MESSAGE_INTERVAL, 0, "ACCEPTED"))]
+    events += [(0.8, CommandAck(MAV_CMD_SET_MESSAGE_INTERVAL, 0, "ACCEPTED"))]
+    drv.run(events, until=2.0)
+    asked = [(t, c.params[0], c.params[1]) for t, c in drv.commands(MAV_CMD_SET_MESSAGE_INTERVAL)]
+    assert asked == [(0.0, 32.0, 1e4), (0.5, 32.0, 1e4), (0.7, 30.0, 1e4)]
+
+
+def test_a_vehicle_restart_is_followed_and_armed_again(config):
+    drv = realtime(config, arm=True)
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
+    events += [(10.0 + k * T, StateReceived(state(100.0 + k * T))) for k in range(5)]
+    # A new process: its clock starts again near zero; one state a tick.
+    restart_at = 10.1
+    n = VEHICLE_RESTART_STATES + 3
+    step = max(T, VEHICLE_RESTART_CONFIRM / (VEHICLE_RESTART_STATES - 1))
+    events += [(restart_at + k * step, StateReceived(state(0.01 * (k + 1)))) for k in range(n)]
+    events += [(restart_at + 0.01, VehicleHeartbeat(armed=False))]
+    drv.run(events, until=restart_at + n * step)
+    node = drv.session.node
+    assert drv.session.node.rejected == VEHICLE_RESTART_STATES - 1  # the old clock's stragglers
+    assert node._state is not None and node._state.time_s == pytest.approx(0.01 * n)
+    rearm = [t for t, _ in drv.commands(MAV_CMD_COMPONENT_ARM_DISARM) if t > restart_at]
+    assert rearm, "not armed again"
+
+
+def test_a_repeated_lockstep_state_is_answered_again_only_after_the_resend_time(config):
+    session = GuidanceSession(
+        config, ServiceOptions(arm=False, lockstep=True, status_rate=0.0), target=(1, 1)
+    )
+    drv = Driver(session)
+    s1 = StateReceived(state(0.01))
+    events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True)), (0.001, s1)]
+    events += [(0.001 + 0.5 * LOCKSTEP_RESEND_AFTER, s1), (0.002 + LOCKSTEP_RESEND_AFTER, s1)]
+    events += [(0.003 + LOCKSTEP_RESEND_AFTER, StateReceived(state(0.02)))]
+    drv.run(events, until=0.1)
+    sps = drv.setpoints()
+    assert [(sp.seq, sp.state_time_s, resend) for _, sp, resend in sps] == [
+        (1, 0.01, False),
+        (1, 0.01, True),
+        (2, 0.02, False),
+    ]
+    assert session.resends == 1 and session.node.ticks == 2
+
+
+def test_rejections_count_and_report_once(config, caplog):
+    session = GuidanceSession(config, ServiceOptions(status_rate=0.0))
+    with caplog.at_level("WARNING", logger="guidance"):
+        for _ in range(5):
+            session.receive(Rejected("rejected ODOMETRY.x", "not finite"), 0.0)
+        session.receive(Rejected("signing rejected unsigned", "HEARTBEAT", signature=True), 0.0)
+    assert session.node.rejected == 6 and session.node.rejected_signature == 1
+    assert session.errors == {"rejected ODOMETRY.x": 5, "signing rejected unsigned": 1}
+    assert len(caplog.records) == 2
+
+
+def test_heartbeat_and_status_keep_their_rates_on_the_wall_clock(config):
+    session = GuidanceSession(config, ServiceOptions(arm=False, status_rate=2.0))
+    drv = Driver(session)
+    drv.run([], until=3.0)
+    beats = [t for t, o in drv.sent if isinstance(o, Heartbeat)]
+    statuses = [t for t, o in drv.sent if isinstance(o, Status)]
+    assert beats == pytest.approx([0.0, 1.0, 2.0, 3.0])
+    assert statuses == pytest.approx([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
