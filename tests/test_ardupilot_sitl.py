@@ -25,13 +25,15 @@ from plant_sim.ardupilot.cli import build_physics
 from plant_sim.ardupilot.json_backend import ServoPacket, json_port
 from plant_sim.ardupilot.physics import OmniBoatPhysics
 from plant_sim.ardupilot.server import PhysicsServer
+from plant_sim.disturbance import NoDisturbance
 from plant_sim.scenario import Scenario
-from service.core.thrusters import Efforts, mix, rc_override_for_efforts
+from service.core.thrusters import Efforts, force_from_pwm, mix, rc_override_for_efforts
 from tests.conftest import ROOT
 
 DEFAULT_BINARY = Path.home() / ".cache/ardupilot-sitl/ardupilot/build/sitl/bin/ardurover"
 PARM = ROOT / "deploy" / "ardupilot" / "cybership2-omni.parm"
 MAVLINK_PORT = 5760  # [tcp] SERIAL0 of instance 0; instance N adds 10 N
+TWIN_RATE = 800  # [Hz] SIM_RATE_HZ of the parameter file
 SPEEDUP = 10  # the facts file's measured speed with a Python physics at 400 Hz
 
 
@@ -243,12 +245,12 @@ def servo_outputs(sitl: Sitl) -> tuple[int, ...]:
 def test_overrides_move_the_truth_as_the_frame_model_predicts(sitl: Sitl) -> None:
     wait_ekf_and_arm(sitl)
     frame = sitl.physics.frame
-    cases = [  # (name, efforts, state index that must grow, indices that must stay near 0)
-        ("surge", Efforts(0.3, 0.0, 0.0), 3, (4, 5)),
-        ("sway", Efforts(0.0, 0.3, 0.0), 4, (3,)),  # v couples into r through N_v, Y_r
-        ("yaw", Efforts(0.0, 0.0, 0.3), 5, (3,)),
+    cases = [  # (name, efforts, the state index that must grow)
+        ("surge", Efforts(0.3, 0.0, 0.0), 3),
+        ("sway", Efforts(0.0, 0.3, 0.0), 4),
+        ("yaw", Efforts(0.0, 0.0, 0.3), 5),
     ]
-    for name, efforts, axis, quiet in cases:
+    for name, efforts, axis in cases:
         # Each case from rest where the boat is (damping alone takes minutes at low speed).
         x, y, psi, *_ = sitl.physics.x
         sitl.physics.x = (x, y, psi, 0.0, 0.0, 0.0)
@@ -264,8 +266,15 @@ def test_overrides_move_the_truth_as_the_frame_model_predicts(sitl: Sitl) -> Non
         assert expected in seen, (name, expected, seen)
         state = sitl.physics.x
         assert state[axis] > 0.05, (name, state)
-        for i in quiet:
-            assert abs(state[i]) < 0.02, (name, i, state)
+        # The same efforts in process, from rest, for the time the thrust acted in the loop.
+        acted = sitl.sim_time() - next(t for t, pwm in sitl.recording.changes if t >= start
+                                       and pwm == expected)  # fmt: skip
+        twin = OmniBoatPhysics(sitl.physics.truth, frame, NoDisturbance(), (x, y, psi, 0, 0, 0))
+        for _ in range(round(acted * TWIN_RATE)):
+            twin.step(force_from_pwm(frame, expected), 1.0 / TWIN_RATE)
+        scale = max(abs(v) for v in twin.x[3:6])
+        for i in (3, 4, 5):  # u, v, r as predicted (coupling through C and D included)
+            assert state[i] == pytest.approx(twin.x[i], abs=0.1 * scale + 0.01), (name, i)
         if name == "surge":  # forward along the heading
             assert (state[0] - x) * math.cos(psi) + (state[1] - y) * math.sin(psi) > 0.1
         if name == "sway":  # to starboard of the heading
