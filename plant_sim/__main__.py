@@ -26,6 +26,7 @@ from plant_sim.simulate import simulate, tick_count
 from plant_sim.sitl import telemetry_args
 from protocol.mavlink import GUIDANCE_COMPONENT, LinkError
 from protocol.signing import SigningKeyError, load_key
+from service import reporting
 from service.config.arguments import ArgumentParser, UsageError, output_dir, output_file, run
 from service.record.timeseries import format_summary
 from service.telemetry.session import (
@@ -262,6 +263,7 @@ def main_sitl(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
+    reporting.configure()
     args = _parser().parse_args(argv)
     if args.command == "simulate":
         return main_simulate(args.scenario, args.out)

@@ -717,7 +717,14 @@ def test_service_drops_and_counts_each_hostile_state(lockstep_service, frame, co
     held = (node._state, node._beta, node.ticks, node.seq, node.mode, service.session.answer)
     for msg in _parse_all(frame):
         service._handle(msg, time.monotonic())
-    assert (node._state, node._beta, node.ticks, node.seq, node.mode, service.session.answer) == held
+    assert (
+        node._state,
+        node._beta,
+        node.ticks,
+        node.seq,
+        node.mode,
+        service.session.answer,
+    ) == held
     if counter == "rejected":
         assert node.rejected == before[0] + 1
     elif counter == "nothing":  # the lockstep vehicle repeating its state: not used again
@@ -787,9 +794,7 @@ def test_a_forged_state_from_the_future_does_not_stall_lockstep(lockstep_service
 
 def test_realtime_service_counts_duplicated_and_backward_states(config):
     port = free_udp_port()
-    with GuidanceService(
-        config, LinkSettings(f"udpout:127.0.0.1:{port}")
-    ) as service:
+    with GuidanceService(config, LinkSettings(f"udpout:127.0.0.1:{port}")) as service:
         service._handle(_wire(heartbeat(), VEHICLE), time.monotonic())
         for usec in (US, US, US // 2):  # new, duplicated, backwards
             service._handle(_wire(raw_odometry(usec), VEHICLE), time.monotonic())

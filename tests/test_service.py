@@ -46,8 +46,8 @@ from service.runtime import (
     TickTiming,
 )
 from tests import independent as ind
-from tests.sitl_helpers import log_lines
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
+from tests.sitl_helpers import log_lines
 
 VEHICLE_SYSTEM = 1
 VEHICLE_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1

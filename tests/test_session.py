@@ -6,6 +6,7 @@ its own `next_wakeup` (and after each event, as the loop does), collecting what 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -175,9 +176,7 @@ def test_arming_is_retried_until_the_vehicle_shows_armed_and_a_denial_is_reporte
     times = [t for t, _ in arms]
     assert times[0] == 0.0 and all(t <= 2.2 for t in times), times
     assert [c.confirmation for _, c in arms] == list(range(len(arms)))
-    assert all(
-        b - a == pytest.approx(ARM_RETRY_PERIOD) for a, b in zip(times, times[1:], strict=False)
-    )
+    assert all(b - a == pytest.approx(ARM_RETRY_PERIOD) for a, b in itertools.pairwise(times))
     assert len(arms) == 5  # at 0, 0.5, 1, 1.5, 2: then the HEARTBEAT shows it armed
     assert drv.session.errors["arm command DENIED"] == 4
     denied = [r.getMessage() for r in caplog.records if "arm command" in r.getMessage()]

@@ -165,9 +165,7 @@ def test_the_sitl_vehicle_answers_timesync_and_honours_the_state_interval(paper)
 def test_the_service_answers_a_vehicles_timesync_request() -> None:
     vehicle = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1)
     host, port = bound_address(vehicle)
-    service = GuidanceService(
-        load_guidance(PAPER), LinkSettings(f"udpout:{host}:{port}")
-    )
+    service = GuidanceService(load_guidance(PAPER), LinkSettings(f"udpout:{host}:{port}"))
     stop = threading.Event()
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
     try:

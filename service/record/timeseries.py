@@ -29,6 +29,11 @@ COLUMNS: tuple[str, ...] = (
 )  # fmt: skip
 """CSV header, SI units: s; m, m, rad (psi not wrapped); m/s, m/s, rad/s; N, N, N m."""
 
+COLUMN_INDEX = {name: i for i, name in enumerate(COLUMNS)}
+STATE_COLUMNS = slice(COLUMN_INDEX["x"], COLUMN_INDEX["r"] + 1)  # x, y, psi, u, v, r
+TAU_COLUMNS = slice(COLUMN_INDEX["tau_surge"], COLUMN_INDEX["tau_yaw"] + 1)  # applied force
+DISTURBANCE_COLUMNS = slice(COLUMN_INDEX["b_surge"], COLUMN_INDEX["b_yaw"] + 1)  # true b
+
 POSITION_TOLERANCE = 0.05  # [m] for the summary's convergence time
 
 
