@@ -113,12 +113,26 @@ def _time(value: float) -> bool:
 
 
 def _p(help_: str) -> Flag:
-    return Flag(probability, "P", help_, _probability, "a probability in [0, 1]")
+    """The row of a per-direction probability."""
+    return Flag(
+        parse=probability,
+        metavar="P",
+        help=help_,
+        accepts=_probability,
+        domain="a probability in [0, 1]",
+    )
 
 
 def _ms(help_: str) -> Flag:
-    ms = number(what="milliseconds >= 0")
-    return Flag(ms, "MS", help_, _time, "a finite time >= 0 s", scale=MS_PER_S)
+    """The row of a per-direction time: seconds in the settings, milliseconds on the flag."""
+    return Flag(
+        parse=number(what="milliseconds >= 0"),
+        metavar="MS",
+        help=help_,
+        accepts=_time,
+        domain="a finite time >= 0 s",
+        scale=MS_PER_S,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -212,7 +226,7 @@ def _seed(value: object) -> bool:
 
 
 def _duration(value: float | None) -> bool:
-    return value is None or value > 0.0  # infinity: until stopped, as None
+    return value is None or value > 0.0  # NaN is not; infinity is, as until stopped
 
 
 @dataclass(frozen=True, slots=True)
@@ -241,33 +255,60 @@ class RelayConfig:
     to_service: Impairments = field(default_factory=Impairments)
     outages: tuple[Outage, ...] = setting(
         (),
-        Flag(checked(Outage.parse), "START:DURATION",
-             "drop everything, both ways, in these windows [s]",
-             _outages, option="--outage", many=True, show=Outage.text),
-    )  # fmt: skip
+        Flag(
+            parse=checked(Outage.parse),
+            metavar="START:DURATION",
+            help="drop everything, both ways, in these windows [s]",
+            accepts=_outages,
+            option="--outage",
+            many=True,
+            show=Outage.text,
+        ),
+    )
     outage_from: str = setting(
         "first-packet",
-        Flag(str, None, "relay clock origin, for outages and --impair-after "
-             "(default %(default)s)",
-             _origin, f"one of {OUTAGE_FROM}", choices=OUTAGE_FROM,
-             always=True),
-    )  # fmt: skip
-    impair_after: float = setting(
+        Flag(
+            parse=str,
+            metavar=None,
+            help="relay clock origin, for outages and --impair-after (default %(default)s)",
+            accepts=_origin,
+            domain=f"one of {OUTAGE_FROM}",
+            choices=OUTAGE_FROM,
+            always=True,
+        ),
+    )
+    impair_after: float = setting(  # [s]
         0.0,
-        Flag(number(what="seconds >= 0"), "S",
-             "no impairment before S on the relay clock (default 0)",
-             _time, "a finite time >= 0 s"),
-    )  # [s]  # fmt: skip
+        Flag(
+            parse=number(what="seconds >= 0"),
+            metavar="S",
+            help="no impairment before S on the relay clock (default 0)",
+            accepts=_time,
+            domain="a finite time >= 0 s",
+        ),
+    )
     seed: int = setting(
         0,
-        Flag(integer(0), "N", "random seed (default 0)", _seed, "an integer >= 0",
-             always=True),
-    )  # fmt: skip
-    duration: float | None = setting(
+        Flag(
+            parse=integer(0),
+            metavar="N",
+            help="random seed (default 0)",
+            accepts=_seed,
+            domain="an integer >= 0",
+            always=True,
+        ),
+    )
+    duration: float | None = setting(  # [s]
         None,
-        Flag(number(strict=True, finite=False, what="seconds > 0"), "S",
-             "stop after S seconds (wall)", _duration, "a time > 0 s"),
-    )  # [s]  # fmt: skip
+        Flag(
+            # Infinity is taken, as it always was: until stopped, like no --duration.
+            parse=number(strict=True, finite=False, what="seconds > 0"),
+            metavar="S",
+            help="stop after S seconds (wall)",
+            accepts=_duration,
+            domain="a time > 0 s",
+        ),
+    )
 
     @classmethod
     def symmetric(cls, impairments: Impairments | None = None, **kwargs: Any) -> RelayConfig:
