@@ -35,7 +35,7 @@ import numpy as np
 from study_faults import cell_scenario  # bench/ is on sys.path when run as a script
 
 from plant_sim.relay import Impairments, RelayConfig
-from plant_sim.sitl import END_OF_RUN, commands, free_udp_port, relay_command
+from plant_sim.sitl import END_OF_RUN, commands, free_udp_port, relay_command, start_ready
 from service.record.timeseries import Timeseries, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -111,12 +111,7 @@ def soak(a: argparse.Namespace, out: Path) -> dict[str, Any]:
     procs: dict[str, subprocess.Popen[bytes]] = {}
     samples: dict[str, list[tuple[float, float]]] = {"vehicle": [], "service": []}
     try:
-        procs["relay"] = _popen(relay_cmd, logs["relay"], env)
-        deadline = time.monotonic() + READY_TIMEOUT
-        while b"plant_sim relay: listening" not in (out / "relay.log").read_bytes():
-            if time.monotonic() > deadline or procs["relay"].poll() is not None:
-                raise RuntimeError(f"the relay did not start (see {out / 'relay.log'})")
-            time.sleep(0.05)
+        procs["relay"] = start_ready(relay_cmd, logs["relay"], env, "relay", READY_TIMEOUT)
         for name, cmd in (("vehicle", run.vehicle_cmd), ("service", run.service_cmd)):
             procs[name] = _popen(cmd, logs[name], env)
         start = time.monotonic()

@@ -27,7 +27,15 @@ from plant_sim.sitl import telemetry_args
 from protocol.mavlink import GUIDANCE_COMPONENT, LinkError
 from protocol.signing import SigningKeyError, load_key
 from service import reporting
-from service.config.arguments import ArgumentParser, UsageError, output_dir, output_file, run
+from service.config.arguments import (
+    ArgumentParser,
+    UsageError,
+    add_ready_fd,
+    output_dir,
+    output_file,
+    ready_signal,
+    run,
+)
 from service.record.timeseries import format_summary
 from service.telemetry.session import (
     SessionSettings,
@@ -72,6 +80,7 @@ def _parser() -> ArgumentParser:
         "--duration", type=float, help="simulated seconds to run (default: the scenario's; inf)"
     )
     v.add_argument("--stats", type=Path, metavar="FILE", help="on stop, write figures (JSON)")
+    add_ready_fd(v)
     v.add_argument(
         "--signing-key",
         type=Path,
@@ -193,6 +202,8 @@ def main_serve(a: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     mode = "lockstep" if settings.lockstep else "real time"
     print(f"plant_sim: vehicle {sysid} on {settings.connection} ({mode})", file=sys.stderr)
+    if a.ready_fd is not None:
+        ready_signal(a.ready_fd)()
     server.run(stop)
     c = server.vessel.counters
     print(

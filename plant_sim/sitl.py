@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -27,12 +28,12 @@ from plant_sim.progress import ProgressBar
 from plant_sim.relay import RelayConfig
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
+from service.config.arguments import READY
 from service.record.timeseries import Timeseries
 
 POLL = 0.01  # [s] how often the vehicle's exit is checked
 STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL
-RELAY_READY_TIMEOUT = 20.0  # [s] for the relay process to bind its listen port
-RELAY_READY = b"plant_sim relay: listening"  # the relay's first log line
+READY_TIMEOUT = 20.0  # [s] for a child to open its link (imports, config, bind)
 
 
 class SitlError(RuntimeError):
@@ -125,16 +126,37 @@ def relay_command(
     ]  # fmt: skip
 
 
-def _wait_for_relay(proc: subprocess.Popen[bytes], log: Path) -> None:
-    deadline = time.perf_counter() + RELAY_READY_TIMEOUT
-    while time.perf_counter() < deadline:
-        if proc.poll() is not None:
-            raise SitlError(f"the relay exited with status {proc.returncode} (see {log})")
-        with contextlib.suppress(OSError):
-            if RELAY_READY in log.read_bytes():
-                return
-        time.sleep(POLL)
-    raise SitlError(f"the relay did not start within {RELAY_READY_TIMEOUT:g} s (see {log})")
+def start_ready(
+    cmd: list[str], log: Any, env: dict[str, str], what: str, timeout: float = READY_TIMEOUT
+) -> subprocess.Popen[bytes]:
+    """Start ``cmd`` with ``--ready-fd`` on a pipe and wait until it writes ``ready`` (it is
+    listening), or raise `SitlError` if it exits or stays silent for ``timeout`` [s]."""
+    r, w = os.pipe()
+    try:
+        proc = subprocess.Popen(
+            [*cmd, "--ready-fd", str(w)], stdout=log, stderr=subprocess.STDOUT, env=env,
+            pass_fds=(w,),
+        )  # fmt: skip
+    finally:
+        os.close(w)
+    try:
+        deadline = time.perf_counter() + timeout
+        got = b""
+        while READY not in got:
+            left = deadline - time.perf_counter()
+            if left <= 0.0:
+                proc.kill()
+                raise SitlError(f"the {what} did not start within {timeout:g} s")
+            readable, _, _ = select.select([r], [], [], min(left, POLL))
+            if readable:
+                chunk = os.read(r, 64)
+                if not chunk:  # closed without a word: it exited
+                    proc.wait(timeout)
+                    raise SitlError(f"the {what} exited with status {proc.returncode}")
+                got += chunk
+    finally:
+        os.close(r)
+    return proc
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> int:
@@ -219,13 +241,8 @@ def run_sitl(
     logs = {name: open(out_dir / f"{name}.log", "wb") for name in names}  # noqa: SIM115
     try:
         if run.relay_cmd is not None:  # first: the vehicle's clock starts when it does
-            run.processes["relay"] = subprocess.Popen(
-                run.relay_cmd, stdout=logs["relay"], stderr=subprocess.STDOUT, env=env
-            )
-            _wait_for_relay(run.processes["relay"], out_dir / "relay.log")
-        run.processes["vehicle"] = subprocess.Popen(
-            run.vehicle_cmd, stdout=logs["vehicle"], stderr=subprocess.STDOUT, env=env
-        )
+            run.processes["relay"] = start_ready(run.relay_cmd, logs["relay"], env, "relay")
+        run.processes["vehicle"] = start_ready(run.vehicle_cmd, logs["vehicle"], env, "vehicle")
         run.processes["service"] = subprocess.Popen(
             run.service_cmd, stdout=logs["service"], stderr=subprocess.STDOUT, env=env
         )

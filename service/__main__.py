@@ -18,21 +18,33 @@ from service import reporting, runtime
 from service.config.arguments import (
     ArgumentParser,
     UsageError,
+    add_ready_fd,
     integer,
     number,
     output_file,
+    ready_signal,
     run,
 )
 from service.config.guidance import load_guidance
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
 from service.telemetry.session import SessionSettings, add_session_arguments, build_config
+from service.vehicles import PROFILES
 
+ARDUPILOT_GCS_SYSTEM = 255  # [-] ArduPilot's default SYSID_MYGCS
 MAX_STATE_TIMEOUT_TICKS = 10**6  # [ticks] a sanity bound for --state-timeout-ticks
 
 
 def _parser() -> ArgumentParser:
     p = ArgumentParser(prog="python -m service", description=__doc__)
     p.add_argument("--config", required=True, type=Path, help="scenario or guidance YAML file")
+    p.add_argument(
+        "--vehicle",
+        choices=sorted(PROFILES),
+        default="sitl",
+        help="vehicle profile: sitl (our SITL vehicle: ODOMETRY, GUIDANCE_FORCE_SETPOINT) or "
+        "ardupilot (Rover omni boat: LOCAL_POSITION_NED + ATTITUDE, RC overrides in MANUAL); "
+        "default %(default)s",
+    )
     p.add_argument(
         "--mavlink",
         required=True,
@@ -118,6 +130,7 @@ def _parser() -> ArgumentParser:
         metavar="FILE",
         help="on stop, write the loop's timing figures and counters here (JSON)",
     )
+    add_ready_fd(p)
     return p
 
 
@@ -137,7 +150,10 @@ def _main(argv: Sequence[str] | None) -> int:
         connection=args.mavlink,
         target_system=args.target_system,
         target_component=args.target_component,
-        system_id=args.system_id,
+        # ArduPilot takes RC overrides only from its SYSID_MYGCS (255 by default).
+        system_id=args.system_id
+        if args.system_id is not None or args.vehicle != "ardupilot"
+        else ARDUPILOT_GCS_SYSTEM,
         component_id=args.component_id,
         signing_key=signing_key,
     )
@@ -161,9 +177,13 @@ def _main(argv: Sequence[str] | None) -> int:
             telemetry=telemetry,
             telemetry_decimation=args.telemetry_decimation,
             config_path=args.config,
+            vehicle=args.vehicle,
+            ready=None if args.ready_fd is None else ready_signal(args.ready_fd),
         )
     except LinkError as exc:
         raise UsageError(f"--mavlink: {exc}") from None
+    except ValueError as exc:  # a profile that cannot work with this config (no frame)
+        raise UsageError(f"--vehicle {args.vehicle}: {exc}") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -192,7 +192,8 @@ class GuidanceService:
         self.peer = peer_binding(self.link)  # None on serial and tcp links
         target = (link.target_system, link.target_component)
         codec_class = profile(vehicle)
-        self.codec = codec_class(self.link.mav, target, (link.own_system, link.component_id))
+        own = (link.own_system, link.component_id)
+        self.codec = codec_class(self.link.mav, target, own, frame=config.frame)
         self.session = GuidanceSession(
             config, options, self.codec.traits, target=target, logger=log
         )

@@ -572,13 +572,7 @@ class GuidanceSession:
         armed = hb.armed
         if not self.node.vehicle_connected:
             state = "armed" if armed else "disarmed"
-            self.log.info(
-                "vehicle %d/%d (%s) connected (%s)",
-                self.target[0],
-                self.target[1],
-                self.traits.name,
-                state,
-            )
+            self.log.info("vehicle %d/%d connected (%s)", self.target[0], self.target[1], state)
         elif armed != self._vehicle_armed_seen:
             self.log.info("vehicle %s", "armed" if armed else "disarmed")
         self._vehicle_armed_seen = armed

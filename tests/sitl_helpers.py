@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import select
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import numpy as np
 import yaml
 
 from plant_sim.scenario import load_scenario
+from plant_sim.sitl import start_ready
 from protocol.mavlink import open_link
 from service.core.model import rotation
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
@@ -72,6 +74,13 @@ def start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", *args], stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT
     )
+
+
+def start_when_ready(args: list[str], log: Path, what: str) -> subprocess.Popen[bytes]:
+    """Start ``python -m ...`` with output to ``log`` and wait for its ``--ready-fd`` word."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with log.open("wb") as fh:
+        return start_ready([sys.executable, "-m", *args], fh, env, what)
 
 
 def stop(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> int:

@@ -40,7 +40,7 @@ from plant_sim.twin import ideal_twin
 from protocol.mavlink import dialect, open_link
 from service.config.arguments import run
 from service.record.timeseries import Timeseries, tracking_errors
-from tests.sitl_helpers import near_reference, start
+from tests.sitl_helpers import near_reference, start, start_when_ready
 
 pytestmark = pytest.mark.slow  # real-time SITL under faults and a UDP relay on the wall clock
 
@@ -504,11 +504,12 @@ def test_a_2_s_outage_gives_zero_force_a_failsafe_and_both_recover(tmp_path, pro
     vport, rport = free_udp_port(), free_udp_port()
     out = tmp_path / "v"
     vlog, slog, rlog = (tmp_path / f"{n}.log" for n in ("vehicle", "service", "relay"))
-    relay = start(["plant_sim", "relay", "--listen", f"127.0.0.1:{rport}", "--forward",
-                   f"127.0.0.1:{vport}", "--outage", f"{OUTAGE.start}:{OUTAGE.duration}",
-                   "--stats", str(tmp_path / "relay.json")], rlog)  # fmt: skip
+    relay = start_when_ready(
+        ["plant_sim", "relay", "--listen", f"127.0.0.1:{rport}", "--forward",
+         f"127.0.0.1:{vport}", "--outage", f"{OUTAGE.start}:{OUTAGE.duration}",
+         "--stats", str(tmp_path / "relay.json")], rlog, "relay",
+    )  # fmt: skip
     procs.append(relay)
-    wait_for_text(rlog, "plant_sim relay: listening")
     v = vehicle(procs, scen, vport, out, vlog)
     s = service(procs, scen, rport, tmp_path / "service.json", slog)
     wait_for_text(rlog, "outage over", timeout=START_TIMEOUT + OUTAGE.start + OUTAGE.duration)

@@ -24,7 +24,7 @@ from typing import Any
 
 from plant_sim.relay.config import Flag, Impairments, RelayConfig, flags
 from plant_sim.relay.loop import Relay, parse_address, stderr_line
-from service.config.arguments import UsageError, output_file
+from service.config.arguments import UsageError, add_ready_fd, output_file, ready_signal
 
 __all__ = ["add_arguments", "config_from_args", "main_relay"]
 
@@ -71,6 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where the service sends (port 0: a free one)")  # fmt: skip
     p.add_argument("--forward", required=True, metavar="HOST:PORT",
                    help="where the vehicle listens")  # fmt: skip
+    add_ready_fd(p)
     imp, config = Impairments(), RelayConfig()  # the defaults
     for f, flag in flags(Impairments):
         default = getattr(imp, f.name) * flag.scale
@@ -125,6 +126,8 @@ def main_relay(a: argparse.Namespace, stop: threading.Event) -> int:
         f"to vehicle: {config.to_vehicle.describe()}; to service: "
         f"{config.to_service.describe()}; outages {len(config.outages)}; seed {config.seed}"
     )
+    if a.ready_fd is not None:
+        ready_signal(a.ready_fd)()
     try:
         relay.run(stop)
     finally:

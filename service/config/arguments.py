@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -140,3 +141,31 @@ def run(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None 
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
+
+
+READY = b"ready\n"
+
+
+def add_ready_fd(parser: argparse.ArgumentParser) -> None:
+    """Add ``--ready-fd FD`` (see `ready_signal`) to ``parser``."""
+    parser.add_argument(
+        "--ready-fd",
+        type=integer(0, 2**16),
+        metavar="FD",
+        help="write 'ready' to this inherited file descriptor once listening, then close it "
+        "(a supervisor's readiness channel)",
+    )
+
+
+def ready_signal(fd: int) -> Callable[[], None]:
+    """A call that writes ``ready`` to the inherited file descriptor ``fd`` and closes it: how a
+    child process tells its supervisor (``plant_sim sitl``, a test) that it is listening,
+    without anyone parsing its log."""
+
+    def signal_ready() -> None:
+        try:
+            os.write(fd, READY)
+        finally:
+            os.close(fd)
+
+    return signal_ready

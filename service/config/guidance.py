@@ -20,6 +20,7 @@ is computed on request: it takes about a second.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -29,6 +30,7 @@ from typing import Any
 from protocol.types import Mat3
 from service.config import fields as val
 from service.config.fields import ConfigError
+from service.config.frame import load_frame
 from service.config.reference import reference_from_mapping
 from service.config.vessel import load_vessel
 from service.core.controller import NO_LIMITS, GuidanceController
@@ -36,6 +38,7 @@ from service.core.model import VesselParameters
 from service.core.prediction import DEFAULT_MAX_HORIZON, PredictionSettings
 from service.core.reference import Reference
 from service.core.sample_rate import DelayLimits, RateLimits, delay_limits, rate_limits
+from service.core.thrusters import ThrusterFrame
 
 DEFAULT_RATE = 100.0  # [Hz]: 2.2x the 45 Hz one-sample-delay limit of the paper's gains
 RATE_MARGIN = 2.0  # recommended ratio of the rate to the one-sample-delay limit
@@ -58,6 +61,9 @@ class GuidanceConfig:
     raw: dict[str, Any]  # the guidance section as written, for reports
     b_hat0: tuple[float, float, float] = (0.0, 0.0, 0.0)  # initial estimate [N, N, N m]
     prediction: PredictionSettings = field(default_factory=PredictionSettings)
+    # The boat's thrusters (the vessel file's frame: section), for profiles that command
+    # actuators rather than a force (ArduPilot's RC overrides); None: the file has none.
+    frame: ThrusterFrame | None = None
 
     @cached_property
     def delay_limits(self) -> DelayLimits:
@@ -106,9 +112,27 @@ def load_guidance(path: Path) -> GuidanceConfig:
     try:
         val.check_keys(doc, "", ("guidance",), [k for k in TOP_LEVEL_KEYS if k != "guidance"])
         truth = doc_vessel(doc, path.parent)
-        return guidance_from_mapping(doc["guidance"], path.parent, truth)
+        config = guidance_from_mapping(doc["guidance"], path.parent, truth)
+        return dataclasses.replace(config, frame=doc_frame(doc, path.parent))
     except ConfigError as exc:
         raise exc.in_file(path) from None
+
+
+def doc_frame(doc: dict[str, Any], base: Path) -> ThrusterFrame | None:
+    """The thruster frame of the document's vessel: the nominal model's file if it names one,
+    else the top-level ``vessel``'s; None if that file has no ``frame`` section."""
+    nominal = doc.get("guidance", {}).get("nominal_model") or {}
+    if isinstance(nominal, dict) and "vessel" in nominal:
+        where, raw = "guidance.nominal_model.vessel", nominal["vessel"]
+    elif "vessel" in doc:
+        where, raw = "vessel", doc["vessel"]
+    else:
+        return None
+    vessel_path = val.relative_path(raw, where, base)
+    try:
+        return load_frame(vessel_path)
+    except ConfigError as exc:
+        raise ConfigError(where, str(exc)) from None
 
 
 def doc_vessel(doc: dict[str, Any], base: Path) -> VesselParameters | None:

@@ -6,6 +6,9 @@ session's outputs become its messages.
     corrupt-frame rejections) and the `VehicleCodec` a profile extends.
 :mod:`~service.vehicles.sitl`
     Our own SITL vehicle (``plant_sim serve``): ODOMETRY in, GUIDANCE_FORCE_SETPOINT out.
+:mod:`~service.vehicles.ardupilot`
+    ArduPilot Rover on an omni boat: LOCAL_POSITION_NED and ATTITUDE in, RC_CHANNELS_OVERRIDE
+    out, in MANUAL.
 
 A profile is a codec plus the `~service.session.VehicleTraits` it declares; `profile` picks one
 by name.
@@ -13,10 +16,14 @@ by name.
 
 from __future__ import annotations
 
+from service.vehicles.ardupilot import ArduPilotRoverCodec
 from service.vehicles.codec import VehicleCodec
 from service.vehicles.sitl import SitlVehicleCodec
 
-PROFILES: dict[str, type[VehicleCodec]] = {"sitl": SitlVehicleCodec}
+PROFILES: dict[str, type[VehicleCodec]] = {
+    "sitl": SitlVehicleCodec,
+    "ardupilot": ArduPilotRoverCodec,
+}
 
 
 def profile(name: str) -> type[VehicleCodec]:

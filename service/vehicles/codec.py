@@ -14,6 +14,7 @@ from protocol.mapping import encode_guidance_status
 from protocol.mavlink import dialect
 from protocol.signing import rejection_of
 from protocol.types import MessageRejected
+from service.core.thrusters import ThrusterFrame
 from service.session import (
     Actuate,
     Announce,
@@ -54,6 +55,8 @@ class VehicleCodec:
         The vehicle's system and component ids.
     own : (int, int)
         Our system and component ids (a COMMAND_ACK for someone else is not ours).
+    frame : ThrusterFrame, optional
+        The boat's thrusters, for profiles that command them (unused by a force profile).
 
     Subclasses set `traits` and implement `decode_state` (messages that carry the state) and
     `encode_actuate` (a setpoint on the wire).
@@ -61,7 +64,14 @@ class VehicleCodec:
 
     traits = VehicleTraits()
 
-    def __init__(self, mav: Any, target: tuple[int, int], own: tuple[int, int]) -> None:
+    def __init__(
+        self,
+        mav: Any,
+        target: tuple[int, int],
+        own: tuple[int, int],
+        *,
+        frame: ThrusterFrame | None = None,
+    ) -> None:
         self.mav = mav
         self.target = target
         self.own = own

@@ -10,6 +10,7 @@ from typing import Any
 from protocol.mapping import decode_odometry, encode_force_setpoint
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, MessageRejected
+from service.core.thrusters import ThrusterFrame
 from service.session import Actuate, Event, Ignored, StateReceived, VehicleTraits
 from service.vehicles.codec import NO_EVENTS, VehicleCodec
 
@@ -27,8 +28,15 @@ class SitlVehicleCodec(VehicleCodec):
 
     traits = SITL_TRAITS
 
-    def __init__(self, mav: Any, target: tuple[int, int], own: tuple[int, int]) -> None:
-        super().__init__(mav, target, own)
+    def __init__(
+        self,
+        mav: Any,
+        target: tuple[int, int],
+        own: tuple[int, int],
+        *,
+        frame: ThrusterFrame | None = None,
+    ) -> None:
+        super().__init__(mav, target, own, frame=frame)
         self._last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint
         self.unsendable = 0  # setpoints replaced by a failsafe because they could not be sent
 
