@@ -3,3 +3,19 @@
 Do not edit or import these directly: use `protocol.mavlink`. Regenerate with
 ``python -m protocol.generate``.
 """
+
+import contextlib
+import importlib.util
+import py_compile
+from pathlib import Path
+
+# The dialect module is 1.8 MB of source; compiling it costs every process that imports it
+# about 0.7 s. Where the environment forbids writing bytecode on import
+# (PYTHONDONTWRITEBYTECODE, as CI machines set), Python still reads a cached one: write it
+# once, explicitly, so the SITL's processes and the tests' subprocesses start fast. A
+# read-only install simply goes without.
+_SOURCE = Path(__file__).with_name("marine_guidance.py")
+_CACHED = Path(importlib.util.cache_from_source(str(_SOURCE)))
+if not _CACHED.exists() or _CACHED.stat().st_mtime < _SOURCE.stat().st_mtime:
+    with contextlib.suppress(OSError, py_compile.PyCompileError):
+        py_compile.compile(str(_SOURCE), cfile=str(_CACHED), doraise=True)

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from protocol.types import Vec3
 from service.core.errors import ParameterError
@@ -139,6 +138,10 @@ class WaypointPath:
             if knots.shape != (pts.shape[0],) or np.any(np.diff(knots) <= 0.0):
                 raise ParameterError("times", "expected one strictly increasing time per waypoint")
             knots = knots - knots[0]
+        # Imported here: scipy.interpolate costs a process about a second to import, and only
+        # waypoint paths need it.
+        from scipy.interpolate import CubicSpline
+
         self._spline = CubicSpline(knots, pts, bc_type="natural")
         self._t_end = float(knots[-1])
         self._end = [self._spline(self._t_end, nu) for nu in range(2)]
