@@ -120,11 +120,25 @@ class PhysicsState:
     attitude: tuple[float, float, float]  # [rad] roll, pitch, yaw
 
 
-def _vector(values: Sequence[float]) -> str:
-    for x in values:
-        if not math.isfinite(x):
-            raise ValueError(f"not finite: {values}")
-    return "[" + ",".join(repr(float(x)) for x in values) + "]"
+# One %-format for the whole line, of the values' reprs (shortest round-trip digits): built
+# piecewise (a generator and a join per vector) it cost 96 us a frame, half the physics' budget
+# at 800 Hz. repr is most of what is left (2 us a number), and half the numbers of a level boat
+# are exactly 0 (roll, pitch, their rates, the vertical position and speed): those are written
+# without it.
+_REPLY = (
+    '{"timestamp":%s,"imu":{"gyro":[%s,%s,%s],"accel_body":[%s,%s,%s]},'
+    '"position":[%s,%s,%s],"%s":[%s],"velocity":[%s,%s,%s]}\n'
+)
+
+
+def _number(x: float) -> str:
+    return "0.0" if x == 0.0 else repr(x)
+
+
+def _not_finite(values: Sequence[float]) -> bool:
+    """True if any value is NaN or infinite (a finite sum minus itself is 0, else NaN)."""
+    total = sum(values)
+    return total - total != 0.0
 
 
 def build_reply(state: PhysicsState, *, quaternion: bool = False) -> bytes:
@@ -138,19 +152,18 @@ def build_reply(state: PhysicsState, *, quaternion: bool = False) -> bytes:
     ValueError
         A non-finite value (ArduPilot's parser would read it as garbage).
     """
-    if not math.isfinite(state.timestamp):
-        raise ValueError(f"timestamp not finite: {state.timestamp}")
     if quaternion:
-        att = '"quaternion":' + _vector(euler_to_quaternion(*state.attitude))
+        key, att = "quaternion", euler_to_quaternion(*state.attitude)
     else:
-        att = '"attitude":' + _vector(state.attitude)
-    line = (
-        f'{{"timestamp":{state.timestamp!r},'
-        f'"imu":{{"gyro":{_vector(state.gyro)},"accel_body":{_vector(state.accel_body)}}},'
-        f'"position":{_vector(state.position)},'
-        f"{att},"
-        f'"velocity":{_vector(state.velocity)}}}\n'
-    )
+        key, att = "attitude", state.attitude
+    # float(): a NumPy scalar's repr is not a JSON number.
+    values = tuple(map(float, (
+        state.timestamp, *state.gyro, *state.accel_body, *state.position, *state.velocity, *att,
+    )))  # fmt: skip
+    if _not_finite(values):
+        raise ValueError(f"not finite: {state}")
+    text = tuple(map(_number, values))
+    line = _REPLY % (*text[:10], key, ",".join(text[13:]), *text[10:13])
     return line.encode("ascii")
 
 

@@ -1,10 +1,10 @@
 """Sans-IO physics of an omni CyberShip II for ArduPilot's JSON backend.
 
 Per new servo packet: the motor PWM -> thrust -> body force ``tau`` through the vessel's
-declared frame (:mod:`service.core.thrusters`), then the truth model (:mod:`service.core.model`,
-the same equations the in-process simulator integrates) with the scenario's disturbance is
-advanced by ``1 / frame_rate`` with ``tau`` held (:func:`plant_sim.closed_loop.plant_rhs`,
-RK4). The reply carries what ArduPilot's simulated sensors need, in its frames:
+declared frame (:mod:`service.core.thrusters`), then the truth model (:mod:`service.core.model`'s
+``body_acceleration``, the equations the in-process simulator integrates) with the scenario's
+disturbance is advanced by ``1 / frame_rate`` with ``tau`` held. The reply carries what
+ArduPilot's simulated sensors need, in its frames:
 
 - ``gyro`` = (0, 0, r) [rad/s], body FRD (the boat stays level: 3 DOF).
 - ``accel_body`` the specific force the accelerometer measures, body FRD [m/s^2]: the body
@@ -15,6 +15,16 @@ RK4). The reply carries what ArduPilot's simulated sensors need, in its frames:
 
 The model's ``x`` is north, ``y`` east and ``psi`` the heading from north, so NED needs no
 conversion. The IMU sits at the model's origin (the point ``tau`` refers to).
+
+Speed
+    ArduPilot steps the physics at SIM_RATE_HZ (800 Hz, see the parameter file), so a frame is
+    1.25 ms: well below the vessel's fastest time constant (about 20 ms, the closed loop at the
+    paper's gains). A frame is one midpoint (RK2) step with ``b`` held at its mid-frame value:
+    the local error is ``O(h^3)``, about 1e-5 of the fastest mode's change per frame, against
+    four disturbance and five model evaluations for RK4 with ``b(t)`` at each stage (194 us a
+    frame before, most of the budget at 20x real time). The accelerometer reads the mid-frame
+    acceleration, the mean over the frame (what an IMU's delta velocity measures). The thrust
+    of a PWM pattern is cached: ArduPilot's outputs change at the control rate, not each frame.
 """
 
 from __future__ import annotations
@@ -24,9 +34,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from plant_sim.ardupilot.json_backend import FrameTracker, PhysicsState, ServoPacket
-from plant_sim.closed_loop import plant_rhs
 from plant_sim.disturbance import Disturbance
-from plant_sim.integrator import integrate
 from protocol.types import Vec3, wrap_angle
 from service.core.model import VesselParameters, body_acceleration
 from service.core.thrusters import ThrusterFrame, force_from_pwm
@@ -78,7 +86,7 @@ class OmniBoatPhysics:
     x0 : sequence of 6 floats
         Initial ``(x, y, psi, u, v, r)``.
     substeps : int
-        RK4 steps per physics frame.
+        Midpoint steps per physics frame (module notes).
     row_sink : callable, optional
         Receives a ``timeseries.csv`` row (``service.record.timeseries.COLUMNS``) every
         ``log_period`` of physics time: the truth, the applied ``tau`` and the true ``b``; the
@@ -113,6 +121,11 @@ class OmniBoatPhysics:
         self.tracker = FrameTracker()
         self._frame_rate: int | None = None
         self.counters = PhysicsCounters()
+        self._pwm: tuple[int, ...] | None = None  # the latest motor PWM and its force
+        self._pwm_force: Vec3 = (0.0, 0.0, 0.0)
+        # Mid-frame (u, v, r) and nu_dot of the latest step, for the accelerometer; None
+        # before the first step (then evaluated at the state).
+        self._mid: tuple[float, float, float, float, float, float] | None = None
 
     def motor_pwm(self, packet: ServoPacket) -> tuple[int, ...]:
         """The PWM [us] of each thruster, in motor order, from a servo packet."""
@@ -127,7 +140,10 @@ class OmniBoatPhysics:
         if self._frame_rate is not None and packet.frame_rate != self._frame_rate:
             self.counters.rate_changes += 1
         self._frame_rate = packet.frame_rate
-        self.step(force_from_pwm(self.frame, self.motor_pwm(packet)), 1.0 / packet.frame_rate)
+        pwm = self.motor_pwm(packet)
+        if pwm != self._pwm:
+            self._pwm, self._pwm_force = pwm, force_from_pwm(self.frame, pwm)
+        self.step(self._pwm_force, 1.0 / packet.frame_rate)
         self.counters.frames += 1
         return self.report()
 
@@ -135,8 +151,24 @@ class OmniBoatPhysics:
         """Hold ``tau`` [N, N, N m] for ``dt`` [s]."""
         self._record()
         self.tau = tau
-        rhs = plant_rhs(self.truth, self.disturbance, tau)
-        self.x = integrate(rhs, self.t, self.x, dt, self.substeps)
+        b0, b1, b2 = self.disturbance(self.t + 0.5 * dt)  # held over the frame (module notes)
+        f0, f1, f2 = tau[0] + b0, tau[1] + b1, tau[2] + b2
+        p, cos, sin = self.truth, math.cos, math.sin
+        x, y, psi, u, v, r = self.x
+        h = dt / self.substeps
+        h2 = 0.5 * h
+        for _ in range(self.substeps):
+            a0, a1, a2 = body_acceleration(p, u, v, r, f0, f1, f2)
+            um, vm, rm = u + h2 * a0, v + h2 * a1, r + h2 * a2
+            psim = psi + h2 * r
+            c, s = cos(psim), sin(psim)
+            a0, a1, a2 = body_acceleration(p, um, vm, rm, f0, f1, f2)
+            x += h * (c * um - s * vm)
+            y += h * (s * um + c * vm)
+            psi += h * rm
+            u, v, r = u + h * a0, v + h * a1, r + h * a2
+        self._mid = (um, vm, rm, a0, a1, a2)
+        self.x = (x, y, psi, u, v, r)
         self.t += dt
 
     def _record(self) -> None:
@@ -155,9 +187,13 @@ class OmniBoatPhysics:
         return (float(a[0]), float(a[1]), float(a[2]))
 
     def specific_force(self) -> Vec3:
-        """What the accelerometer measures, body FRD [m/s^2]: acceleration minus gravity."""
-        _, _, _, u, v, r = self.x
-        u_dot, v_dot, _ = self.body_acceleration()
+        """What the accelerometer measures, body FRD [m/s^2]: acceleration minus gravity (over
+        the latest frame, at its midpoint; at the state before the first frame)."""
+        if self._mid is None:
+            _, _, _, u, v, r = self.x
+            u_dot, v_dot, _ = self.body_acceleration()
+        else:
+            u, v, r, u_dot, v_dot, _ = self._mid
         return (u_dot - r * v, v_dot + r * u, -GRAVITY)
 
     def report(self) -> PhysicsState:
