@@ -353,6 +353,11 @@ def decode_odometry(msg: Any) -> VesselState:
     return VesselState(time_s=time_s, x=x, y=y, psi=heading_from_quaternion(q), u=u, v=v, r=r)
 
 
+# The flag bits as plain ints: IntFlag arithmetic costs microseconds a tick.
+_FAILSAFE_BIT = int(GuidanceSetpointFlags.FAILSAFE)
+_CONTEXT_BIT = int(GuidanceSetpointFlags.CONTEXT)
+
+
 def encode_force_setpoint(
     mav: Any, setpoint: ForceSetpoint, *, target_system: int, target_component: int
 ) -> Any:
@@ -374,37 +379,31 @@ def encode_force_setpoint(
     dialect.MAVLink_guidance_force_setpoint_message
     """
     setpoint.validate()
-    # And what goes on the wire: float32 may round a value just inside a limit onto it.
-    ctx = setpoint.context
-    setpoint = ForceSetpoint(
-        setpoint.time_s,
-        setpoint.state_time_s,
-        setpoint.seq,
-        float32(setpoint.surge),
-        float32(setpoint.sway),
-        float32(setpoint.yaw),
-        setpoint.failsafe,
-        None if ctx is None else GuidanceContext(*_context_fields(ctx)),
-    )
-    setpoint.validate()
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_system", target_system, 1, 255)
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_component", target_component, 0, 255)
-    flags = GuidanceSetpointFlags.FAILSAFE if setpoint.failsafe else GuidanceSetpointFlags(0)
-    if setpoint.context is not None:
-        flags |= GuidanceSetpointFlags.CONTEXT
-    msg = mav.guidance_force_setpoint_encode(
+    # And what goes on the wire: float32 may round a value just inside a limit onto it.
+    surge, sway, yaw = float32(setpoint.surge), float32(setpoint.sway), float32(setpoint.yaw)
+    check_magnitude("ForceSetpoint.surge", surge, FORCE_LIMIT, "N")
+    check_magnitude("ForceSetpoint.sway", sway, FORCE_LIMIT, "N")
+    check_magnitude("ForceSetpoint.yaw", yaw, MOMENT_LIMIT, "N.m")
+    ctx = setpoint.context
+    context = _context_fields(ctx)
+    flags = _FAILSAFE_BIT if setpoint.failsafe else 0
+    if ctx is not None:
+        GuidanceContext(*context).validate()
+        flags |= _CONTEXT_BIT
+    return mav.guidance_force_setpoint_encode(
         usec_from_seconds(setpoint.time_s),
         usec_from_seconds(setpoint.state_time_s),
         target_system,
         target_component,
         setpoint.seq,
-        float32(setpoint.surge),
-        float32(setpoint.sway),
-        float32(setpoint.yaw),
-        int(flags),
-        *_context_fields(setpoint.context),
+        surge,
+        sway,
+        yaw,
+        flags,
+        *context,
     )
-    return msg
 
 
 def decode_force_setpoint(
