@@ -193,7 +193,9 @@ class GuidanceService:
         target = (link.target_system, link.target_component)
         codec_class = profile(vehicle)
         own = (link.own_system, link.component_id)
-        self.codec = codec_class(self.link.mav, target, own, frame=config.frame)
+        self.codec = codec_class(
+            self.link.mav, target, own, frame=config.frame, origin=config.origin
+        )
         self.session = GuidanceSession(
             config, options, self.codec.traits, target=target, logger=log
         )

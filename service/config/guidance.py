@@ -64,6 +64,10 @@ class GuidanceConfig:
     # The boat's thrusters (the vessel file's frame: section), for profiles that command
     # actuators rather than a force (ArduPilot's RC overrides); None: the file has none.
     frame: ThrusterFrame | None = None
+    # [deg] latitude, longitude of the reference's x = y = 0 (the document's
+    # simulation.origin), for profiles whose local frame starts elsewhere (ArduPilot's EKF
+    # origin); None: the file gives none.
+    origin: tuple[float, float] | None = None
 
     @cached_property
     def delay_limits(self) -> DelayLimits:
@@ -113,9 +117,26 @@ def load_guidance(path: Path) -> GuidanceConfig:
         val.check_keys(doc, "", ("guidance",), [k for k in TOP_LEVEL_KEYS if k != "guidance"])
         truth = doc_vessel(doc, path.parent)
         config = guidance_from_mapping(doc["guidance"], path.parent, truth)
-        return dataclasses.replace(config, frame=doc_frame(doc, path.parent))
+        return dataclasses.replace(
+            config, frame=doc_frame(doc, path.parent), origin=doc_origin(doc)
+        )
     except ConfigError as exc:
         raise exc.in_file(path) from None
+
+
+def doc_origin(doc: dict[str, Any]) -> tuple[float, float] | None:
+    """The document's ``simulation.origin`` [deg] (latitude, longitude), if it has one."""
+    sim = doc.get("simulation")
+    if not isinstance(sim, dict) or "origin" not in sim:
+        return None
+    lat, lon = val.vector(sim["origin"], "simulation.origin", 2)
+    if not -85.0 < lat < 85.0:
+        raise ConfigError("simulation.origin[0]", f"latitude must be within +-85 deg, got {lat:g}")
+    if not -180.0 <= lon <= 180.0:
+        raise ConfigError(
+            "simulation.origin[1]", f"longitude must be within +-180 deg, got {lon:g}"
+        )
+    return (lat, lon)
 
 
 def doc_frame(doc: dict[str, Any], base: Path) -> ThrusterFrame | None:

@@ -10,6 +10,17 @@ State
     ``r`` the body yaw rate (the boat stays level). Both streams are asked for at the control
     rate (MAV_CMD_SET_MESSAGE_INTERVAL); Rover caps them at 0.8 x SCHED_LOOP_RATE and says why
     in a STATUSTEXT, which the refusal's report quotes.
+Frames
+    LOCAL_POSITION_NED is relative to the EKF origin, where the boat was at its first GPS fix,
+    not to the reference's origin. With ``origin`` (the guidance file's geodetic origin of the
+    reference, ``simulation.origin``) the codec asks for GPS_GLOBAL_ORIGIN
+    (MAV_CMD_REQUEST_MESSAGE with each HEARTBEAT it sends, until one comes) and adds the EKF
+    origin's north/east offset from ``origin`` to every position, with ArduPilot's own flat
+    earth (``Location::get_distance_NE``: 0.011131884502145034 m per 1e-7 deg, longitude
+    scaled by the cosine of the mean latitude), the one its SITL turns the physics' NED into
+    GPS with. No state is passed on before the offset is known. Without ``origin`` the EKF
+    frame is taken as the reference's (logged once). Headings need no mapping: both frames'
+    x is north.
 Commands
     The session asks for MANUAL (custom mode 0) and arms. A setpoint's force goes through the
     vessel file's frame model (`service.core.thrusters.rc_override_for_force`) into ch1
@@ -32,7 +43,7 @@ from typing import Any
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, VesselState, wrap_angle
 from service.core.thrusters import ThrusterFrame, rc_override_for_force
-from service.session import Actuate, Event, StateReceived, VehicleTraits
+from service.session import Actuate, Event, Heartbeat, Output, StateReceived, VehicleTraits
 from service.vehicles.codec import NO_EVENTS, VehicleCodec
 
 log = logging.getLogger("guidance")
@@ -42,6 +53,9 @@ PAIR_WINDOW = 5  # [ms] LOCAL_POSITION_NED and ATTITUDE this close in time_boot_
 MS_PER_S = 1000.0  # [ms/s]
 RC_IGNORE = 65535  # [-] RC_CHANNELS_OVERRIDE: leave this channel as it is
 RC_RELEASE = 0  # [-] RC_CHANNELS_OVERRIDE ch1-8: back to the RC radio
+MAV_CMD_REQUEST_MESSAGE = 512  # [-] common.xml
+LOCATION_SCALING_FACTOR = 0.011131884502145034  # [m per 1e-7 deg] ArduPilot (AP_Common/Location)
+DEG_TO_E7 = 1.0e7  # [1e-7 deg / deg]
 
 ARDUPILOT_TRAITS = VehicleTraits(
     name="ArduPilot Rover",
@@ -57,8 +71,17 @@ ARDUPILOT_TRAITS = VehicleTraits(
 class ArduPilotRoverCodec(VehicleCodec):
     """LOCAL_POSITION_NED + ATTITUDE to `StateReceived`; `Actuate` to RC_CHANNELS_OVERRIDE.
 
-    Parameters are `VehicleCodec`'s plus ``frame``, the boat's thruster frame (the vessel
-    file's ``frame:`` section).
+    Parameters are `VehicleCodec`'s: ``frame``, the boat's thruster frame (the vessel file's
+    ``frame:`` section), is required; ``origin`` [deg] (latitude, longitude of the reference's
+    x = y = 0) maps the EKF's frame onto the reference's (module notes).
+
+    Attributes
+    ----------
+    offset : (float, float) or None
+        [m] north, east of the EKF origin from ``origin``; None until GPS_GLOBAL_ORIGIN came
+        (``(0, 0)`` at once without ``origin``).
+    ekf_origin : (float, float) or None
+        [deg] GPS_GLOBAL_ORIGIN's latitude, longitude once received.
 
     Raises
     ------
@@ -75,20 +98,32 @@ class ArduPilotRoverCodec(VehicleCodec):
         own: tuple[int, int],
         *,
         frame: ThrusterFrame | None = None,
+        origin: tuple[float, float] | None = None,
     ) -> None:
-        super().__init__(mav, target, own, frame=frame)
+        super().__init__(mav, target, own, frame=frame, origin=origin)
         if frame is None:
             raise ValueError(
                 "vehicle profile ardupilot: the vessel file has no frame: section (thrusters, "
                 "PWM, RC), needed to turn forces into RC overrides"
             )
         self.frame = frame
+        self.origin = origin
+        self.ekf_origin: tuple[float, float] | None = None
+        self.offset: tuple[float, float] | None = None if origin is not None else (0.0, 0.0)
+        if origin is None:
+            log.warning(
+                "no simulation.origin in the guidance file: the reference is taken in the EKF's "
+                "frame (its origin is where the boat was at its first GPS fix)"
+            )
         self._position: Any = None  # the latest LOCAL_POSITION_NED not yet paired
         self._attitude: Any = None  # the latest ATTITUDE not yet paired
         self.saturated = 0  # setpoints beyond the frame (scaled down)
         self.last_override: Any = None  # the latest RcOverride (force as the boat gets it)
 
     def decode_state(self, msg: Any, kind: str) -> Sequence[Event]:
+        if kind == "GPS_GLOBAL_ORIGIN":
+            self._on_origin(msg)
+            return NO_EVENTS
         if kind == "LOCAL_POSITION_NED":
             self._position = msg
         elif kind == "ATTITUDE":
@@ -99,7 +134,35 @@ class ArduPilotRoverCodec(VehicleCodec):
         if pos is None or att is None or abs(pos.time_boot_ms - att.time_boot_ms) > PAIR_WINDOW:
             return NO_EVENTS
         self._position = self._attitude = None
-        return (StateReceived(state_from_ekf(pos, att)),)
+        if self.offset is None:
+            return NO_EVENTS  # no reference frame yet: the session waits for a state
+        return (StateReceived(state_from_ekf(pos, att, self.offset)),)
+
+    def _on_origin(self, msg: Any) -> None:
+        lat, lon = msg.latitude / DEG_TO_E7, msg.longitude / DEG_TO_E7
+        if self.ekf_origin == (lat, lon):
+            return
+        self.ekf_origin = (lat, lon)
+        if self.origin is None:
+            return
+        self.offset = ne_offset(self.origin, self.ekf_origin)
+        log.info(
+            "EKF origin %.7f, %.7f deg: %.3f m north, %.3f m east of the reference's origin",
+            lat, lon, *self.offset,
+        )  # fmt: skip
+
+    def encode(self, output: Output) -> Sequence[Any]:
+        """The base's messages; with each HEARTBEAT of ours, a request for GPS_GLOBAL_ORIGIN
+        until it has come (it appears once the EKF has its origin)."""
+        messages = super().encode(output)
+        if isinstance(output, Heartbeat) and self.ekf_origin is None and self.origin is not None:
+            ts, tc = self.target
+            request = self.mav.command_long_encode(
+                ts, tc, MAV_CMD_REQUEST_MESSAGE, 0,
+                dialect.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+            return (*messages, request)
+        return messages
 
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         sp = output.setpoint
@@ -127,19 +190,32 @@ class ArduPilotRoverCodec(VehicleCodec):
         )  # fmt: skip
 
 
-def state_from_ekf(position: Any, attitude: Any) -> VesselState:
+def ne_offset(origin: tuple[float, float], point: tuple[float, float]) -> tuple[float, float]:
+    """[m] north, east of ``point`` from ``origin`` (both [deg] latitude, longitude), as
+    ArduPilot's ``Location::get_distance_NE`` computes it (flat earth, its radius)."""
+    dlat = (point[0] - origin[0]) * DEG_TO_E7
+    dlon = (point[1] - origin[1] + 180.0) % 360.0 - 180.0
+    scale = max(math.cos(math.radians(0.5 * (origin[0] + point[0]))), 0.01)
+    return dlat * LOCATION_SCALING_FACTOR, dlon * DEG_TO_E7 * LOCATION_SCALING_FACTOR * scale
+
+
+def state_from_ekf(
+    position: Any, attitude: Any, offset: tuple[float, float] = (0.0, 0.0)
+) -> VesselState:
     """The `VesselState` of a LOCAL_POSITION_NED and an ATTITUDE of the same instant.
 
-    ``u, v`` [m/s] are the NED velocity in the body frame (``R(psi)^T [vx, vy]``, eq. 1);
-    ``r`` [rad/s] is ATTITUDE's body yaw rate (the boat is level).
+    ``x, y`` [m] are the EKF's plus ``offset`` (the EKF origin's north, east from the
+    reference's origin); ``u, v`` [m/s] are the NED velocity in the body frame
+    (``R(psi)^T [vx, vy]``, eq. 1); ``r`` [rad/s] is ATTITUDE's body yaw rate (the boat is
+    level).
     """
     psi = wrap_angle(float(attitude.yaw))
     c, s = math.cos(psi), math.sin(psi)
     vx, vy = float(position.vx), float(position.vy)
     state = VesselState(
         position.time_boot_ms / MS_PER_S,
-        float(position.x),
-        float(position.y),
+        float(position.x) + offset[0],
+        float(position.y) + offset[1],
         psi,
         c * vx + s * vy,
         -s * vx + c * vy,

@@ -57,6 +57,9 @@ class VehicleCodec:
         Our system and component ids (a COMMAND_ACK for someone else is not ours).
     frame : ThrusterFrame, optional
         The boat's thrusters, for profiles that command them (unused by a force profile).
+    origin : (float, float), optional
+        [deg] latitude, longitude of the reference frame's origin, for profiles whose local
+        frame starts elsewhere (unused by ours).
 
     Subclasses set `traits` and implement `decode_state` (messages that carry the state) and
     `encode_actuate` (a setpoint on the wire).
@@ -71,6 +74,7 @@ class VehicleCodec:
         own: tuple[int, int],
         *,
         frame: ThrusterFrame | None = None,
+        origin: tuple[float, float] | None = None,
     ) -> None:
         self.mav = mav
         self.target = target

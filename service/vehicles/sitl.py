@@ -35,8 +35,9 @@ class SitlVehicleCodec(VehicleCodec):
         own: tuple[int, int],
         *,
         frame: ThrusterFrame | None = None,
+        origin: tuple[float, float] | None = None,
     ) -> None:
-        super().__init__(mav, target, own, frame=frame)
+        super().__init__(mav, target, own, frame=frame, origin=origin)
         self._last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint
         self.unsendable = 0  # setpoints replaced by a failsafe because they could not be sent
 

@@ -1,0 +1,173 @@
+"""The ArduPilot Rover profile's codec without a link: state pairing, frames, RC overrides."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink import mavutil
+
+from protocol.mavlink import dialect
+from protocol.types import ForceSetpoint
+from service.config.frame import load_frame
+from service.config.guidance import load_guidance
+from service.core.thrusters import force_from_rc, rc_override_for_force
+from service.session import Actuate, Heartbeat, StateReceived
+from service.vehicles import profile
+from service.vehicles.ardupilot import (
+    LOCATION_SCALING_FACTOR,
+    MAV_CMD_REQUEST_MESSAGE,
+    PAIR_WINDOW,
+    RC_IGNORE,
+    RC_RELEASE,
+    ArduPilotRoverCodec,
+    ne_offset,
+)
+from tests.conftest import PAPER, ROOT
+
+FRAME = load_frame(ROOT / "deploy" / "vessels" / "cybership2.yaml")
+TARGET, OWN = (1, 1), (255, 191)
+ORIGIN = (63.4389, 10.3990)  # [deg] the paper scenario's simulation.origin
+
+
+class Link:
+    """A pymavlink encoder with our ids, and a decoder of what the vehicle sends."""
+
+    def __init__(self) -> None:
+        self.ours = dialect.MAVLink(None, srcSystem=OWN[0], srcComponent=OWN[1])
+        self.vehicle = dialect.MAVLink(None, srcSystem=TARGET[0], srcComponent=TARGET[1])
+
+    def from_vehicle(self, msg: object) -> object:
+        """``msg`` as the codec receives it: packed by the vehicle, parsed."""
+        return self.vehicle.parse_char(msg.pack(self.vehicle))  # type: ignore[attr-defined]
+
+
+def codec(origin: tuple[float, float] | None = ORIGIN) -> tuple[ArduPilotRoverCodec, Link]:
+    link = Link()
+    return ArduPilotRoverCodec(link.ours, TARGET, OWN, frame=FRAME, origin=origin), link
+
+
+def position(link: Link, ms: int, x: float, y: float, vx: float, vy: float) -> object:
+    return link.from_vehicle(link.vehicle.local_position_ned_encode(ms, x, y, 0.0, vx, vy, 0.0))
+
+
+def attitude(link: Link, ms: int, yaw: float, yawspeed: float) -> object:
+    return link.from_vehicle(link.vehicle.attitude_encode(ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
+
+
+def global_origin(link: Link, lat: float, lon: float) -> object:
+    msg = link.vehicle.gps_global_origin_encode(round(lat * 1e7), round(lon * 1e7), 0, 0)
+    return link.from_vehicle(msg)
+
+
+def states(events: object) -> list[StateReceived]:
+    return [e for e in events if isinstance(e, StateReceived)]  # type: ignore[attr-defined]
+
+
+def test_the_profile_is_registered() -> None:
+    assert profile("ardupilot") is ArduPilotRoverCodec
+
+
+def test_without_a_frame_the_profile_refuses_naming_the_section() -> None:
+    with pytest.raises(ValueError, match="frame: section"):
+        ArduPilotRoverCodec(Link().ours, TARGET, OWN, frame=None)
+
+
+def test_the_paper_scenario_gives_its_geodetic_origin_to_the_guidance_config() -> None:
+    assert load_guidance(PAPER).origin == ORIGIN
+
+
+def test_position_and_attitude_of_one_cycle_make_one_state_in_the_reference_frame() -> None:
+    c, link = codec(origin=None)
+    assert c.decode(position(link, 1000, 1.0, 2.0, 0.3, 0.4)) == ()
+    (event,) = states(c.decode(attitude(link, 1000 + PAIR_WINDOW, math.pi / 2, 0.1)))
+    st = event.state
+    assert st.time_s == pytest.approx(1.0)
+    assert (st.x, st.y) == pytest.approx((1.0, 2.0))
+    # Heading east: north velocity is to port (-v), east velocity is forward (u).
+    assert (st.u, st.v, st.r) == pytest.approx((0.4, -0.3, 0.1), abs=1e-6)
+    # Each message pairs once: a second ATTITUDE alone makes nothing.
+    assert c.decode(attitude(link, 1000, 0.0, 0.0)) == ()
+
+
+def test_messages_too_far_apart_in_boot_time_are_not_paired() -> None:
+    c, link = codec(origin=None)
+    c.decode(position(link, 1000, 1.0, 2.0, 0.0, 0.0))
+    assert states(c.decode(attitude(link, 1000 + PAIR_WINDOW + 1, 0.0, 0.0))) == []
+    # The newer position pairs with the held attitude.
+    assert len(states(c.decode(position(link, 1006, 1.0, 2.0, 0.0, 0.0)))) == 1
+
+
+def test_no_state_before_the_ekf_origin_then_positions_shifted_by_it() -> None:
+    c, link = codec()
+    c.decode(position(link, 1000, -1.0, -1.0, 0.0, 0.0))
+    assert states(c.decode(attitude(link, 1000, 0.0, 0.0))) == []
+    # The EKF origin 1 m north and 1 m east of the reference's (the paper's start (1, 1)).
+    dlat = 1.0 / (LOCATION_SCALING_FACTOR * 1e7)
+    dlon = 1.0 / (LOCATION_SCALING_FACTOR * 1e7 * math.cos(math.radians(ORIGIN[0])))
+    assert c.decode(global_origin(link, ORIGIN[0] + dlat, ORIGIN[1] + dlon)) == ()
+    assert c.offset == pytest.approx((1.0, 1.0), abs=0.01)  # 1e-7 deg is 1.1 cm
+    c.decode(position(link, 1010, -1.0, -1.0, 0.0, 0.0))
+    (event,) = states(c.decode(attitude(link, 1010, 0.0, 0.0)))
+    assert (event.state.x, event.state.y) == pytest.approx((0.0, 0.0), abs=0.01)
+
+
+def test_the_offset_is_ardupilots_flat_earth() -> None:
+    north, east = ne_offset((0.0, 0.0), (1e-7, 1e-7))
+    assert (north, east) == pytest.approx((LOCATION_SCALING_FACTOR, LOCATION_SCALING_FACTOR))
+    assert ne_offset((60.0, 179.9999999), (60.0, -179.9999999))[1] == pytest.approx(
+        2 * LOCATION_SCALING_FACTOR * 0.5, rel=1e-6
+    )  # across the antimeridian
+
+
+def test_gps_global_origin_is_requested_with_each_heartbeat_until_it_comes() -> None:
+    c, link = codec()
+    first = c.encode(Heartbeat(3))
+    assert [m.get_type() for m in first] == ["HEARTBEAT", "COMMAND_LONG"]
+    assert first[1].command == MAV_CMD_REQUEST_MESSAGE
+    assert first[1].param1 == dialect.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+    c.decode(global_origin(link, *ORIGIN))
+    assert [m.get_type() for m in c.encode(Heartbeat(3))] == ["HEARTBEAT"]
+    no_origin, _ = codec(origin=None)
+    assert [m.get_type() for m in no_origin.encode(Heartbeat(3))] == ["HEARTBEAT"]
+
+
+def test_a_force_goes_out_as_rc_overrides_on_ch1_ch3_ch4() -> None:
+    c, _ = codec()
+    sp = ForceSetpoint(1.0, 1.0, 7, 2.0, -1.0, 0.5, False)
+    (msg,) = c.encode(Actuate(sp))
+    assert msg.get_type() == "RC_CHANNELS_OVERRIDE"
+    assert (msg.target_system, msg.target_component) == TARGET
+    rc = rc_override_for_force(FRAME, (2.0, -1.0, 0.5))
+    assert (msg.chan1_raw, msg.chan3_raw, msg.chan4_raw) == (
+        rc.steering_us, rc.throttle_us, rc.lateral_us,
+    )  # fmt: skip
+    others = (msg.chan2_raw, msg.chan5_raw, msg.chan6_raw, msg.chan7_raw, msg.chan8_raw)
+    assert others == (RC_IGNORE,) * 5
+    # What the boat gets for them is the force asked for, to the PWM's resolution.
+    got = force_from_rc(FRAME, msg.chan1_raw, msg.chan3_raw, msg.chan4_raw)
+    assert got == pytest.approx((2.0, -1.0, 0.5), abs=0.1)
+    assert c.last_override == rc
+
+
+def test_a_failsafe_setpoint_releases_the_three_channels() -> None:
+    c, _ = codec()
+    (msg,) = c.encode(Actuate(ForceSetpoint.zero_failsafe(1.0, 1.0, 8)))
+    assert (msg.chan1_raw, msg.chan3_raw, msg.chan4_raw) == (RC_RELEASE,) * 3
+    assert msg.chan2_raw == RC_IGNORE
+
+
+def test_a_force_beyond_the_frame_is_scaled_down_and_counted() -> None:
+    c, _ = codec()
+    c.encode(Actuate(ForceSetpoint(1.0, 1.0, 9, 1e3, 0.0, 0.0, False)))
+    assert c.saturated == 1
+
+
+def test_heartbeat_from_the_autopilot_component_is_the_vehicles() -> None:
+    c, link = codec()
+    hb = link.vehicle.heartbeat_encode(
+        mavutil.mavlink.MAV_TYPE_SURFACE_BOAT, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4,
+    )  # fmt: skip
+    (event,) = c.decode(link.from_vehicle(hb))
+    assert event.armed and event.custom_mode == 0  # type: ignore[union-attr]
