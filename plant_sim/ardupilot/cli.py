@@ -23,7 +23,13 @@ from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
 from plant_sim.ardupilot.server import PhysicsServer
 from plant_sim.scenario import Scenario, load_scenario
 from service.config import fields as val
-from service.config.arguments import ArgumentParser, UsageError, output_dir
+from service.config.arguments import (
+    ArgumentParser,
+    UsageError,
+    add_ready_fd,
+    output_dir,
+    ready_signal,
+)
 from service.config.arguments import run as run_main
 from service.config.fields import ConfigError
 from service.config.frame import load_frame
@@ -31,6 +37,7 @@ from service.core.thrusters import ThrusterFrame
 from service.record.timeseries import TimeseriesWriter
 
 log = logging.getLogger("plant_sim.ardupilot")
+THRUST = "thrust"  # --disturbance-start: at the first frame with a thrust
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -53,15 +60,32 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="rows per second of physics time in timeseries.csv (default: the guidance rate)",
     )  # fmt: skip
     p.add_argument(
-        "--disturbance-start", type=float, default=0.0, metavar="S",
-        help="physics time [s] at which the scenario's disturbance begins (default 0)",
+        "--disturbance-start", type=_start, default=0.0, metavar="S|thrust",
+        help="physics time [s] at which the scenario's disturbance begins, or 'thrust': at the "
+        "first frame with a thrust, when the service starts commanding (default 0)",
     )  # fmt: skip
     p.add_argument(
         "--duration", type=float, default=math.inf, metavar="S",
         help="stop after this much physics time [s] (default: until interrupted)",
     )  # fmt: skip
     p.add_argument("--quaternion", action="store_true", help="send the attitude as a quaternion")
+    add_ready_fd(p)
     return p
+
+
+def _start(text: str) -> float | str:
+    """``--disturbance-start``: a time [s] or ``thrust``."""
+    if text == THRUST:
+        return THRUST
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a time in seconds or {THRUST!r}, got {text!r}"
+        ) from None
+    if math.isnan(value):
+        raise argparse.ArgumentTypeError("expected a time in seconds, got nan")
+    return value
 
 
 def scenario_frame(scenario: Scenario) -> ThrusterFrame:
@@ -85,15 +109,18 @@ def scenario_frame(scenario: Scenario) -> ThrusterFrame:
 def build_physics(
     scenario: Scenario,
     *,
-    disturbance_start: float = 0.0,
+    disturbance_start: float | str = 0.0,
     writer: TimeseriesWriter | None = None,
     log_period: float | None = None,
 ) -> OmniBoatPhysics:
-    """The scenario's vessel, frame, disturbance and initial state as physics."""
+    """The scenario's vessel, frame, disturbance and initial state as physics
+    (``disturbance_start`` [s], or ``"thrust"``: see `DelayedDisturbance`)."""
+    on_thrust = disturbance_start == THRUST
+    start = math.inf if isinstance(disturbance_start, str) else disturbance_start
     return OmniBoatPhysics(
         scenario.truth,
         scenario_frame(scenario),
-        DelayedDisturbance(scenario.disturbance(), disturbance_start),
+        DelayedDisturbance(scenario.disturbance(), start, on_thrust=on_thrust),
         (*scenario.eta0, *scenario.nu0),
         substeps=scenario.substeps,
         row_sink=writer.write_row if writer is not None else None,
@@ -131,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise UsageError(f"cannot bind {args.host}:{args.port}: {exc.strerror}") from None
         log.info("listening on %s:%d for ArduPilot's servo packets", *server.address)
+        if args.ready_fd is not None:
+            ready_signal(args.ready_fd)()
         previous = signal.signal(signal.SIGTERM, lambda *_: server.stop())
         try:
             report = server.serve()
@@ -139,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
         finally:
             signal.signal(signal.SIGTERM, previous)
         log.info("%s", report.line())
+        if physics.thrust_started is not None:
+            log.info("first thrust at %.3f s of physics time", physics.thrust_started)
         for reason, count in report.bad_datagrams.items():
             log.info("bad datagrams: %d x %s", count, reason)
     finally:

@@ -58,12 +58,15 @@ class DelayedDisturbance:
     """``b(t) = 0`` before ``start`` [s], the scenario's ``b(t - start)`` after.
 
     The EKF needs a still boat to initialise; the scenario's disturbance begins when the run
-    does.
+    does. With ``on_thrust`` that is the first frame with a thrust (``start`` is set then):
+    the service commands nothing before it has armed the boat and started the reference, so the
+    scenario's ``b(0)`` meets the reference's ``t = 0`` within a control period.
     """
 
-    def __init__(self, disturbance: Disturbance, start: float) -> None:
+    def __init__(self, disturbance: Disturbance, start: float, *, on_thrust: bool = False) -> None:
         self.disturbance = disturbance
-        self.start = start  # [s] physics time
+        self.start = math.inf if on_thrust else start  # [s] physics time
+        self.on_thrust = on_thrust
 
     def __call__(self, t: float) -> Vec3:
         if t < self.start:
@@ -121,6 +124,7 @@ class OmniBoatPhysics:
         self.tracker = FrameTracker()
         self._frame_rate: int | None = None
         self.counters = PhysicsCounters()
+        self.thrust_started: float | None = None  # [s] physics time of the first thrust
         self._pwm: tuple[int, ...] | None = None  # the latest motor PWM and its force
         self._pwm_force: Vec3 = (0.0, 0.0, 0.0)
         # Mid-frame (u, v, r) and nu_dot of the latest step, for the accelerometer; None
@@ -143,6 +147,11 @@ class OmniBoatPhysics:
         pwm = self.motor_pwm(packet)
         if pwm != self._pwm:
             self._pwm, self._pwm_force = pwm, force_from_pwm(self.frame, pwm)
+            if self.thrust_started is None and any(self._pwm_force):
+                self.thrust_started = self.t
+                d = self.disturbance
+                if isinstance(d, DelayedDisturbance) and d.on_thrust:
+                    d.start = self.t
         self.step(self._pwm_force, 1.0 / packet.frame_rate)
         self.counters.frames += 1
         return self.report()
