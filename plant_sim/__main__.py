@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,6 +33,7 @@ from service.config.arguments import (
     output_file,
     ready_signal,
     run,
+    stop_on_signals,
 )
 from service.record.timeseries import format_summary
 from service.telemetry.session import (
@@ -147,17 +146,6 @@ def main_simulate(scenario_path: Path, out_dir: Path) -> int:
     return 0
 
 
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
-
-
 def main_serve(a: argparse.Namespace) -> int:
     """Be a MAVLink vehicle until the scenario ends or a signal arrives."""
     from plant_sim.serve import ServeSettings, VehicleServer
@@ -195,7 +183,6 @@ def main_serve(a: argparse.Namespace) -> int:
         output_dir(a.out, "--out")
     if a.stats is not None:
         output_file(a.stats, "--stats")  # written on stop: fail now, not after the run
-    stop = _stop_on_signals()
     try:
         server = VehicleServer(scenario, settings)
     except LinkError as exc:
@@ -204,7 +191,8 @@ def main_serve(a: argparse.Namespace) -> int:
     print(f"plant_sim: vehicle {sysid} on {settings.connection} ({mode})", file=sys.stderr)
     if a.ready_fd is not None:
         ready_signal(a.ready_fd)()
-    server.run(stop)
+    with stop_on_signals() as stop:
+        server.run(stop)
     c = server.vessel.counters
     print(
         f"plant_sim: stopped at t={server.vessel.t:.2f} s; setpoints accepted "
@@ -289,7 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             signing_key=args.signing_key,
         )
     if args.command == "relay":
-        return main_relay(args, _stop_on_signals())
+        with stop_on_signals() as stop:
+            return main_relay(args, stop)
     return 2
 
 

@@ -27,9 +27,10 @@ from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol.mapping import usec_from_seconds
 from protocol.types import ForceSetpoint, VesselState
+from service.reporting import ONCE_NOTE
+from service.session import HEARTBEAT_PERIOD
 
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
-HEARTBEAT_PERIOD = 1.0  # [s] MAVLink's 1 Hz
 ROUND_TRIP_WINDOW = 2**17  # round trips kept for the figures (about 22 min at 100 Hz)
 MAX_STATE_RATE = 1000.0  # [Hz] fastest state stream a MAV_CMD_SET_MESSAGE_INTERVAL may ask
 SENT_AT_KEPT = 256  # [-] state send times remembered for the round-trip figures
@@ -226,9 +227,7 @@ class VehicleSession:
                 counters.messages_rejected += 1
             if event.kind not in self._reported:
                 self._reported.add(event.kind)
-                log.warning(
-                    "%s: %s (reported once; further ones are counted)", event.kind, event.detail
-                )
+                log.warning("%s: %s %s", event.kind, event.detail, ONCE_NOTE)
                 if event.announce:
                     self._outbox.append(SendText(SEVERITY_WARNING, event.announce))
 

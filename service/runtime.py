@@ -29,10 +29,9 @@ import json
 import logging
 import math
 import select
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,7 @@ from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_bindin
 from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule
 from protocol.signing import enable_signing, signature_counts
 from protocol.types import GuidanceStatus, MessageRejected
+from service.config.arguments import stop_on_signals
 from service.config.guidance import GuidanceConfig
 from service.node import TickOutput
 from service.session import (
@@ -369,24 +369,6 @@ def _name(hook: object) -> str:
     return str(getattr(hook, "__qualname__", None) or repr(hook))
 
 
-@contextlib.contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT and SIGTERM (main thread only; handlers restored afterwards)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-
 def main(
     config: GuidanceConfig,
     link: LinkSettings,
@@ -432,7 +414,7 @@ def main(
         ready()
     with contextlib.ExitStack() as stack:
         stack.enter_context(service)
-        stack.enter_context(_stop_on_signals(stop))
+        stack.enter_context(stop_on_signals(stop))
         if telemetry is not None:
             from service.telemetry.publisher import TelemetryPublisher
 

@@ -11,10 +11,13 @@ the line names both the flag and the value typed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import NoReturn, TypeVar
 
@@ -169,3 +172,24 @@ def ready_signal(fd: int) -> Callable[[], None]:
             os.close(fd)
 
     return signal_ready
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event | None = None) -> Iterator[threading.Event]:
+    """An event (``stop``, or a new one) set by SIGINT and SIGTERM while the block runs; the
+    previous handlers are restored after. Off the main thread (where Python cannot take
+    signals) the event is only yielded."""
+    event = stop if stop is not None else threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield event
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        event.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield event
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

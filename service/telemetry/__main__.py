@@ -16,17 +16,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from types import FrameType
 
 import zenoh
 
-from service.config.arguments import ArgumentParser, UsageError, integer, run, seconds
+from service.config.arguments import (
+    ArgumentParser,
+    UsageError,
+    integer,
+    run,
+    seconds,
+    stop_on_signals,
+)
 from service.record.figures import matplotlib_missing, write_figures
 from service.record.timeseries import Timeseries
 from service.telemetry.client import RecordWriter, Watcher, query_config, record, watch
@@ -120,23 +125,6 @@ def _session(settings: SessionSettings) -> Iterator[zenoh.Session]:
                 timer.cancel()
 
 
-@contextmanager
-def _stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGINT and SIGTERM (the previous handlers are restored after)."""
-    stop = threading.Event()
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    old = {s: signal.signal(s, handler) for s in sigs}
-    try:
-        yield stop
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main_watch(args: argparse.Namespace) -> int:
     """``watch``."""
     settings = SessionSettings.from_args(args)
@@ -168,7 +156,7 @@ def main_record(args: argparse.Namespace) -> int:
             fh = out.open("wb")
         except OSError as exc:
             raise UsageError(f"--out {out}: cannot write: {exc.strerror}") from None
-        with fh, _stop_on_signals() as stop:
+        with fh, stop_on_signals() as stop:
             writer = RecordWriter(fh, hold=args.hold)
             rows = record(watcher, writer, vessel=args.vessel, duration=args.duration, stop=stop)
     print(f"wrote {rows} rows to {out}")
