@@ -135,7 +135,6 @@ class VehicleServer:
         if settings.signing_key is not None:
             enable_signing(self.link, settings.signing_key)
         self._send_errors = 0
-        self._reported: set[str] = set()
 
     def _on_row(self, row: Sequence[float]) -> None:
         """One control tick's record: to the CSV and, on zenoh, the truth (vessel/N/sim/)."""
@@ -161,18 +160,13 @@ class VehicleServer:
 
     # Link -------------------------------------------------------------------------------
 
-    def _report_once(self, key: str, text: str) -> None:
-        if key not in self._reported:
-            self._reported.add(key)
-            log.warning("%s", text)
-
     def send(self, msg: Any) -> None:
         """Send a message; socket errors are counted and reported once, never raised."""
         try:
             self.link.mav.send(msg)
         except OSError as exc:
             self._send_errors += 1
-            self._report_once(f"send:{exc.errno}", f"send failed ({exc}); continuing")
+            self.session.reports.add(f"send failed ({exc.errno})", exc)
             return
         if self.tlog is not None:
             self.tlog.write_message(msg)
@@ -187,11 +181,11 @@ class VehicleServer:
             try:
                 msg = self.link.recv_msg()
             except OSError as exc:
-                self._report_once(f"recv:{exc.errno}", f"receive failed ({exc}); continuing")
+                self.session.reports.add(f"receive failed ({exc.errno})", exc)
                 break
             except Exception as exc:  # a parser failure must not stop the vehicle
                 self.vessel.counters.messages_rejected += 1
-                self._report_once(f"recv:{type(exc).__name__}", f"receive failed ({exc!r})")
+                self.session.reports.add(f"receive failed ({type(exc).__name__})", repr(exc))
                 break
             if msg is None:
                 break
@@ -278,7 +272,7 @@ class VehicleServer:
             if isinstance(out, vs.SendGcs):
                 return self._gcs(out)
         except MessageRejected as exc:  # e.g. a diverging loop: keep running, the peer fails safe
-            self._report_once(f"state:{exc.field}", f"state not sent ({exc}); continuing")
+            self.session.reports.add(f"state not sent ({exc.field})", exc)
             return ()
         if isinstance(out, vs.SendHeartbeat):
             base = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED

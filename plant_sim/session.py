@@ -27,7 +27,7 @@ from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol.mapping import usec_from_seconds
 from protocol.types import ForceSetpoint, VesselState
-from service.reporting import ONCE_NOTE
+from service.reporting import Reports
 from service.session import HEARTBEAT_PERIOD
 
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
@@ -178,7 +178,7 @@ class VehicleSession:
         self.round_trips: deque[float] = deque(maxlen=ROUND_TRIP_WINDOW)  # [s]
         self._sent_at: dict[int, float] = {}  # state usec -> wall time sent [s]
         self._peers: set[int] = set()
-        self._reported: set[str] = set()
+        self.reports = Reports(log)  # problems per kind, the first of each logged
         self._outbox: list[Output] = []
         self._start = math.nan  # wall [s] at simulated time 0 (real time)
         self._k = 0  # lockstep step index
@@ -225,11 +225,8 @@ class VehicleSession:
                 counters.setpoints_rejected += 1
             else:
                 counters.messages_rejected += 1
-            if event.kind not in self._reported:
-                self._reported.add(event.kind)
-                log.warning("%s: %s %s", event.kind, event.detail, ONCE_NOTE)
-                if event.announce:
-                    self._outbox.append(SendText(SEVERITY_WARNING, event.announce))
+            if self.reports.add(event.kind, event.detail) and event.announce:
+                self._outbox.append(SendText(SEVERITY_WARNING, event.announce))
 
     def poll(self, now: float) -> list[Output]:
         """Run what is due at ``now`` [s, wall]; return what to send, in order."""
