@@ -399,63 +399,6 @@ def test_setpoints_at_the_configured_rate_with_context(config, vehicles):
 
 
 @pytest.mark.slow  # on the wall clock
-def test_failsafe_on_stale_state_then_resume_without_jump(config, vehicles):
-    vehicle = vehicles(armed=True, streaming=True)
-    with serving(config, vehicle) as (service, lines):
-        assert wait_until(lambda: len(tracking_setpoints(vehicle)) >= 30, 3.0)
-        vehicle.streaming = False
-        time.sleep(0.02)
-        last_state = vehicle.last_state_sent
-        failsafe = wait_until(lambda: [s for s in vehicle.setpoints() if s[1].failsafe], 1.0)
-        assert failsafe, "no failsafe setpoint after the states stopped"
-        first_fs_time, first_fs, first_fs_msg = failsafe[0]
-        timeout = service.node.state_timeout_ticks * config.period  # 0.1 s
-        assert first_fs_time - last_state < timeout + 0.25
-        assert first_fs_msg.flags & GuidanceSetpointFlags.FAILSAFE
-        assert (first_fs.surge, first_fs.sway, first_fs.yaw) == (0.0, 0.0, 0.0)
-        assert wait_until(lambda: statustexts(vehicle, dialect.MAV_SEVERITY_WARNING), 1.0)
-        time.sleep(0.3)  # an outage well past the timeout; failsafe setpoints keep coming
-        n_failsafe = len([s for s in vehicle.setpoints() if s[1].failsafe])
-        assert n_failsafe >= 20
-
-        vehicle.nu = (0.25, 0.02, 0.01)  # the vessel moved on during the outage
-        vehicle.streaming = True
-        resumed = wait_until(
-            lambda: [s for s in tracking_setpoints(vehicle) if s[1].seq > first_fs.seq], 1.0
-        )
-        assert resumed, "tracking did not resume"
-        assert wait_until(lambda: statustexts(vehicle, dialect.MAV_SEVERITY_INFO), 1.0)
-    assert sum("failsafe" in line for line in lines) == 1
-    assert sum("resumed" in line for line in lines) == 1
-    assert any("failsafe" in t for t in statustexts(vehicle, dialect.MAV_SEVERITY_WARNING))
-
-    before = [s for s in tracking_setpoints(vehicle) if s[1].seq < first_fs.seq][-1][1]
-    after = resumed[0][1]
-    assert before.context is not None and after.context is not None
-    held = (before.context.bhat_surge, before.context.bhat_sway, before.context.bhat_yaw)
-    # The observer restarts from the estimate it held, at the new velocity.
-    got = (after.context.bhat_surge, after.context.bhat_sway, after.context.bhat_yaw)
-    assert got == pytest.approx(held, rel=1e-5, abs=1e-4)
-    # ... so each setpoint is eq. 26 (the independent matrix form, paper gains typed in) at
-    # the state the vehicle sent, the reference in its context and the estimate it carries: the
-    # force changes by what the law asks for the new velocity (C2 times the change, mostly),
-    # with no jump of K0 M times the velocity change in the estimate.
-    mav = new_mav(1, 1)
-    for sp, nu_sent in ((before, NU), (after, vehicle.nu)):
-        assert sp.context is not None
-        sent = VesselState(sp.state_time_s, *POSE, *nu_sent)
-        state = decode_odometry(encode_odometry(mav, sent))
-        t_ref = sp.context.ref_psi / 0.02
-        r = config.reference(t_ref)
-        iref = ind.Reference(np.array(r.pos), np.array(r.vel), np.array(r.acc))
-        b_hat = np.array([sp.context.bhat_surge, sp.context.bhat_sway, sp.context.bhat_yaw])
-        eta = np.array([state.x, state.y, state.psi])
-        nu = np.array([state.u, state.v, state.r])
-        expected = ind.law(ind.PAPER_C1, ind.PAPER_C2, eta, nu, iref, b_hat)
-        got = (sp.surge, sp.sway, sp.yaw)
-        assert got == pytest.approx(tuple(expected), rel=1e-4, abs=1e-3), "tau is not eq. 26"
-
-
 @pytest.mark.slow  # on the wall clock
 def test_malformed_odometry_is_counted_and_ignored(config, vehicles):
     vehicle = vehicles(armed=True, streaming=True)

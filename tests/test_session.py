@@ -10,12 +10,11 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
 
 from protocol.types import ForceSetpoint, GuidanceMode, VesselState
 from service.config.guidance import GuidanceConfig, load_guidance
-from service.core.backstepping import backstepping
-from service.core.controller import saturate
 from service.session import (
     ARM_RETRY_PERIOD,
     LOCKSTEP_RESEND_AFTER,
@@ -39,6 +38,7 @@ from service.session import (
     VehicleText,
     VehicleTraits,
 )
+from tests import independent as ind
 from tests.conftest import PAPER
 
 T = 0.01  # [s] the paper scenario's control period
@@ -133,19 +133,22 @@ def test_resume_restarts_the_observer_from_the_held_estimate_without_a_jump(conf
     drv.run([(k * T - LEAD, StateReceived(back))], until=k * T + 0.5 * T)
     _, sp, _ = drv.setpoints()[-1]
     assert node.mode == GuidanceMode.TRACKING and not sp.failsafe
-    # Expected: the law with the estimate held through the outage (beta = b_hat - K0 M nu gives
-    # back b_hat at the new velocity), at the reference time of this tick.
-    ctrl = node.controller
-    t_tick = drv.now
-    law = backstepping(
-        ctrl.law,
-        (back.x, back.y, back.psi),
-        (back.u, back.v, back.r),
-        config.reference(t_tick - t0),
-        b_held,
+    # Expected: eq. 26 in the independent matrix form (paper gains typed in), with the estimate
+    # held through the outage (beta = b_hat - K0 M nu gives back b_hat at the new velocity) and
+    # the reference at this tick: no jump of K0 M times the velocity change.
+    r = config.reference(drv.now - t0)
+    expected = ind.law(
+        ind.PAPER_C1,
+        ind.PAPER_C2,
+        np.array([back.x, back.y, back.psi]),
+        np.array([back.u, back.v, back.r]),
+        ind.Reference(np.array(r.pos), np.array(r.vel), np.array(r.acc)),
+        np.array(b_held),
     )
-    tau = saturate(law.tau, ctrl.limits)
-    assert (sp.surge, sp.sway, sp.yaw) == pytest.approx(tau, rel=1e-12, abs=1e-12)
+    assert (sp.surge, sp.sway, sp.yaw) == pytest.approx(tuple(expected), rel=1e-9, abs=1e-9)
+    assert (sp.context.bhat_surge, sp.context.bhat_sway, sp.context.bhat_yaw) == pytest.approx(
+        b_held, rel=1e-6
+    )
 
 
 def test_older_and_repeated_states_are_rejected_and_counted(config):
