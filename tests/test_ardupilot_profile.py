@@ -17,6 +17,7 @@ from service.vehicles import profile
 from service.vehicles.ardupilot import (
     LOCATION_SCALING_FACTOR,
     MAV_CMD_REQUEST_MESSAGE,
+    PAIR_HOLD,
     PAIR_WINDOW,
     RC_IGNORE,
     RC_RELEASE,
@@ -80,22 +81,31 @@ def test_the_paper_scenario_gives_its_geodetic_origin_to_the_guidance_config() -
 def test_position_and_attitude_of_one_cycle_make_one_state_in_the_reference_frame() -> None:
     c, link = codec(origin=None)
     assert c.decode(position(link, 1000, 1.0, 2.0, 0.3, 0.4)) == ()
-    (event,) = states(c.decode(attitude(link, 1000 + PAIR_WINDOW, math.pi / 2, 0.1)))
+    (event,) = states(c.decode(attitude(link, 1000, math.pi / 2, 0.1)))
     st = event.state
     assert st.time_s == pytest.approx(1.0)
     assert (st.x, st.y) == pytest.approx((1.0, 2.0))
     # Heading east: north velocity is to port (-v), east velocity is forward (u).
     assert (st.u, st.v, st.r) == pytest.approx((0.4, -0.3, 0.1), abs=1e-6)
-    # Each message pairs once: a second ATTITUDE alone makes nothing.
+    # Each position is used once: a second ATTITUDE alone makes nothing.
     assert c.decode(attitude(link, 1000, 0.0, 0.0)) == ()
 
 
-def test_messages_too_far_apart_in_boot_time_are_not_paired() -> None:
+def test_a_position_waits_for_the_next_attitude_and_takes_its_heading_back_to_its_time() -> None:
+    c, link = codec(origin=None)
+    c.decode(attitude(link, 1000, 0.5, 0.0))
+    assert c.decode(position(link, 1000 + PAIR_WINDOW + 1, 1.0, 2.0, 0.0, 0.0)) == ()
+    (event,) = states(c.decode(attitude(link, 1016, 0.6, 2.0)))
+    assert event.state.time_s == pytest.approx(1.006)
+    assert event.state.psi == pytest.approx(0.6 - 2.0 * 0.010, abs=1e-6)
+
+
+def test_messages_further_apart_than_the_hold_are_not_paired() -> None:
     c, link = codec(origin=None)
     c.decode(position(link, 1000, 1.0, 2.0, 0.0, 0.0))
-    assert states(c.decode(attitude(link, 1000 + PAIR_WINDOW + 1, 0.0, 0.0))) == []
-    # The newer position pairs with the held attitude.
-    assert len(states(c.decode(position(link, 1006, 1.0, 2.0, 0.0, 0.0)))) == 1
+    assert states(c.decode(attitude(link, 1000 + PAIR_HOLD + 1, 0.0, 0.0))) == []
+    # The newer position pairs with the latest attitude.
+    assert len(states(c.decode(position(link, 1021, 1.0, 2.0, 0.0, 0.0)))) == 1
 
 
 def test_no_state_before_the_ekf_origin_then_positions_shifted_by_it() -> None:

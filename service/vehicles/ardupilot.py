@@ -4,10 +4,14 @@ as RC_CHANNELS_OVERRIDE in MANUAL (the only way a MAVLink peer commands sway on 
 
 State
     LOCAL_POSITION_NED (x north, y east, NED velocity) and ATTITUDE (yaw, yaw rate) carry the
-    EKF's estimate. They are paired by ``time_boot_ms`` (within `PAIR_WINDOW`, as Rover sends
-    both in the same stream cycle) and become one `VesselState` stamped with the position's
-    time: body velocity ``u, v`` is the NED velocity turned by the heading (eq. 1 inverted) and
-    ``r`` the body yaw rate (the boat stays level). Both streams are asked for at the control
+    EKF's estimate. They are paired by ``time_boot_ms`` and become one `VesselState` stamped
+    with the position's time. A position is passed on at once when the latest attitude is
+    within `PAIR_WINDOW` of it (both from one stream cycle, as SET_MESSAGE_INTERVAL streams
+    come), else held until the next attitude; the two may then be up to `PAIR_HOLD` apart (the
+    streams of SRn_ parameters are scheduled in different cycles), and the heading is carried
+    to the position's time with the yaw rate. In the state, body velocity ``u, v`` is the NED
+    velocity turned by the heading (eq. 1 inverted) and ``r`` the body yaw rate (the boat stays
+    level). Both streams are asked for at the control
     rate (MAV_CMD_SET_MESSAGE_INTERVAL); Rover caps them at 0.8 x SCHED_LOOP_RATE and says why
     in a STATUSTEXT, which the refusal's report quotes.
 Frames
@@ -50,6 +54,7 @@ log = logging.getLogger("guidance")
 
 ROVER_MANUAL = 0  # [-] Rover's custom mode number of MANUAL
 PAIR_WINDOW = 5  # [ms] LOCAL_POSITION_NED and ATTITUDE this close in time_boot_ms are one state
+PAIR_HOLD = 20  # [ms] at most this far apart they still pair, the heading carried by the yaw rate
 MS_PER_S = 1000.0  # [ms/s]
 RC_IGNORE = 65535  # [-] RC_CHANNELS_OVERRIDE: leave this channel as it is
 RC_RELEASE = 0  # [-] RC_CHANNELS_OVERRIDE ch1-8: back to the RC radio
@@ -126,14 +131,16 @@ class ArduPilotRoverCodec(VehicleCodec):
             return NO_EVENTS
         if kind == "LOCAL_POSITION_NED":
             self._position = msg
+            window = PAIR_WINDOW  # an attitude of this cycle; else wait for the next one
         elif kind == "ATTITUDE":
             self._attitude = msg
+            window = PAIR_HOLD
         else:
             return NO_EVENTS
         pos, att = self._position, self._attitude
-        if pos is None or att is None or abs(pos.time_boot_ms - att.time_boot_ms) > PAIR_WINDOW:
+        if pos is None or att is None or abs(pos.time_boot_ms - att.time_boot_ms) > window:
             return NO_EVENTS
-        self._position = self._attitude = None
+        self._position = None  # each position once; the attitude may serve the next one
         if self.offset is None:
             return NO_EVENTS  # no reference frame yet: the session waits for a state
         return (StateReceived(state_from_ekf(pos, att, self.offset)),)
@@ -207,9 +214,11 @@ def state_from_ekf(
     ``x, y`` [m] are the EKF's plus ``offset`` (the EKF origin's north, east from the
     reference's origin); ``u, v`` [m/s] are the NED velocity in the body frame
     (``R(psi)^T [vx, vy]``, eq. 1); ``r`` [rad/s] is ATTITUDE's body yaw rate (the boat is
-    level).
+    level). The heading is carried from the attitude's ``time_boot_ms`` to the position's with
+    the yaw rate.
     """
-    psi = wrap_angle(float(attitude.yaw))
+    dt = (position.time_boot_ms - attitude.time_boot_ms) / MS_PER_S  # [s]
+    psi = wrap_angle(float(attitude.yaw) + float(attitude.yawspeed) * dt)
     c, s = math.cos(psi), math.sin(psi)
     vx, vy = float(position.vx), float(position.vy)
     state = VesselState(
