@@ -37,7 +37,7 @@ from service.core.thrusters import ThrusterFrame
 from service.record.timeseries import TimeseriesWriter
 
 log = logging.getLogger("plant_sim.ardupilot")
-THRUST = "thrust"  # --disturbance-start: at the first frame with a thrust
+SIGNAL = "signal"  # --disturbance-start: when SIGUSR1 arrives
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -60,9 +60,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="rows per second of physics time in timeseries.csv (default: the guidance rate)",
     )  # fmt: skip
     p.add_argument(
-        "--disturbance-start", type=_start, default=0.0, metavar="S|thrust",
-        help="physics time [s] at which the scenario's disturbance begins, or 'thrust': at the "
-        "first frame with a thrust, when the service starts commanding (default 0)",
+        "--disturbance-start", type=_start, default=0.0, metavar="S|signal",
+        help="physics time [s] at which the scenario's disturbance begins, or 'signal': when "
+        "SIGUSR1 arrives (a supervisor sends it when the service starts its reference; "
+        "default 0)",
     )  # fmt: skip
     p.add_argument(
         "--duration", type=float, default=math.inf, metavar="S",
@@ -74,14 +75,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _start(text: str) -> float | str:
-    """``--disturbance-start``: a time [s] or ``thrust``."""
-    if text == THRUST:
-        return THRUST
+    """``--disturbance-start``: a time [s] or ``signal``."""
+    if text == SIGNAL:
+        return SIGNAL
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected a time in seconds or {THRUST!r}, got {text!r}"
+            f"expected a time in seconds or {SIGNAL!r}, got {text!r}"
         ) from None
     if math.isnan(value):
         raise argparse.ArgumentTypeError("expected a time in seconds, got nan")
@@ -114,13 +115,12 @@ def build_physics(
     log_period: float | None = None,
 ) -> OmniBoatPhysics:
     """The scenario's vessel, frame, disturbance and initial state as physics
-    (``disturbance_start`` [s], or ``"thrust"``: see `DelayedDisturbance`)."""
-    on_thrust = disturbance_start == THRUST
+    (``disturbance_start`` [s]; ``"signal"``: not before `DelayedDisturbance` is told)."""
     start = math.inf if isinstance(disturbance_start, str) else disturbance_start
     return OmniBoatPhysics(
         scenario.truth,
         scenario_frame(scenario),
-        DelayedDisturbance(scenario.disturbance(), start, on_thrust=on_thrust),
+        DelayedDisturbance(scenario.disturbance(), start),
         (*scenario.eta0, *scenario.nu0),
         substeps=scenario.substeps,
         row_sink=writer.write_row if writer is not None else None,
@@ -161,6 +161,8 @@ def run(args: argparse.Namespace) -> int:
         if args.ready_fd is not None:
             ready_signal(args.ready_fd)()
         previous = signal.signal(signal.SIGTERM, lambda *_: server.stop())
+        if args.disturbance_start == SIGNAL:
+            signal.signal(signal.SIGUSR1, lambda *_: _start_disturbance(physics))
         try:
             report = server.serve()
         except KeyboardInterrupt:
@@ -176,6 +178,14 @@ def run(args: argparse.Namespace) -> int:
         if writer is not None:
             writer.close()
     return 0
+
+
+def _start_disturbance(physics: OmniBoatPhysics) -> None:
+    """SIGUSR1: the scenario's disturbance begins now (the first signal only)."""
+    d = physics.disturbance
+    if isinstance(d, DelayedDisturbance) and math.isinf(d.start):
+        d.start = physics.t
+        log.info("disturbance from %.3f s of physics time", d.start)
 
 
 def main(argv: list[str] | None = None) -> int:

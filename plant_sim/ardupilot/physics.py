@@ -58,15 +58,14 @@ class DelayedDisturbance:
     """``b(t) = 0`` before ``start`` [s], the scenario's ``b(t - start)`` after.
 
     The EKF needs a still boat to initialise; the scenario's disturbance begins when the run
-    does. With ``on_thrust`` that is the first frame with a thrust (``start`` is set then):
-    the service commands nothing before it has armed the boat and started the reference, so the
-    scenario's ``b(0)`` meets the reference's ``t = 0`` within a control period.
+    does: ``start`` may be set later (`start_now`, from a signal of the supervisor that sees
+    the service start its reference). Not at the first thrust: ArduPilot's motor outputs blip
+    for a moment at boot (measured: at 6.2 s of a paper run), long before arming.
     """
 
-    def __init__(self, disturbance: Disturbance, start: float, *, on_thrust: bool = False) -> None:
+    def __init__(self, disturbance: Disturbance, start: float) -> None:
         self.disturbance = disturbance
-        self.start = math.inf if on_thrust else start  # [s] physics time
-        self.on_thrust = on_thrust
+        self.start = start  # [s] physics time
 
     def __call__(self, t: float) -> Vec3:
         if t < self.start:
@@ -149,9 +148,6 @@ class OmniBoatPhysics:
             self._pwm, self._pwm_force = pwm, force_from_pwm(self.frame, pwm)
             if self.thrust_started is None and any(self._pwm_force):
                 self.thrust_started = self.t
-                d = self.disturbance
-                if isinstance(d, DelayedDisturbance) and d.on_thrust:
-                    d.start = self.t
         self.step(self._pwm_force, 1.0 / packet.frame_rate)
         self.counters.frames += 1
         return self.report()
