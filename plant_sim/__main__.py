@@ -15,6 +15,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from plant_sim.ardupilot.cli import add_parser as add_ardupilot_physics
+from plant_sim.ardupilot.cli import run as run_ardupilot_physics
+from plant_sim.ardupilot.sitl import add_autopilot_arguments, main_ardupilot_sitl
 from plant_sim.outputs import write_outputs
 from plant_sim.progress import ProgressBar
 from plant_sim.relay import add_arguments as add_relay_arguments
@@ -114,6 +117,9 @@ def _parser() -> ArgumentParser:
         metavar="FILE",
         help=f"{SIGNING_KEY_HELP}: both processes sign with it",
     )
+    add_autopilot_arguments(t)
+
+    add_ardupilot_physics(sub)
 
     r = sub.add_parser("relay", help="fault-injecting UDP relay between service and vehicle")
     add_relay_arguments(r)
@@ -268,6 +274,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return main_simulate(args.scenario, args.out)
     if args.command == "serve":
         return main_serve(args)
+    if args.command == "sitl" and args.autopilot == "ardupilot":
+        return main_ardupilot_sitl(args)
+    if args.command == "ardupilot-physics":
+        return run_ardupilot_physics(args)
     if args.command == "sitl":
         return main_sitl(
             args.scenario,

@@ -1,0 +1,463 @@
+"""The whole loop through ArduPilot in one command: ``plant_sim sitl --autopilot ardupilot``.
+
+Processes: ``ardurover`` (a temporary working directory, ``-I N`` on free ports, ArduPilot's
+rover defaults plus ``deploy/ardupilot/cybership2-omni.parm``, ``--home`` at the scenario's
+``origin``, ``--speedup``) and ``ardupilot-physics`` (the truth, ``timeseries.csv``). The
+guidance service runs in this process (`service.runtime.GuidanceService`, profile
+``ardupilot``, on ArduPilot's SERIAL0 TCP port), so that a tick hook can record its view:
+ArduPilot's estimate, the reference, the force asked for and the observer's estimate
+(``estimate.csv``). A ground station can attach to SERIAL1 (TCP ``5762 + 10 N``).
+
+Clock: the service runs in lockstep on ArduPilot's clock (``time_boot_ms``; a tick per state a
+control period on), since with ``--speedup`` ArduPilot's time is not the wall clock; with
+``speedup=1`` it may run on the wall clock instead (``realtime``).
+
+The scenario's time 0 is the service's first tracking tick (armed, EKF origin known): this
+process then signals the physics to start the disturbance, and stops the run ``duration``
+later on ArduPilot's clock. The outputs are ``plant_sim.outputs.write_outputs``' over the truth
+at the service's ticks (``timeseries.csv`` is the physics' record, ``truth_at_ticks.csv`` the
+table the summary uses), plus ``estimate.csv``, a figure of the three tracks and, in the
+summary, control error (estimate against reference) apart from estimation error (estimate
+against truth).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant_sim.ardupilot.json_backend import json_port
+from plant_sim.outputs import write_outputs
+from plant_sim.scenario import Scenario
+from plant_sim.sitl import SitlError, start_ready
+from protocol.mavlink import LinkError
+from protocol.types import wrap_angle
+from service.config.guidance import load_guidance
+from service.node import TickOutput
+from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter
+from service.runtime import GuidanceService, LinkSettings, ServiceOptions
+from service.timing import TickTiming
+
+log = logging.getLogger("plant_sim.ardupilot")
+
+ROOT = Path(__file__).resolve().parents[2]
+PARM = ROOT / "deploy" / "ardupilot" / "cybership2-omni.parm"
+DEFAULT_BINARY = Path.home() / ".cache/ardupilot-sitl/ardupilot/build/sitl/bin/ardurover"
+MAVLINK_PORT = 5760  # [tcp] SERIAL0 of instance 0; instance N adds 10 N
+GCS_PORT = 5762  # [tcp] SERIAL1 of instance 0, for a ground station
+GCS_SYSTEM = 255  # [-] ArduPilot's SYSID_MYGCS: RC overrides only from it
+DEFAULT_SPEEDUP = 10.0  # [-] ArduPilot's --speedup (its time over the wall clock at most)
+FS_GCS_TIMEOUT = 5.0  # [s] ArduPilot's default; scaled by the speedup (see `extra_parameters`)
+CONNECT_TIMEOUT = 60.0  # [s, wall] for ardurover's TCP port
+READY_TIMEOUT = 600.0  # [s, wall] for the service's first tracking tick (EKF, arming)
+STOP_GRACE = 5.0  # [s, wall]
+ESTIMATE_COLUMNS = (*COLUMNS, "t_vehicle")  # estimate.csv: the record, then ArduPilot's clock
+
+
+def ardurover_binary(path: str | Path | None = None) -> Path | None:
+    """``path``, else ``$ARDUROVER``, else the build script's default place; None if absent."""
+    chosen = Path(path or os.environ.get("ARDUROVER") or DEFAULT_BINARY).expanduser()
+    return chosen if chosen.is_file() else None
+
+
+def build_hint(path: Path) -> str:
+    """One line saying where no binary was found and how to build one."""
+    return (
+        f"no ardurover at {path} (set ARDUROVER or --ardurover, or build it with "
+        "../shared/ardupilot/build-rover-sitl.sh MIRRORS)"
+    )
+
+
+def free_instance(first: int = 3, last: int = 40) -> int | None:
+    """An ``-I`` instance whose MAVLink TCP ports and JSON UDP port are free (None if none)."""
+    for instance in range(first, last):
+        try:
+            for port in (MAVLINK_PORT + 10 * instance, GCS_PORT + 10 * instance):
+                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as tcp:
+                    tcp.bind(("127.0.0.1", port))
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+                udp.bind(("127.0.0.1", json_port(instance)))
+        except OSError:
+            continue
+        return instance
+    return None
+
+
+def extra_parameters(speedup: float) -> str:
+    """Parameters for this run on top of the parameter file.
+
+    FS_GCS_TIMEOUT: before the service ticks, ArduPilot hears it only through its 1 Hz
+    (wall) HEARTBEAT, which is ``speedup`` seconds of ArduPilot's time apart; the failsafe
+    would put the boat in HOLD while the EKF starts. Once tracking, every RC override counts.
+    """
+    return f"FS_GCS_TIMEOUT {max(FS_GCS_TIMEOUT, 3.0 * speedup):g}\n"
+
+
+@dataclass
+class Recorder:
+    """The service's tick hook: its view to ``estimate.csv``, the start and end of the run."""
+
+    writer: TimeseriesWriter
+    duration: float  # [s] of ArduPilot's time from the first tracking tick
+    on_start: Any  # called once, at the first tracking tick
+    stop: threading.Event
+    t0: float | None = None  # [s] ArduPilot's time of the first tracking tick
+    rows: int = 0
+    failsafe_ticks: int = 0
+    why: str | None = None  # why the run was stopped early (None: it was not)
+
+    def __call__(self, out: TickOutput, now: float, timing: TickTiming) -> None:
+        st, sp, step, ref = out.state, out.setpoint, out.step, out.reference
+        if step is None or ref is None:
+            if self.t0 is not None:
+                self.failsafe_ticks += 1
+            return
+        if self.t0 is None:
+            self.t0 = now
+            self.on_start()
+        nan3 = (math.nan,) * 3
+        self.writer.write_row(
+            (out.reference_time, st.x, st.y, st.psi, st.u, st.v, st.r, *ref.pos,
+             sp.surge, sp.sway, sp.yaw, *nan3, *step.b_hat, now)
+        )  # fmt: skip
+        self.rows += 1
+        if now - self.t0 >= self.duration:
+            self.stop.set()
+
+
+def _stop(proc: subprocess.Popen[bytes], first: int = signal.SIGINT) -> None:
+    if proc.poll() is not None:
+        return
+    for sig in (first, signal.SIGTERM):
+        proc.send_signal(sig)
+        try:
+            proc.wait(STOP_GRACE)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+    proc.kill()
+    proc.wait()
+
+
+def run_ardupilot_sitl(
+    scenario: Scenario,
+    out_dir: Path,
+    binary: Path,
+    *,
+    speedup: float = 10.0,
+    realtime: bool = False,
+    duration: float | None = None,
+) -> tuple[dict[str, Any], list[str]]:
+    """Run the scenario through ArduPilot and write its outputs; returns the summary and notes.
+
+    Raises
+    ------
+    SitlError
+        A process failed, or the run did not start or finish in time (the message says which).
+    """
+    if realtime and speedup != 1.0:
+        raise SitlError(f"real time needs --speedup 1 (ArduPilot's clock), got {speedup:g}")
+    duration = scenario.duration if duration is None else duration
+    defaults = binary.parents[3] / "Tools" / "autotest" / "default_params" / "rover.parm"
+    if not defaults.is_file():
+        raise SitlError(f"no {defaults} beside the ardurover binary")
+    instance = free_instance()
+    if instance is None:
+        raise SitlError("no free ArduPilot instance ports (-I 3..39)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="ardurover-"))
+    (work / "run.parm").write_text(extra_parameters(speedup))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    logs = {n: (out_dir / f"{n}.log").open("wb") for n in ("physics", "ardurover")}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    lat, lon = scenario.origin
+    start = time.perf_counter()
+    recorder: Recorder | None = None
+    service: GuidanceService | None = None
+    try:
+        procs["physics"] = start_ready(
+            [sys.executable, "-m", "plant_sim", "ardupilot-physics", "--scenario",
+             str(scenario.path), "--port", str(json_port(instance)), "--out", str(out_dir),
+             "--disturbance-start", "signal"],
+            logs["physics"], env, "ArduPilot physics",
+        )  # fmt: skip
+        procs["ardurover"] = subprocess.Popen(
+            [str(binary), "--model", "JSON:127.0.0.1", "--speedup", f"{speedup:g}",
+             f"-I{instance}", "--wipe", "--home", f"{lat:.7f},{lon:.7f},0,0",
+             "--defaults", f"{defaults},{PARM},{work / 'run.parm'}"],
+            cwd=work, stdout=logs["ardurover"], stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        port = MAVLINK_PORT + 10 * instance
+        config = load_guidance(scenario.path)
+        options = ServiceOptions(lockstep=not realtime, status_rate=0.0)
+        service = _connect(config, port, options, procs["ardurover"], out_dir)
+        stop = threading.Event()
+        writer = TimeseriesWriter(out_dir / "estimate.csv", columns=ESTIMATE_COLUMNS)
+        physics = procs["physics"]
+        recorder = Recorder(writer, duration, lambda: physics.send_signal(signal.SIGUSR1), stop)
+        service.on_tick.append(recorder)
+        print(
+            f"ArduPilot SITL -I{instance}: MAVLink tcp:127.0.0.1:{port} (service), ground "
+            f"station on tcp:127.0.0.1:{GCS_PORT + 10 * instance}; speedup {speedup:g}",
+            flush=True,
+        )
+        watchdog = threading.Thread(
+            target=_watch, args=(procs, recorder, stop, start, duration, speedup), daemon=True
+        )
+        watchdog.start()
+        try:
+            service.run(stop)
+        finally:
+            writer.close()
+            service.close()
+        if recorder.t0 is None:
+            raise SitlError(
+                "the service never tracked (no EKF origin or no arming; see ardurover.log)"
+            )
+        if recorder.why is not None:
+            raise SitlError(recorder.why)
+    finally:
+        for name in ("ardurover", "physics"):
+            if name in procs:
+                _stop(procs[name], signal.SIGTERM if name == "ardurover" else signal.SIGINT)
+        for fh in logs.values():
+            fh.close()
+        shutil.rmtree(work, ignore_errors=True)
+    wall = time.perf_counter() - start
+    assert service is not None and recorder is not None
+    return _outputs(scenario, out_dir, service, recorder, wall, speedup, instance)
+
+
+def _watch(
+    procs: dict[str, subprocess.Popen[bytes]],
+    recorder: Recorder,
+    stop: threading.Event,
+    start: float,
+    duration: float,
+    speedup: float,
+) -> None:
+    """Stop the run if a process dies, or tracking does not start or end in time (wall)."""
+    while not stop.wait(0.2):
+        for name, proc in procs.items():
+            if proc.poll() is not None:
+                recorder.why = f"{name} exited with status {proc.returncode}"
+                stop.set()
+                return
+        elapsed = time.perf_counter() - start
+        if recorder.t0 is None and elapsed > READY_TIMEOUT:
+            recorder.why = f"no tracking within {READY_TIMEOUT:g} s"
+            stop.set()
+        if elapsed > READY_TIMEOUT + 20.0 * duration:  # slower than 0.05x real time
+            recorder.why = "the run did not finish in time"
+            stop.set()
+
+
+def _connect(
+    config: Any, port: int, options: ServiceOptions, proc: subprocess.Popen[bytes], out_dir: Path
+) -> GuidanceService:
+    """The service on ardurover's SERIAL0 once it listens (it waits for this connection)."""
+    deadline = time.monotonic() + CONNECT_TIMEOUT
+    while True:
+        if proc.poll() is not None:
+            raise SitlError(f"ardurover exited with status {proc.returncode} (see "
+                            f"{out_dir / 'ardurover.log'})")  # fmt: skip
+        try:
+            return GuidanceService(
+                config,
+                LinkSettings(f"tcp:127.0.0.1:{port}", system_id=GCS_SYSTEM),
+                options,
+                vehicle="ardupilot",
+            )
+        except LinkError:
+            if time.monotonic() > deadline:
+                raise SitlError(
+                    f"ardurover did not open tcp:127.0.0.1:{port} within {CONNECT_TIMEOUT:g} s"
+                ) from None
+            time.sleep(0.2)
+
+
+def _interp(t: np.ndarray, tt: np.ndarray, values: np.ndarray) -> np.ndarray:
+    return np.interp(t, tt, values)
+
+
+def _outputs(
+    scenario: Scenario,
+    out_dir: Path,
+    service: GuidanceService,
+    recorder: Recorder,
+    wall: float,
+    speedup: float,
+    instance: int,
+) -> tuple[dict[str, Any], list[str]]:
+    """The summary over the truth at the service's ticks, and the estimate's errors."""
+    truth = Timeseries.read_csv(out_dir / "timeseries.csv")
+    est = Timeseries.read_csv(out_dir / "estimate.csv")
+    assert recorder.t0 is not None
+    tv = est["t_vehicle"]  # ArduPilot's clock = the physics' (the JSON timestamps)
+    tt = truth["t"]
+    rows = np.empty((len(est), len(COLUMNS)))
+    rows[:, 0] = est["t"]
+    for i, name in enumerate(COLUMNS[1:], start=1):
+        source = est if name in ("x_d", "y_d", "psi_d") or name.startswith("bhat") else truth
+        rows[:, i] = source[name] if source is est else _interp(tv, tt, np.asarray(source[name]))
+    # psi is continuous in the truth; interpolation across frames keeps it so.
+    at_ticks = Timeseries(rows)
+    at_ticks.write_csv(out_dir / "truth_at_ticks.csv")
+    lo, hi = scenario.steady_window
+    w = (est["t"] >= lo) & (est["t"] <= hi)
+
+    def rms(x: np.ndarray) -> float | None:
+        return float(np.sqrt(np.mean(x[w] ** 2))) if w.any() else None
+
+    ex_c, ey_c = est["x"] - est["x_d"], est["y"] - est["y_d"]
+    ex_e, ey_e = est["x"] - at_ticks["x"], est["y"] - at_ticks["y"]
+    epsi_e = wrap_angle(est["psi"] - at_ticks["psi"])
+    obs = est["t"] >= scenario.observer_after
+    b_eff = {  # the disturbance plus what the frame model gets wrong (applied - asked)
+        a: at_ticks[f"b_{a}"] + at_ticks[f"tau_{a}"] - est[f"tau_{a}"]
+        for a in ("surge", "sway", "yaw")
+    }
+    stats = service.timing.figures()
+    extra: dict[str, Any] = {
+        "mode": "ardupilot-lockstep" if service.options.lockstep else "ardupilot-realtime",
+        "wall_time_s": wall,
+        "speed_x_realtime": float(tv[-1] - tv[0]) / wall if len(tv) > 1 else None,
+        "ardupilot": {
+            "instance": instance,
+            "speedup": speedup,
+            "armed_and_tracking_at_s": recorder.t0,
+            "failsafe_ticks": recorder.failsafe_ticks,
+            "failsafe_events": service.node.failsafe_events,
+            "rc_saturated": getattr(service.codec, "saturated", None),
+            "ekf_origin_offset_m": getattr(service.codec, "offset", None),
+        },
+        "control_error_rms": {  # ArduPilot's estimate against the reference
+            "x_e_m": rms(ex_c), "y_e_m": rms(ey_c), "position_m": rms(np.hypot(ex_c, ey_c)),
+        },
+        "estimation_error_rms": {  # ArduPilot's estimate against the truth
+            "x_m": rms(ex_e), "y_m": rms(ey_e), "position_m": rms(np.hypot(ex_e, ey_e)),
+            "psi_rad": rms(epsi_e), "psi_mean_rad": float(np.mean(epsi_e[w])) if w.any() else None,
+        },
+        "observer_rms_error_vs_b_plus_frame_error": {
+            a: float(np.sqrt(np.mean((est[f"bhat_{a}"][obs] - b_eff[a][obs]) ** 2)))
+            for a in ("surge", "sway", "yaw")
+        },
+        "frame_error_rms": {
+            a: float(np.sqrt(np.mean((at_ticks[f"tau_{a}"] - est[f"tau_{a}"])[obs] ** 2)))
+            for a in ("surge", "sway", "yaw")
+        },
+        "service_timing": stats,
+    }  # fmt: skip
+    s, notes = write_outputs(at_ticks, out_dir, scenario, extra, write_csv=False)
+    notes.insert(0, f"physics truth: {out_dir / 'timeseries.csv'}; the service's view: "
+                    f"{out_dir / 'estimate.csv'}; logs: physics.log, ardurover.log")  # fmt: skip
+    figure = _tracks_figure(at_ticks, est, out_dir)
+    if figure is not None:
+        notes.append(f"wrote {figure}")
+    return s, notes
+
+
+def _tracks_figure(truth: Timeseries, est: Timeseries, out_dir: Path) -> Path | None:
+    """The truth, ArduPilot's estimate and the reference in the x-y plane (y east, x north)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 5))
+    ax.plot(est["y_d"], est["x_d"], "k--", lw=1, label="reference")
+    ax.plot(truth["y"], truth["x"], lw=1, label="truth (physics)")
+    ax.plot(est["y"], est["x"], lw=1, label="ArduPilot's estimate (EKF)")
+    ax.set_xlabel("y east [m]")
+    ax.set_ylabel("x north [m]")
+    ax.set_aspect("equal")
+    ax.legend()
+    ax.set_title("through ArduPilot Rover")
+    path = out_dir / "fig5_ardupilot_tracks.png"
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def add_autopilot_arguments(parser: Any) -> None:
+    """``--autopilot``, ``--ardurover``, ``--speedup`` on the ``sitl`` subcommand."""
+    parser.add_argument(
+        "--autopilot", choices=("sitl", "ardupilot"), default="sitl",
+        help="sitl: our SITL vehicle (default); ardupilot: ArduPilot Rover SITL with the "
+        "scenario's vessel as its physics",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ardurover", type=Path, metavar="PATH",
+        help="(--autopilot ardupilot) the ardurover SITL binary (default: $ARDUROVER, else "
+        f"{DEFAULT_BINARY})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--speedup", type=float, default=DEFAULT_SPEEDUP, metavar="X",
+        help="(--autopilot ardupilot) ArduPilot's --speedup (default %(default)g; 1 with "
+        "--realtime)",
+    )  # fmt: skip
+
+
+def main_ardupilot_sitl(args: Any) -> int:
+    """``plant_sim sitl --autopilot ardupilot``: run, print the summary; the exit status."""
+    from plant_sim.scenario import load_scenario
+    from service.config.arguments import UsageError, output_dir
+    from service.record.timeseries import format_summary
+
+    binary = ardurover_binary(args.ardurover)
+    if binary is None:
+        raise UsageError(
+            "--ardurover: "
+            + build_hint(Path(args.ardurover or os.environ.get("ARDUROVER") or DEFAULT_BINARY))
+        )
+    speedup = 1.0 if args.realtime and args.speedup == DEFAULT_SPEEDUP else args.speedup
+    if not (math.isfinite(speedup) and speedup > 0):
+        raise UsageError(f"--speedup: expected a positive factor, got {speedup:g}")
+    if args.realtime and speedup != 1.0:
+        raise UsageError(f"--speedup {speedup:g}: the wall clock needs 1 (--realtime)")
+    scenario = load_scenario(args.scenario)
+    output_dir(args.out, "--out")
+    mode = "real time" if args.realtime else f"lockstep on ArduPilot's clock, speedup {speedup:g}"
+    print(f"{scenario.name}: ArduPilot Rover SITL + physics + guidance service ({mode})",
+          flush=True)  # fmt: skip
+    try:
+        s, notes = run_ardupilot_sitl(
+            scenario, args.out, binary, speedup=speedup, realtime=args.realtime
+        )
+    except SitlError as exc:
+        print(f"error: sitl: {exc}", file=sys.stderr)
+        return 1
+    print(f"{scenario.duration:g} s through ArduPilot in {s['wall_time_s']:.1f} s "
+          f"({s['speed_x_realtime']:.1f}x real time)")  # fmt: skip
+    print(format_summary(s))
+    c, e = s["control_error_rms"], s["estimation_error_rms"]
+    print(f"steady RMS: control (estimate - reference) {_mm(c['position_m'])}, estimation "
+          f"(estimate - truth) {_mm(e['position_m'])}, heading bias "
+          f"{_deg(e['psi_mean_rad'])}")  # fmt: skip
+    for line in notes:
+        print(line)
+    return 0
+
+
+def _mm(x: float | None) -> str:
+    return "n/a" if x is None else f"{1e3 * x:.1f} mm"
+
+
+def _deg(x: float | None) -> str:
+    return "n/a" if x is None else f"{math.degrees(x):+.2f} deg"
