@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
-import socket
 import subprocess
 import threading
 import time
@@ -28,38 +26,13 @@ from plant_sim.ardupilot.server import PhysicsServer
 from plant_sim.disturbance import NoDisturbance
 from plant_sim.scenario import Scenario
 from service.core.thrusters import Efforts, force_from_pwm, mix, rc_override_for_efforts
+from tests.ardupilot_helpers import ardurover_binary, free_instance
 from tests.conftest import ROOT
 
-DEFAULT_BINARY = Path.home() / ".cache/ardupilot-sitl/ardupilot/build/sitl/bin/ardurover"
 PARM = ROOT / "deploy" / "ardupilot" / "cybership2-omni.parm"
 MAVLINK_PORT = 5760  # [tcp] SERIAL0 of instance 0; instance N adds 10 N
 TWIN_RATE = 800  # [Hz] SIM_RATE_HZ of the parameter file
 SPEEDUP = 10  # the facts file's measured speed with a Python physics at 400 Hz
-
-
-def ardurover_binary() -> Path:
-    """The ``ardurover`` to test, or skip saying how to build one."""
-    path = Path(os.environ.get("ARDUROVER", DEFAULT_BINARY)).expanduser()
-    if not path.is_file():
-        pytest.skip(
-            f"no ardurover at {path} (set ARDUROVER, or build it with "
-            "../shared/ardupilot/build-rover-sitl.sh MIRRORS)"
-        )
-    return path
-
-
-def free_instance() -> int:
-    """An ``-I`` instance whose MAVLink TCP and JSON UDP ports are both free."""
-    for instance in range(3, 40):
-        try:
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as tcp:
-                tcp.bind(("127.0.0.1", MAVLINK_PORT + 10 * instance))
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
-                udp.bind(("127.0.0.1", json_port(instance)))
-        except OSError:
-            continue
-        return instance
-    pytest.skip("no free ArduPilot instance ports (5790-6150, 9032-9392)")
 
 
 @dataclass

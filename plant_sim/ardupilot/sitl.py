@@ -180,7 +180,10 @@ def run_ardupilot_sitl(
         raise SitlError("no free ArduPilot instance ports (-I 3..39)")
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="ardurover-"))
-    (work / "run.parm").write_text(extra_parameters(speedup))
+    # One file: the parameter file with this run's additions at the end. A third --defaults
+    # file loses parameters of the second (measured: MAV1_POSITION back to 1 Hz).
+    run_parm = work / PARM.name
+    run_parm.write_text(PARM.read_text() + "#\n# This run:\n" + extra_parameters(speedup))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     logs = {n: (out_dir / f"{n}.log").open("wb") for n in ("physics", "ardurover")}
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -198,7 +201,7 @@ def run_ardupilot_sitl(
         procs["ardurover"] = subprocess.Popen(
             [str(binary), "--model", "JSON:127.0.0.1", "--speedup", f"{speedup:g}",
              f"-I{instance}", "--wipe", "--home", f"{lat:.7f},{lon:.7f},0,0",
-             "--defaults", f"{defaults},{PARM},{work / 'run.parm'}"],
+             "--defaults", f"{defaults},{run_parm}"],
             cwd=work, stdout=logs["ardurover"], stderr=subprocess.STDOUT,
         )  # fmt: skip
         port = MAVLINK_PORT + 10 * instance
@@ -219,9 +222,17 @@ def run_ardupilot_sitl(
             target=_watch, args=(procs, recorder, stop, start, duration, speedup), daemon=True
         )
         watchdog.start()
+
+        def interrupted(signum: int, frame: object) -> None:
+            recorder.why = f"interrupted by signal {signum}"
+            stop.set()
+
+        handlers = {sig: signal.signal(sig, interrupted) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             service.run(stop)
         finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
             writer.close()
             service.close()
         if recorder.t0 is None:

@@ -1,0 +1,43 @@
+"""The whole loop through ArduPilot Rover SITL: the paper's ellipse, tracked against the truth.
+
+Runs when an ``ardurover`` binary is found (``ARDUROVER``, else the build script's default
+place); otherwise it skips saying how to build one. The run is shortened to 150 s of the
+scenario (about a minute of wall time plus ArduPilot's 40 s of EKF start-up at its speed here);
+the bounds are for the converged part, after 100 s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant_sim.ardupilot.sitl import run_ardupilot_sitl
+from plant_sim.scenario import Scenario
+from service.record.timeseries import Timeseries
+from tests.ardupilot_helpers import ardurover_binary
+
+DURATION = 150.0  # [s] of the scenario
+CONVERGED = 100.0  # [s] after which the bounds hold
+SPEEDUP = 10.0
+
+
+@pytest.mark.slow
+def test_the_paper_ellipse_through_ardupilot_tracks_against_the_truth(
+    paper: Scenario, tmp_path: Path
+) -> None:
+    binary = ardurover_binary()
+    s, _ = run_ardupilot_sitl(paper, tmp_path, binary, speedup=SPEEDUP, duration=DURATION)
+    truth = Timeseries.read_csv(tmp_path / "truth_at_ticks.csv")
+    est = Timeseries.read_csv(tmp_path / "estimate.csv")
+    late = truth["t"] >= CONVERGED
+    assert truth["t"][-1] >= DURATION - 0.1
+    # Tracking against the truth: within the EKF's error (a few cm) and the observer's lag.
+    truth_error = np.hypot(truth["x"] - truth["x_d"], truth["y"] - truth["y_d"])[late]
+    assert np.sqrt(np.mean(truth_error**2)) < 0.10, s
+    assert truth_error.max() < 0.25, s
+    # The estimate the service tracks with is the EKF's, a few cm from the truth.
+    est_error = np.hypot(est["x"] - truth["x"], est["y"] - truth["y"])[late]
+    assert np.sqrt(np.mean(est_error**2)) < 0.10, s
+    assert s["ardupilot"]["failsafe_events"] == 0
