@@ -45,16 +45,16 @@ from typing import Any
 import numpy as np
 
 from plant_sim import session as vs
+from plant_sim.codec import AUTOPILOT_COMPONENT, SitlVehicleLink
 from plant_sim.scenario import Scenario
 from plant_sim.session import LOCKSTEP_RESEND, VehicleSession
 from plant_sim.truth import SimTruthPublisher
 from plant_sim.vehicle import SimulatedVessel
-from protocol import mapping
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
 from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule, format_address
-from protocol.signing import enable_signing, rejection_of, signature_counts
+from protocol.signing import enable_signing, signature_counts
 from protocol.tlog import TlogWriter
-from protocol.types import GeodeticOrigin, MessageRejected
+from protocol.types import GeodeticOrigin
 from service.record.timeseries import (
     DISTURBANCE_COLUMNS,
     STATE_COLUMNS,
@@ -65,7 +65,6 @@ from service.telemetry.session import SessionSettings
 
 __all__ = ["AUTOPILOT_COMPONENT", "LOCKSTEP_RESEND", "ServeSettings", "VehicleServer"]
 
-AUTOPILOT_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1
 RECEIVE_SLICE = 0.005  # [s] wall time spent receiving before the loop goes on
 MAX_WAIT = 0.05  # [s] longest single wait, so a stop request is seen promptly
 NO_FD_POLL = 0.01  # [s] polling interval on a link without a file descriptor
@@ -134,6 +133,8 @@ class VehicleServer:
         self.peer = peer_binding(self.link)  # None on serial and tcp links
         if settings.signing_key is not None:
             enable_signing(self.link, settings.signing_key)
+        self.codec = SitlVehicleLink(self.link.mav, self.sysid, self.origin, self.session.reports)
+        self.codec.signature_rejections = self.signature_rejections
         self._send_errors = 0
 
     def _on_row(self, row: Sequence[float]) -> None:
@@ -219,96 +220,10 @@ class VehicleServer:
 
     # Decoding and encoding ------------------------------------------------------------------
 
-    def decode(self, msg: Any) -> vs.Event | None:
-        """The session's event for one received message (None: nothing for it)."""
-        kind = msg.get_type()
-        if kind == "GUIDANCE_FORCE_SETPOINT":
-            if msg.get_srcSystem() != self.sysid:
-                # Guidance runs on board, as a component of this system (without signing a
-                # forger cannot be told apart, but another system is refused outright).
-                return vs.Rejected(
-                    "setpoint rejected: source",
-                    f"from system {msg.get_srcSystem()}, expected this vehicle's own system "
-                    f"{self.sysid}",
-                    setpoint=True,
-                )
-            try:
-                sp = mapping.decode_force_setpoint(
-                    msg, own_system=self.sysid, own_component=AUTOPILOT_COMPONENT
-                )
-            except MessageRejected as exc:
-                return vs.Rejected(f"setpoint rejected: {exc.field}", str(exc), setpoint=True)
-            return vs.SetpointReceived(sp)
-        if kind == "HEARTBEAT":
-            return vs.PeerHeartbeat(msg.get_srcSystem())
-        if kind == "COMMAND_LONG":
-            if msg.target_system != self.sysid or msg.target_component not in (
-                0,
-                AUTOPILOT_COMPONENT,
-            ):
-                return None
-            reply_to = (msg.get_srcSystem(), msg.get_srcComponent())
-            return vs.CommandReceived(msg.command, msg.param1, msg.param2, reply_to)
-        if kind == "TIMESYNC":
-            return vs.TimesyncRequest(msg.ts1) if msg.tc1 == 0 else None
-        if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # corrupt, or not our dialect
-            rejected = rejection_of(msg)
-            if rejected is None:
-                return vs.Rejected("message rejected", kind)
-            sysid, compid = rejected.source
-            return vs.Rejected(
-                f"signing rejected {rejected.kind.value}",
-                rejected.detail,
-                announce=f"signing rejected {rejected.kind.value} from {sysid}/{compid}",
-            )
-        return None
-
-    def encode(self, out: vs.Output) -> Sequence[Any]:
-        """The messages for one of the session's outputs."""
-        mav = self.link.mav
-        try:
-            if isinstance(out, vs.SendState):
-                return (mapping.encode_odometry(mav, out.state),)
-            if isinstance(out, vs.SendGcs):
-                return self._gcs(out)
-        except MessageRejected as exc:  # e.g. a diverging loop: keep running, the peer fails safe
-            self.session.reports.add(f"state not sent ({exc.field})", exc)
-            return ()
-        if isinstance(out, vs.SendHeartbeat):
-            base = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
-            if out.armed:
-                base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
-            status = dialect.MAV_STATE_ACTIVE if out.armed else dialect.MAV_STATE_STANDBY
-            return (
-                mav.heartbeat_encode(
-                    dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, base, 0, status
-                ),
-            )
-        if isinstance(out, vs.SendAck):
-            return (mav.command_ack_encode(out.command, out.result, 0, 0, *out.reply_to),)
-        if isinstance(out, vs.SendTimesync):
-            return (mav.timesync_encode(out.tc1, out.ts1),)
-        if isinstance(out, vs.SendText):
-            return (mav.statustext_encode(out.severity, out.text.encode("ascii", "replace")),)
-        raise TypeError(f"no encoding for {type(out).__name__}")
-
-    def _gcs(self, out: vs.SendGcs) -> Sequence[Any]:
-        mav, st = self.link.mav, out.state
-        sensors = 0
-        return (
-            mapping.encode_attitude(mav, st),
-            mapping.encode_local_position_ned(mav, st),
-            mapping.encode_global_position_int(mav, st, self.origin),
-            mav.sys_status_encode(
-                sensors, sensors, sensors, 0, 0, -1, -1, 0,
-                min(65535, out.rejected), min(65535, self.signature_rejections()), 0, 0, 0,
-            ),
-        )  # fmt: skip
-
     def handle(self, msg: Any, now: float) -> bool:
         """Decode one message and hand it to the session at wall ``now``; True if it made the
         lockstep vehicle step (a setpoint accepted for the current state)."""
-        event = self.decode(msg)
+        event = self.codec.decode(msg)
         if event is None:
             return False
         before = self.session.ticks
@@ -328,7 +243,7 @@ class VehicleServer:
         session.start(time.monotonic())
 
         def handle(msg: Any) -> None:
-            event = self.decode(msg)
+            event = self.codec.decode(msg)
             if event is not None:
                 session.receive(event, time.monotonic())
                 self._send_all(session.poll(time.monotonic()))  # a lockstep state at once
@@ -346,7 +261,7 @@ class VehicleServer:
 
     def _send_all(self, outputs: list[vs.Output]) -> None:
         for out in outputs:
-            for msg in self.encode(out):
+            for msg in self.codec.encode(out):
                 self.send(msg)
 
     def figures(self) -> dict[str, Any]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from protocol.mavlink import LinkError
 from protocol.signing import SigningKeyError, load_key
-from service import reporting, runtime
+from service import app, reporting, runtime
 from service.config.arguments import (
     ArgumentParser,
     UsageError,
@@ -169,7 +169,7 @@ def _main(argv: Sequence[str] | None) -> int:
         telemetry = SessionSettings.from_args(args)
         build_config(telemetry)  # a bad --zenoh-config fails here, in one line
     try:
-        return runtime.main(
+        return app.main(
             config,
             link,
             options,

@@ -24,8 +24,6 @@ rejected, socket errors on send and receive are counted per kind and reported on
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import json
 import logging
 import math
 import select
@@ -33,14 +31,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
 from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule
-from protocol.signing import enable_signing, signature_counts
+from protocol.signing import enable_signing
 from protocol.types import GuidanceStatus, MessageRejected
-from service.config.arguments import stop_on_signals
 from service.config.guidance import GuidanceConfig
 from service.node import TickOutput
 from service.session import (
@@ -54,8 +50,7 @@ from service.session import (
     Status,
     Ticked,
 )
-from service.telemetry.session import SessionSettings
-from service.timing import MS_PER_S, TickTiming, TimingLog
+from service.timing import TickTiming, TimingLog
 from service.vehicles import profile
 
 __all__ = [
@@ -72,7 +67,6 @@ __all__ = [
     "TickHook",
     "TickTiming",
     "TimingLog",
-    "main",
 ]
 
 DEFAULT_TARGET_SYSTEM = 1  # [-] the vehicle's MAVLink system id
@@ -360,128 +354,5 @@ class GuidanceService:
                         self._reports.add(f"status hook {_name(status_hook)} failed", repr(exc))
 
 
-def _finite_or_none(value: Any) -> Any:
-    """``value``, or None for a NaN or infinite float (JSON has no NaN)."""
-    return None if isinstance(value, float) and not math.isfinite(value) else value
-
-
 def _name(hook: object) -> str:
     return str(getattr(hook, "__qualname__", None) or repr(hook))
-
-
-def main(
-    config: GuidanceConfig,
-    link: LinkSettings,
-    options: ServiceOptions | None = None,
-    *,
-    stop: threading.Event | None = None,
-    duration: float | None = None,
-    stats_path: Path | None = None,
-    telemetry: SessionSettings | None = None,
-    telemetry_decimation: int = 1,
-    config_path: Path | None = None,
-    vehicle: str = "sitl",
-    ready: Callable[[], None] | None = None,
-) -> int:
-    """Serve ``config`` on ``link`` until SIGINT/SIGTERM, ``stop`` or ``duration`` [s].
-
-    ``ready`` is called once the link is open (a supervisor's readiness channel). With
-    ``stats_path``, the loop's timing figures and counters are written there as JSON when the
-    service stops. With ``telemetry``, ticks and status are published on zenoh under
-    ``vessel/<target system>/guidance/`` from a background thread (see
-    :mod:`service.telemetry.publisher`); zenoh problems are reported once and never stop control.
-
-    Returns
-    -------
-    int
-        0 (a clean stop, after one failsafe setpoint).
-
-    Raises
-    ------
-    protocol.mavlink.LinkError
-        If the link cannot be opened.
-    """
-    options = options if options is not None else ServiceOptions()
-    stop = stop if stop is not None else threading.Event()
-    service = GuidanceService(config, link, options, vehicle=vehicle)
-    mode = "lockstep" if options.lockstep else f"{config.rate:g} Hz"
-    log.info(
-        "%s on %s as %d/%d; waiting for vehicle %d/%d (%s)",
-        mode, link.connection, link.own_system, link.component_id,
-        link.target_system, link.target_component, service.codec.traits.name,
-    )  # fmt: skip
-    if ready is not None:
-        ready()
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(service)
-        stack.enter_context(stop_on_signals(stop))
-        if telemetry is not None:
-            from service.telemetry.publisher import TelemetryPublisher
-
-            publisher = TelemetryPublisher(
-                link.target_system,
-                settings=telemetry,
-                config=_reported_config(config, link, options, config_path),
-                decimation=telemetry_decimation,
-                on_problem=log.warning,
-            )
-            stack.enter_context(publisher)
-            service.on_tick.append(publisher.tick_hook)
-            service.on_status.append(publisher.status_hook)
-            log.info("telemetry on zenoh (%s)", telemetry.describe())
-        service.run(stop, duration)
-    log.info(
-        "stopped (failsafe setpoint sent); %s; overruns %d; rejected %d",
-        service.timing.summary(), service.node.overruns, service.node.rejected,
-    )  # fmt: skip
-    if stats_path is not None:
-        node = service.node
-        figures = {
-            **service.timing.figures(),
-            "overruns": node.overruns,
-            "rejected": node.rejected,
-            "rejected_signature": node.rejected_signature,
-            "signing": signature_counts(service.link),
-            "peer": None if service.peer is None else service.peer.figures(),
-            "timesync": {
-                k: _finite_or_none(v)
-                for k, v in dataclasses.asdict(service.clock.figures()).items()
-            },
-            "phase_error_ms": _finite_or_none(service.phase.error * MS_PER_S),
-            "failsafe_events": node.failsafe_events,
-            "setpoints": node.seq,
-            "resends": service.resends,
-            "errors": dict(service.errors),
-        }
-        stats_path.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
-    return 0
-
-
-def _reported_config(
-    config: GuidanceConfig, link: LinkSettings, options: ServiceOptions, path: Path | None
-) -> dict[str, Any]:
-    """What the ``config`` queryable answers: the guidance settings as running."""
-    return {
-        "config_file": None if path is None else str(path),
-        "guidance": config.raw,
-        "nominal_model": config.nominal.name,
-        "rate_hz": config.rate,
-        "rate_limits_hz": {
-            "zoh": config.rate_limits.zoh,
-            "one_sample_delay": config.rate_limits.one_sample_delay,
-        },
-        "mavlink": {
-            "connection": link.connection,
-            "target_system": link.target_system,
-            "target_component": link.target_component,
-            "system_id": link.own_system,
-            "component_id": link.component_id,
-            "signed": link.signing_key is not None,
-        },
-        "options": {
-            "arm": options.arm,
-            "lockstep": options.lockstep,
-            "state_timeout_ticks": options.state_timeout_ticks,
-            "status_rate_hz": options.status_rate,
-        },
-    }

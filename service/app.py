@@ -1,0 +1,148 @@
+"""The guidance service as a program: the link, the loop, zenoh telemetry, signals and the
+figures written on stop, put together (the composition root; ``python -m service`` parses its
+flags into this)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from protocol.signing import signature_counts
+from service.config.arguments import stop_on_signals
+from service.config.guidance import GuidanceConfig
+from service.runtime import GuidanceService, LinkSettings
+from service.session import ServiceOptions
+from service.telemetry.session import SessionSettings
+from service.timing import MS_PER_S
+
+log = logging.getLogger("guidance")
+
+
+def _finite_or_none(value: Any) -> Any:
+    """``value``, or None for a NaN or infinite float (JSON has no NaN)."""
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def main(
+    config: GuidanceConfig,
+    link: LinkSettings,
+    options: ServiceOptions | None = None,
+    *,
+    stop: threading.Event | None = None,
+    duration: float | None = None,
+    stats_path: Path | None = None,
+    telemetry: SessionSettings | None = None,
+    telemetry_decimation: int = 1,
+    config_path: Path | None = None,
+    vehicle: str = "sitl",
+    ready: Callable[[], None] | None = None,
+) -> int:
+    """Serve ``config`` on ``link`` until SIGINT/SIGTERM, ``stop`` or ``duration`` [s].
+
+    ``ready`` is called once the link is open (a supervisor's readiness channel). With
+    ``stats_path``, the loop's timing figures and counters are written there as JSON when the
+    service stops. With ``telemetry``, ticks and status are published on zenoh under
+    ``vessel/<target system>/guidance/`` from a background thread (see
+    :mod:`service.telemetry.publisher`); zenoh problems are reported once and never stop control.
+
+    Returns
+    -------
+    int
+        0 (a clean stop, after one failsafe setpoint).
+
+    Raises
+    ------
+    protocol.mavlink.LinkError
+        If the link cannot be opened.
+    """
+    options = options if options is not None else ServiceOptions()
+    stop = stop if stop is not None else threading.Event()
+    service = GuidanceService(config, link, options, vehicle=vehicle)
+    mode = "lockstep" if options.lockstep else f"{config.rate:g} Hz"
+    log.info(
+        "%s on %s as %d/%d; waiting for vehicle %d/%d (%s)",
+        mode, link.connection, link.own_system, link.component_id,
+        link.target_system, link.target_component, service.codec.traits.name,
+    )  # fmt: skip
+    if ready is not None:
+        ready()
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(service)
+        stack.enter_context(stop_on_signals(stop))
+        if telemetry is not None:
+            from service.telemetry.publisher import TelemetryPublisher
+
+            publisher = TelemetryPublisher(
+                link.target_system,
+                settings=telemetry,
+                config=_reported_config(config, link, options, config_path),
+                decimation=telemetry_decimation,
+                on_problem=log.warning,
+            )
+            stack.enter_context(publisher)
+            service.on_tick.append(publisher.tick_hook)
+            service.on_status.append(publisher.status_hook)
+            log.info("telemetry on zenoh (%s)", telemetry.describe())
+        service.run(stop, duration)
+    log.info(
+        "stopped (failsafe setpoint sent); %s; overruns %d; rejected %d",
+        service.timing.summary(), service.node.overruns, service.node.rejected,
+    )  # fmt: skip
+    if stats_path is not None:
+        node = service.node
+        figures = {
+            **service.timing.figures(),
+            "overruns": node.overruns,
+            "rejected": node.rejected,
+            "rejected_signature": node.rejected_signature,
+            "signing": signature_counts(service.link),
+            "peer": None if service.peer is None else service.peer.figures(),
+            "timesync": {
+                k: _finite_or_none(v)
+                for k, v in dataclasses.asdict(service.clock.figures()).items()
+            },
+            "phase_error_ms": _finite_or_none(service.phase.error * MS_PER_S),
+            "failsafe_events": node.failsafe_events,
+            "setpoints": node.seq,
+            "resends": service.resends,
+            "errors": dict(service.errors),
+        }
+        stats_path.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+def _reported_config(
+    config: GuidanceConfig, link: LinkSettings, options: ServiceOptions, path: Path | None
+) -> dict[str, Any]:
+    """What the ``config`` queryable answers: the guidance settings as running."""
+    return {
+        "config_file": None if path is None else str(path),
+        "guidance": config.raw,
+        "nominal_model": config.nominal.name,
+        "rate_hz": config.rate,
+        "rate_limits_hz": {
+            "zoh": config.rate_limits.zoh,
+            "one_sample_delay": config.rate_limits.one_sample_delay,
+        },
+        "mavlink": {
+            "connection": link.connection,
+            "target_system": link.target_system,
+            "target_component": link.target_component,
+            "system_id": link.own_system,
+            "component_id": link.component_id,
+            "signed": link.signing_key is not None,
+        },
+        "options": {
+            "arm": options.arm,
+            "lockstep": options.lockstep,
+            "state_timeout_ticks": options.state_timeout_ticks,
+            "status_rate_hz": options.status_rate,
+        },
+    }
