@@ -3,8 +3,12 @@
 Prints:
 
 * the loopback UDP round trip of this machine (two processes, plain sockets), the baseline;
-* the paper's 400 s scenario in lockstep over MAVLink: wall time and speed-up over real time
-  (target >= 40x), end to end (process start to outputs) and of the loop alone;
+* the paper's 400 s scenario in process (no MAVLink), the floor the lockstep SITL is measured
+  against;
+* the same in lockstep over MAVLink: wall time and speed-up over real time, end to end
+  (process start to outputs; target >= 50x) and of the loop alone, and the cost per tick of
+  both processes together (target <= 120 us, telemetry on as the SITL runs it), beside the
+  in-process cost per tick and the loopback round trip;
 * 60 s in real time at the default rate: tick jitter p50/p99/max, overruns, age of the state
   at use p50/p99, and the setpoint round trip p50/p99 (ODOMETRY sent by the vehicle to the
   setpoint computed from it received back), beside the baseline.
@@ -28,6 +32,7 @@ import numpy as np
 import yaml
 
 from plant_sim.scenario import load_scenario
+from plant_sim.simulate import simulate
 from plant_sim.sitl import run_sitl, telemetry_args
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,15 +114,27 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
+        in_process = load_scenario(_scenario_copy(tmp, lock_s))
+        t0 = time.perf_counter()
+        simulate(in_process)
+        wall_in = time.perf_counter() - t0
+        ticks_in = round(lock_s * in_process.guidance.rate)
+        print(f"\nin process, paper scenario {lock_s:g} s at 100 Hz (no MAVLink): "
+              f"{wall_in:.2f} s = {lock_s / wall_in:.0f}x real time, "
+              f"{wall_in / ticks_in * 1e6:.0f} us per tick")  # fmt: skip
+
         summary, svc, veh, wall = _run(_scenario_copy(tmp, lock_s), tmp / "lockstep", False)
         loop = veh["loop_wall_s"]
+        per_tick = loop / veh["ticks"] * 1e6  # [us]
         print(f"\nlockstep, paper scenario {lock_s:g} s at 100 Hz over MAVLink/UDP:")
         print(f"  end to end (start, arm, run, stop, outputs): {wall:.2f} s = "
-              f"{lock_s / wall:.1f}x real time")  # fmt: skip
+              f"{lock_s / wall:.1f}x real time  (target >= 50x: "
+              f"{'PASS' if lock_s / wall >= 50 else 'MISS'})")  # fmt: skip
         print(f"  loop (first setpoint to last):             {loop:.2f} s = "
-              f"{lock_s / loop:.1f}x real time  (target >= 40x: "
-              f"{'PASS' if lock_s / loop >= 40 else 'MISS'})")  # fmt: skip
-        print(f"  per tick {loop / veh['ticks'] * 1e6:.0f} us; "
+              f"{lock_s / loop:.1f}x real time")  # fmt: skip
+        print(f"  per tick {per_tick:.0f} us (target <= 120 us: "
+              f"{'PASS' if per_tick <= 120 else 'MISS'}; in process "
+              f"{wall_in / ticks_in * 1e6:.0f} us, loopback round trip {b50 * 1e3:.0f} us); "
               f"setpoints {veh['setpoints_accepted']}, stale {veh['setpoints_stale']}; "
               f"settled below 5 cm at "
               f"{summary['settling_time_5cm_s']} s")  # fmt: skip
