@@ -126,16 +126,18 @@ class Recorder:
             if self.t0 is not None:
                 self.failsafe_ticks += 1
             return
+        # ArduPilot's clock is the state's (time_boot_ms): the node clock only in lockstep.
+        t = st.time_s
         if self.t0 is None:
-            self.t0 = now
+            self.t0 = t
             self.on_start()
         nan3 = (math.nan,) * 3
         self.writer.write_row(
             (out.reference_time, st.x, st.y, st.psi, st.u, st.v, st.r, *ref.pos,
-             sp.surge, sp.sway, sp.yaw, *nan3, *step.b_hat, now)
+             sp.surge, sp.sway, sp.yaw, *nan3, *step.b_hat, t)
         )  # fmt: skip
         self.rows += 1
-        if now - self.t0 >= self.duration:
+        if t - self.t0 >= self.duration:
             self.stop.set()
 
 
