@@ -1,9 +1,11 @@
 """The whole loop through ArduPilot Rover SITL: the paper's ellipse, tracked against the truth.
 
 Runs when an ``ardurover`` binary is found (``ARDUROVER``, else the build script's default
-place); otherwise it skips saying how to build one. The run is shortened to 150 s of the
-scenario (about a minute of wall time plus ArduPilot's 40 s of EKF start-up at its speed here);
-the bounds are for the converged part, after 100 s.
+place); otherwise it skips saying how to build one. It runs on the wall clock (speedup 1, the
+service's delay prediction on): in lockstep with a speedup ArduPilot's clock runs on while the
+service computes and the paper's yaw gain rings (README, "ArduPilot Rover"). The run is
+shortened to 120 s of the scenario (about 2.5 minutes with ArduPilot's 24 s to arm); the bounds
+are for the converged part, after 80 s.
 """
 
 from __future__ import annotations
@@ -18,9 +20,8 @@ from plant_sim.scenario import Scenario
 from service.record.timeseries import Timeseries
 from tests.ardupilot_helpers import ardurover_binary
 
-DURATION = 150.0  # [s] of the scenario
-CONVERGED = 100.0  # [s] after which the bounds hold
-SPEEDUP = 10.0
+DURATION = 120.0  # [s] of the scenario
+CONVERGED = 80.0  # [s] after which the bounds hold
 
 
 @pytest.mark.slow
@@ -28,11 +29,13 @@ def test_the_paper_ellipse_through_ardupilot_tracks_against_the_truth(
     paper: Scenario, tmp_path: Path
 ) -> None:
     binary = ardurover_binary()
-    s, _ = run_ardupilot_sitl(paper, tmp_path, binary, speedup=SPEEDUP, duration=DURATION)
+    s, _ = run_ardupilot_sitl(
+        paper, tmp_path, binary, speedup=1.0, realtime=True, duration=DURATION
+    )
     truth = Timeseries.read_csv(tmp_path / "truth_at_ticks.csv")
     est = Timeseries.read_csv(tmp_path / "estimate.csv")
     late = truth["t"] >= CONVERGED
-    assert truth["t"][-1] >= DURATION - 0.1
+    assert truth["t"][-1] >= DURATION - 0.5
     # Tracking against the truth: within the EKF's error (a few cm) and the observer's lag.
     truth_error = np.hypot(truth["x"] - truth["x_d"], truth["y"] - truth["y_d"])[late]
     assert np.sqrt(np.mean(truth_error**2)) < 0.10, s
