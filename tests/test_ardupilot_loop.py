@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant_sim.ardupilot.sitl import run_ardupilot_sitl
+from plant_sim.ardupilot.cli import SIGNAL, _start_disturbance, build_physics
+from plant_sim.ardupilot.sitl import extra_parameters, run_ardupilot_sitl
 from plant_sim.scenario import Scenario
 from service.record.timeseries import Timeseries
 from tests.ardupilot_helpers import ardurover_binary
@@ -44,3 +45,18 @@ def test_the_paper_ellipse_through_ardupilot_tracks_against_the_truth(
     est_error = np.hypot(est["x"] - truth["x"], est["y"] - truth["y"])[late]
     assert np.sqrt(np.mean(est_error**2)) < 0.10, s
     assert s["ardupilot"]["failsafe_events"] == 0
+
+
+def test_the_gcs_failsafe_timeout_scales_with_the_speedup() -> None:
+    assert extra_parameters(1.0) == "FS_GCS_TIMEOUT 5\n"  # ArduPilot's default kept
+    assert extra_parameters(10.0) == "FS_GCS_TIMEOUT 30\n"  # 1 Hz wall heartbeat = 10 s apart
+
+
+def test_the_disturbance_starts_at_the_signal(paper: Scenario) -> None:
+    physics = build_physics(paper, disturbance_start=SIGNAL)
+    assert physics.disturbance(5.0) == (0.0, 0.0, 0.0)
+    physics.t = 30.0
+    _start_disturbance(physics)
+    _start_disturbance(physics)  # a second signal changes nothing
+    physics.t = 40.0
+    assert physics.disturbance(30.0) == pytest.approx(paper.disturbance()(0.0))
