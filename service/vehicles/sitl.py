@@ -10,7 +10,6 @@ from typing import Any
 from protocol.mapping import decode_odometry, encode_force_setpoint
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, MessageRejected
-from service.core.thrusters import ThrusterFrame
 from service.session import Actuate, Event, Ignored, StateReceived, VehicleTraits
 from service.vehicles.codec import NO_EVENTS, VehicleCodec
 
@@ -28,18 +27,9 @@ class SitlVehicleCodec(VehicleCodec):
 
     traits = SITL_TRAITS
 
-    def __init__(
-        self,
-        mav: Any,
-        target: tuple[int, int],
-        own: tuple[int, int],
-        *,
-        frame: ThrusterFrame | None = None,
-        origin: tuple[float, float] | None = None,
-    ) -> None:
-        super().__init__(mav, target, own, frame=frame, origin=origin)
-        self._last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint
-        self.unsendable = 0  # setpoints replaced by a failsafe because they could not be sent
+    # Instance state, set on first use (the base class's constructor is this codec's):
+    _last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint
+    unsendable = 0  # setpoints replaced by a failsafe because they could not be sent
 
     def decode_state(self, msg: Any, kind: str) -> Sequence[Event]:
         if kind == "ODOMETRY":
