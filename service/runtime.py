@@ -187,11 +187,16 @@ class GuidanceService:
         target = (link.target_system, link.target_component)
         codec_class = profile(vehicle)
         own = (link.own_system, link.component_id)
-        self.codec = codec_class(
-            self.link.mav, target, own, frame=config.frame, origin=config.origin
-        )
         self.session = GuidanceSession(
-            config, options, self.codec.traits, target=target, logger=log
+            config, options, codec_class.traits, target=target, logger=log
+        )
+        self.codec = codec_class(
+            self.link.mav,
+            target,
+            own,
+            frame=config.frame,
+            origin=config.origin,
+            reports=self.session.reports,
         )
         if self.peer is not None:
             self.session.peer_info = self._peer_info

@@ -47,6 +47,7 @@ from typing import Any
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, VesselState, wrap_angle
 from service.core.thrusters import ThrusterFrame, rc_override_for_force
+from service.reporting import Reports
 from service.session import Actuate, Event, Heartbeat, Output, StateReceived, VehicleTraits
 from service.vehicles.codec import NO_EVENTS, VehicleCodec
 
@@ -71,6 +72,8 @@ ARDUPILOT_TRAITS = VehicleTraits(
     mode=ROVER_MANUAL,
     mode_name="MANUAL",
 )
+
+SATURATED = "force beyond the frame"  # the report's kind
 
 
 class ArduPilotRoverCodec(VehicleCodec):
@@ -104,8 +107,9 @@ class ArduPilotRoverCodec(VehicleCodec):
         *,
         frame: ThrusterFrame | None = None,
         origin: tuple[float, float] | None = None,
+        reports: Reports | None = None,
     ) -> None:
-        super().__init__(mav, target, own, frame=frame, origin=origin)
+        super().__init__(mav, target, own, frame=frame, origin=origin, reports=reports)
         if frame is None:
             raise ValueError(
                 "vehicle profile ardupilot: the vessel file has no frame: section (thrusters, "
@@ -122,8 +126,12 @@ class ArduPilotRoverCodec(VehicleCodec):
             )
         self._position: Any = None  # the latest LOCAL_POSITION_NED not yet paired
         self._attitude: Any = None  # the latest ATTITUDE not yet paired
-        self.saturated = 0  # setpoints beyond the frame (scaled down)
         self.last_override: Any = None  # the latest RcOverride (force as the boat gets it)
+
+    @property
+    def saturated(self) -> int:
+        """Setpoints beyond the frame, scaled down so far."""
+        return self.reports.counts.get(SATURATED, 0)
 
     def decode_state(self, msg: Any, kind: str) -> Sequence[Event]:
         if kind == "GPS_GLOBAL_ORIGIN":
@@ -181,13 +189,12 @@ class ArduPilotRoverCodec(VehicleCodec):
             rc = rc_override_for_force(self.frame, (sp.surge, sp.sway, sp.yaw))
             self.last_override = rc
             if rc.saturated:
-                self.saturated += 1
-                if self.saturated == 1:
-                    log.warning(
-                        "force beyond the frame (%.2f N, %.2f N, %.2f N m), scaled down to "
-                        "%.2f N, %.2f N, %.2f N m (reported once; further ones are counted)",
-                        sp.surge, sp.sway, sp.yaw, *rc.force,
-                    )  # fmt: skip
+                asked, got = (sp.surge, sp.sway, sp.yaw), rc.force
+                self.reports.add(
+                    SATURATED,
+                    "({:.2f} N, {:.2f} N, {:.2f} N m) scaled down to ({:.2f} N, {:.2f} N, "
+                    "{:.2f} N m)".format(*asked, *got),
+                )
             steering, throttle, lateral = rc.steering_us, rc.throttle_us, rc.lateral_us
         i = RC_IGNORE
         return (

@@ -7,6 +7,7 @@ returns events, ``encode`` takes an output and returns messages.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,6 +16,7 @@ from protocol.mavlink import dialect
 from protocol.signing import rejection_of
 from protocol.types import MessageRejected
 from service.core.thrusters import ThrusterFrame
+from service.reporting import Reports
 from service.session import (
     Actuate,
     Announce,
@@ -60,6 +62,8 @@ class VehicleCodec:
     origin : (float, float), optional
         [deg] latitude, longitude of the reference frame's origin, for profiles whose local
         frame starts elsewhere (unused by ours).
+    reports : Reports, optional
+        Where the codec counts what it could not encode as asked (the session's `Reports`).
 
     Subclasses set `traits` and implement `decode_state` (messages that carry the state) and
     `encode_actuate` (a setpoint on the wire).
@@ -75,10 +79,13 @@ class VehicleCodec:
         *,
         frame: ThrusterFrame | None = None,
         origin: tuple[float, float] | None = None,
+        reports: Reports | None = None,
     ) -> None:
         self.mav = mav
         self.target = target
         self.own = own
+        # Where encoding problems are counted (the session's, so they show in its errors).
+        self.reports = reports if reports is not None else Reports(logging.getLogger("guidance"))
 
     # Decoding -------------------------------------------------------------------------------
 

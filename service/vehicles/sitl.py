@@ -3,7 +3,6 @@ GUIDANCE_FORCE_SETPOINT of the project's dialect (:mod:`protocol.dialect`)."""
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -13,12 +12,12 @@ from protocol.types import ForceSetpoint, MessageRejected
 from service.session import Actuate, Event, Ignored, StateReceived, VehicleTraits
 from service.vehicles.codec import NO_EVENTS, VehicleCodec
 
-log = logging.getLogger("guidance")
-
 SITL_TRAITS = VehicleTraits(
     name="SITL vessel",
     state_streams=((dialect.MAVLINK_MSG_ID_ODOMETRY, "ODOMETRY"),),
 )
+
+UNSENDABLE = "setpoint not sendable, sent failsafe instead"  # the report's kind
 
 
 class SitlVehicleCodec(VehicleCodec):
@@ -27,9 +26,7 @@ class SitlVehicleCodec(VehicleCodec):
 
     traits = SITL_TRAITS
 
-    # Instance state, set on first use (the base class's constructor is this codec's):
-    _last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint
-    unsendable = 0  # setpoints replaced by a failsafe because they could not be sent
+    _last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint; set on use
 
     def decode_state(self, msg: Any, kind: str) -> Sequence[Event]:
         if kind == "ODOMETRY":
@@ -54,9 +51,7 @@ class SitlVehicleCodec(VehicleCodec):
             )
         except MessageRejected as exc:
             # A non-finite or absurd force: command zero instead, with the same seq.
-            self.unsendable += 1
-            if self.unsendable == 1:
-                log.warning("setpoint not sendable, sent failsafe instead: %s", exc)
+            self.reports.add(UNSENDABLE, exc)
             safe = ForceSetpoint.zero_failsafe(sp.time_s, sp.state_time_s, sp.seq)
             msg = encode_force_setpoint(
                 self.mav, safe, target_system=target_system, target_component=target_component
