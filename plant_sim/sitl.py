@@ -127,15 +127,21 @@ def relay_command(
 
 
 def start_ready(
-    cmd: list[str], log: Any, env: dict[str, str], what: str, timeout: float = READY_TIMEOUT
+    cmd: list[str],
+    log: Any,
+    env: dict[str, str],
+    what: str,
+    timeout: float = READY_TIMEOUT,
+    pass_fds: tuple[int, ...] = (),
 ) -> subprocess.Popen[bytes]:
     """Start ``cmd`` with ``--ready-fd`` on a pipe and wait until it writes ``ready`` (it is
-    listening), or raise `SitlError` if it exits or stays silent for ``timeout`` [s]."""
+    listening), or raise `SitlError` if it exits or stays silent for ``timeout`` [s].
+    ``pass_fds``: further descriptors the child inherits."""
     r, w = os.pipe()
     try:
         proc = subprocess.Popen(
             [*cmd, "--ready-fd", str(w)], stdout=log, stderr=subprocess.STDOUT, env=env,
-            pass_fds=(w,),
+            pass_fds=(w, *pass_fds),
         )  # fmt: skip
     finally:
         os.close(w)

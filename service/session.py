@@ -264,6 +264,9 @@ class VehicleTraits:
         For reports ("our SITL vehicle", "ArduPilot Rover").
     state_streams : tuple of (int, str)
         Message ids (and names) that carry the state, asked for at the control rate in real time.
+    streams_in_lockstep : bool
+        The vehicle streams the state on its own clock in lockstep too (an autopilot), so the
+        streams are asked for then as well; ours sends one state per tick instead.
     mode : int or None
         Custom mode the vehicle must be in before arming (ArduPilot Rover MANUAL is 0); None: any.
     mode_name : str
@@ -272,6 +275,7 @@ class VehicleTraits:
 
     name: str = "vehicle"
     state_streams: tuple[tuple[int, str], ...] = ((331, "ODOMETRY"),)
+    streams_in_lockstep: bool = False
     mode: int | None = None
     mode_name: str = ""
 
@@ -452,9 +456,8 @@ class GuidanceSession:
         self._last_vehicle_heartbeat = -math.inf
         self._arm = _Retry(ARM_RETRY_PERIOD, pending=self.options.arm)
         self._mode = _Retry(ARM_RETRY_PERIOD, pending=self.traits.mode is not None)
-        self._streams = _StreamRequests(
-            list(self.traits.state_streams) if not self._lockstep else []
-        )
+        streams = not self._lockstep or self.traits.streams_in_lockstep
+        self._streams = _StreamRequests(list(self.traits.state_streams) if streams else [])
         self._vehicle_armed_seen: bool | None = None
         self._vehicle_mode: int | None = None
         self._last_text = ""  # the vehicle's latest STATUSTEXT (a refusal's reason)
@@ -533,8 +536,8 @@ class GuidanceSession:
                 t = min(t, self._arm.next_at)
             if not self._lockstep:
                 t = min(t, self.clock.next_wakeup())
-                if self._streams.queue:
-                    t = min(t, self._streams.next_at)
+            if self._streams.queue:
+                t = min(t, self._streams.next_at)
         if not self._lockstep and not math.isnan(self._start):
             t = min(t, self._deadline(self._k))
         return t
@@ -818,8 +821,8 @@ class GuidanceSession:
                 ts1 = self.clock.poll(now)
                 if ts1 is not None:
                     box.append(TimesyncSend(0, ts1))
-                if self._streams.queue and now >= self._streams.next_at:
-                    self._request_stream(now)
+            if self._streams.queue and now >= self._streams.next_at:
+                self._request_stream(now)
         if self.options.status_rate > 0.0 and now >= self._next_status:
             self._next_status = now + 1.0 / self.options.status_rate
             box.append(Status(self.status(now)))

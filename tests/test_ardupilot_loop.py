@@ -1,11 +1,14 @@
 """The whole loop through ArduPilot Rover SITL: the paper's ellipse, tracked against the truth.
 
 Runs when an ``ardurover`` binary is found (``ARDUROVER``, else the build script's default
-place); otherwise it skips saying how to build one. It runs on the wall clock (speedup 1, the
-service's delay prediction on): in lockstep with a speedup ArduPilot's clock runs on while the
-service computes and the paper's yaw gain rings (README, "ArduPilot Rover"). The run is
-shortened to 120 s of the scenario (about 2.5 minutes with ArduPilot's 24 s to arm); the bounds
-are for the converged part, after 80 s.
+place); otherwise it skips saying how to build one.
+
+- In lockstep (speedup 10, the physics holding ArduPilot's clock for each of the service's
+  ticks): the paper's gains, 120 s of the scenario, bounds for the converged part after 80 s
+  and no failsafe. The hold makes the run independent of how busy the machine is.
+- On the wall clock (speedup 1, the service's delay prediction on): 30 s of the scenario, the
+  loop closing through ArduPilot's estimate. A shared machine may starve a process for the
+  10 ticks that trip the service's failsafe, so failsafes are not counted there.
 """
 
 from __future__ import annotations
@@ -21,30 +24,54 @@ from plant_sim.scenario import Scenario
 from service.record.timeseries import Timeseries
 from tests.ardupilot_helpers import ardurover_binary
 
-DURATION = 120.0  # [s] of the scenario
+DURATION = 120.0  # [s] of the scenario in lockstep
 CONVERGED = 80.0  # [s] after which the bounds hold
+REALTIME_DURATION = 30.0  # [s] of the scenario on the wall clock
+
+
+def _errors(out: Path, after: float) -> tuple[Timeseries, np.ndarray, np.ndarray]:
+    """The truth at the ticks, the tracking error against the truth and the estimate's error,
+    both after ``after`` [s]."""
+    truth = Timeseries.read_csv(out / "truth_at_ticks.csv")
+    est = Timeseries.read_csv(out / "estimate.csv")
+    late = truth["t"] >= after
+    tracking = np.hypot(truth["x"] - truth["x_d"], truth["y"] - truth["y_d"])[late]
+    estimation = np.hypot(est["x"] - truth["x"], est["y"] - truth["y"])[late]
+    return truth, tracking, estimation
 
 
 @pytest.mark.slow
-def test_the_paper_ellipse_through_ardupilot_tracks_against_the_truth(
+def test_the_paper_ellipse_through_ardupilot_in_lockstep_tracks_against_the_truth(
     paper: Scenario, tmp_path: Path
 ) -> None:
-    binary = ardurover_binary()
-    s, _ = run_ardupilot_sitl(
-        paper, tmp_path, binary, speedup=1.0, realtime=True, duration=DURATION
-    )
-    truth = Timeseries.read_csv(tmp_path / "truth_at_ticks.csv")
-    est = Timeseries.read_csv(tmp_path / "estimate.csv")
-    late = truth["t"] >= CONVERGED
+    s, _ = run_ardupilot_sitl(paper, tmp_path, ardurover_binary(), speedup=10.0, duration=DURATION)
+    truth, tracking, estimation = _errors(tmp_path, CONVERGED)
     assert truth["t"][-1] >= DURATION - 0.5
-    # Tracking against the truth: within the EKF's error (a few cm) and the observer's lag.
-    truth_error = np.hypot(truth["x"] - truth["x_d"], truth["y"] - truth["y_d"])[late]
-    assert np.sqrt(np.mean(truth_error**2)) < 0.10, s
-    assert truth_error.max() < 0.25, s
+    # Within the EKF's error (a few cm) and the observer's lag; without the hold the paper's
+    # yaw gain rang here at 0.2-1.5 m (README, "ArduPilot Rover").
+    assert np.sqrt(np.mean(tracking**2)) < 0.06, s
+    assert tracking.max() < 0.10, s
     # The estimate the service tracks with is the EKF's, a few cm from the truth.
-    est_error = np.hypot(est["x"] - truth["x"], est["y"] - truth["y"])[late]
-    assert np.sqrt(np.mean(est_error**2)) < 0.10, s
+    assert np.sqrt(np.mean(estimation**2)) < 0.05, s
     assert s["ardupilot"]["failsafe_events"] == 0
+    assert s["mode"] == "ardupilot-lockstep"
+
+
+@pytest.mark.slow
+def test_the_loop_through_ardupilot_closes_on_the_wall_clock(
+    paper: Scenario, tmp_path: Path
+) -> None:
+    s, _ = run_ardupilot_sitl(
+        paper, tmp_path, ardurover_binary(), speedup=1.0, realtime=True,
+        duration=REALTIME_DURATION,
+    )  # fmt: skip
+    truth, tracking, estimation = _errors(tmp_path, 0.0)
+    assert truth["t"][-1] >= REALTIME_DURATION - 0.5
+    # From 1.41 m at the start; 0.25 m at 30 s in lockstep.
+    assert tracking[0] > 1.3
+    assert tracking[-100:].max() < 0.45, s
+    assert np.sqrt(np.mean(estimation**2)) < 0.10, s
+    assert s["mode"] == "ardupilot-realtime"
 
 
 def test_the_gcs_failsafe_timeout_scales_with_the_speedup() -> None:

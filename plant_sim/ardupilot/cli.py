@@ -13,11 +13,13 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 from pathlib import Path
 from typing import Any
 
+from plant_sim.ardupilot.gate import TickGate
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
 from plant_sim.ardupilot.server import PhysicsServer
@@ -27,8 +29,10 @@ from service.config.arguments import (
     ArgumentParser,
     UsageError,
     add_ready_fd,
+    integer,
     output_dir,
     ready_signal,
+    seconds,
 )
 from service.config.arguments import run as run_main
 from service.config.fields import ConfigError
@@ -38,6 +42,10 @@ from service.record.timeseries import TimeseriesWriter
 
 log = logging.getLogger("plant_sim.ardupilot")
 SIGNAL = "signal"  # --disturbance-start: when SIGUSR1 arrives
+# [s] how late after a control period the next state may come and still be waited for: one
+# ArduPilot loop (2.5 ms at SCHED_LOOP_RATE 400) and a physics frame (1.25 ms), rounded up.
+# Measured over the paper's 400 s: no hold ran out.
+STREAM_SLACK = 0.004
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -70,6 +78,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="stop after this much physics time [s] (default: until interrupted)",
     )  # fmt: skip
     p.add_argument("--quaternion", action="store_true", help="send the attitude as a quaternion")
+    p.add_argument(
+        "--tick-fd", type=integer(0, 2**16), metavar="FD",
+        help="hold ArduPilot's clock for the guidance ticks reported on this inherited pipe "
+        "(8-byte doubles: each tick's state time; plant_sim.ardupilot.gate)",
+    )  # fmt: skip
+    p.add_argument(
+        "--tick-horizon", type=seconds, metavar="S",
+        help="(--tick-fd) how far past the latest tick's state ArduPilot may run [s] "
+        f"(default: a control period and {1e3 * STREAM_SLACK:g} ms)",
+    )  # fmt: skip
     add_ready_fd(p)
     return p
 
@@ -154,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
                 args.port,
                 duration=None if math.isinf(args.duration) else args.duration,
                 quaternion=args.quaternion,
+                gate=_gate(args, scenario),
             )
         except OSError as exc:
             raise UsageError(f"cannot bind {args.host}:{args.port}: {exc.strerror}") from None
@@ -178,6 +197,26 @@ def run(args: argparse.Namespace) -> int:
         if writer is not None:
             writer.close()
     return 0
+
+
+def default_tick_horizon(scenario: Scenario) -> float:
+    """[s] a control period and `STREAM_SLACK`: the state streams come at the control rate."""
+    return scenario.guidance.period + STREAM_SLACK
+
+
+def _gate(args: argparse.Namespace, scenario: Scenario) -> TickGate | None:
+    if args.tick_fd is None:
+        if args.tick_horizon is not None:
+            raise UsageError("--tick-horizon: needs --tick-fd")
+        return None
+    horizon = default_tick_horizon(scenario) if args.tick_horizon is None else args.tick_horizon
+    try:
+        os.fstat(args.tick_fd)
+    except OSError as exc:
+        raise UsageError(
+            f"--tick-fd {args.tick_fd}: not an open descriptor ({exc.strerror})"
+        ) from None
+    return TickGate(args.tick_fd, horizon)
 
 
 def _start_disturbance(physics: OmniBoatPhysics) -> None:

@@ -14,6 +14,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
+from plant_sim.ardupilot.gate import GateCounters, TickGate
 from plant_sim.ardupilot.json_backend import BadDatagram, build_reply, parse_servo_packet
 from plant_sim.ardupilot.physics import OmniBoatPhysics
 
@@ -33,6 +34,7 @@ class ServerReport:
     sim_time: float  # [s] physics time reached
     wall_time: float  # [s] from the first servo packet to the end
     peers: int  # distinct addresses that sent valid servo packets
+    gate: GateCounters | None = None  # the hold for the service's ticks (None: no hold)
 
     @property
     def speed(self) -> float:
@@ -46,6 +48,12 @@ class ServerReport:
             f"{self.frames} frames, {self.sim_time:.2f} s of physics in {self.wall_time:.2f} s "
             f"wall ({self.speed:.1f}x), {self.resends} re-sends answered, {bad} bad datagrams, "
             f"{self.peers} ArduPilot address(es)"
+            + (
+                ""
+                if self.gate is None
+                else f"; held {self.gate.holds} frames for the service's ticks "
+                f"({self.gate.held_s:.2f} s wall, {self.gate.timeouts} let through on time-out)"
+            )
         )
 
 
@@ -62,6 +70,8 @@ class PhysicsServer:
         [s] of physics time after which :meth:`serve` returns.
     quaternion : bool
         Send the attitude as a quaternion instead of Euler angles.
+    gate : TickGate, optional
+        Hold ArduPilot's clock for the service's ticks (:mod:`plant_sim.ardupilot.gate`).
     """
 
     def __init__(
@@ -72,8 +82,10 @@ class PhysicsServer:
         *,
         duration: float | None = None,
         quaternion: bool = False,
+        gate: TickGate | None = None,
     ) -> None:
         self.physics = physics
+        self.gate = gate
         self.duration = duration
         self.quaternion = quaternion
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -106,6 +118,8 @@ class PhysicsServer:
                 self.handle(data, sender)
         finally:
             self.sock.close()
+            if self.gate is not None:
+                self.gate.close()
         return self.report()
 
     def handle(self, data: bytes, sender: tuple[str, int]) -> None:
@@ -120,6 +134,8 @@ class PhysicsServer:
         if sender not in self._peers:
             self._peers.add(sender)
             log.info("servo packets from %s:%d at %d Hz", sender[0], sender[1], packet.frame_rate)
+        if self.gate is not None:
+            self.gate.hold(self.physics.t + 1.0 / packet.frame_rate)
         state = self.physics.on_packet(packet)
         try:
             reply = build_reply(state, quaternion=self.quaternion)
@@ -153,4 +169,5 @@ class PhysicsServer:
             sim_time=self.physics.t,
             wall_time=wall,
             peers=len(self._peers),
+            gate=None if self.gate is None else self.gate.counters,
         )

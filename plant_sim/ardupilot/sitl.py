@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from plant_sim.ardupilot.gate import pack_tick
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.outputs import write_outputs
 from plant_sim.scenario import Scenario
@@ -48,7 +49,7 @@ from protocol.mavlink import LinkError
 from protocol.types import wrap_angle
 from service.config.guidance import load_guidance
 from service.node import TickOutput
-from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter
+from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter, rms
 from service.runtime import GuidanceService, LinkSettings, ServiceOptions
 from service.timing import TickTiming
 
@@ -115,6 +116,7 @@ class Recorder:
     duration: float  # [s] of ArduPilot's time from the first tracking tick
     on_start: Any  # called once, at the first tracking tick
     stop: threading.Event
+    tick_fd: int | None = None  # the physics' hold (plant_sim.ardupilot.gate): each tick's time
     t0: float | None = None  # [s] ArduPilot's time of the first tracking tick
     rows: int = 0
     failsafe_ticks: int = 0
@@ -122,6 +124,8 @@ class Recorder:
 
     def __call__(self, out: TickOutput, now: float, timing: TickTiming) -> None:
         st, sp, step, ref = out.state, out.setpoint, out.step, out.reference
+        if self.tick_fd is not None:  # after the setpoint went out: ArduPilot may go on
+            os.write(self.tick_fd, pack_tick(st.time_s))
         if step is None or ref is None:
             if self.t0 is not None:
                 self.failsafe_ticks += 1
@@ -190,6 +194,11 @@ def run_ardupilot_sitl(
     logs = {n: (out_dir / f"{n}.log").open("wb") for n in ("physics", "ardurover")}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     lat, lon = scenario.origin
+    # Lockstep: the physics holds ArduPilot's clock for each of the service's ticks (gate).
+    tick_r, tick_w = os.pipe() if not realtime else (-1, -1)
+    hold = ["--tick-fd", str(tick_r)] if not realtime else []
+    if tick_w >= 0:
+        os.set_blocking(tick_w, False)  # a stuck physics must not stop the control loop
     start = time.perf_counter()
     recorder: Recorder | None = None
     service: GuidanceService | None = None
@@ -197,9 +206,12 @@ def run_ardupilot_sitl(
         procs["physics"] = start_ready(
             [sys.executable, "-m", "plant_sim", "ardupilot-physics", "--scenario",
              str(scenario.path), "--port", str(json_port(instance)), "--out", str(out_dir),
-             "--disturbance-start", "signal"],
-            logs["physics"], env, "ArduPilot physics",
+             "--disturbance-start", "signal", *hold],
+            logs["physics"], env, "ArduPilot physics", pass_fds=(tick_r,) if hold else (),
         )  # fmt: skip
+        if tick_r >= 0:
+            os.close(tick_r)  # the physics has it
+            tick_r = -1
         procs["ardurover"] = subprocess.Popen(
             [str(binary), "--model", "JSON:127.0.0.1", "--speedup", f"{speedup:g}",
              f"-I{instance}", "--wipe", "--home", f"{lat:.7f},{lon:.7f},0,0",
@@ -213,7 +225,13 @@ def run_ardupilot_sitl(
         stop = threading.Event()
         writer = TimeseriesWriter(out_dir / "estimate.csv", columns=ESTIMATE_COLUMNS)
         physics = procs["physics"]
-        recorder = Recorder(writer, duration, lambda: physics.send_signal(signal.SIGUSR1), stop)
+        recorder = Recorder(
+            writer,
+            duration,
+            lambda: physics.send_signal(signal.SIGUSR1),
+            stop,
+            tick_fd=tick_w if tick_w >= 0 else None,
+        )
         service.on_tick.append(recorder)
         print(
             f"ArduPilot SITL -I{instance}: MAVLink tcp:127.0.0.1:{port} (service), ground "
@@ -249,6 +267,9 @@ def run_ardupilot_sitl(
                 _stop(procs[name], signal.SIGTERM if name == "ardurover" else signal.SIGINT)
         for fh in logs.values():
             fh.close()
+        for fd in (tick_r, tick_w):
+            if fd >= 0:
+                os.close(fd)
         shutil.rmtree(work, ignore_errors=True)
     wall = time.perf_counter() - start
     assert service is not None and recorder is not None
@@ -333,9 +354,6 @@ def _outputs(
     lo, hi = scenario.steady_window
     w = (est["t"] >= lo) & (est["t"] <= hi)
 
-    def rms(x: np.ndarray) -> float | None:
-        return float(np.sqrt(np.mean(x[w] ** 2))) if w.any() else None
-
     ex_c, ey_c = est["x"] - est["x_d"], est["y"] - est["y_d"]
     ex_e, ey_e = est["x"] - at_ticks["x"], est["y"] - at_ticks["y"]
     epsi_e = wrap_angle(est["psi"] - at_ticks["psi"])
@@ -359,19 +377,19 @@ def _outputs(
             "ekf_origin_offset_m": getattr(service.codec, "offset", None),
         },
         "control_error_rms": {  # ArduPilot's estimate against the reference
-            "x_e_m": rms(ex_c), "y_e_m": rms(ey_c), "position_m": rms(np.hypot(ex_c, ey_c)),
+            "x_e_m": rms(ex_c[w]), "y_e_m": rms(ey_c[w]),
+            "position_m": rms(np.hypot(ex_c, ey_c)[w]),
         },
         "estimation_error_rms": {  # ArduPilot's estimate against the truth
-            "x_m": rms(ex_e), "y_m": rms(ey_e), "position_m": rms(np.hypot(ex_e, ey_e)),
-            "psi_rad": rms(epsi_e), "psi_mean_rad": float(np.mean(epsi_e[w])) if w.any() else None,
+            "x_m": rms(ex_e[w]), "y_m": rms(ey_e[w]), "position_m": rms(np.hypot(ex_e, ey_e)[w]),
+            "psi_rad": rms(epsi_e[w]),
+            "psi_mean_rad": float(np.mean(epsi_e[w])) if w.any() else None,
         },
         "observer_rms_error_vs_b_plus_frame_error": {
-            a: float(np.sqrt(np.mean((est[f"bhat_{a}"][obs] - b_eff[a][obs]) ** 2)))
-            for a in ("surge", "sway", "yaw")
+            a: rms((est[f"bhat_{a}"] - b_eff[a])[obs]) for a in ("surge", "sway", "yaw")
         },
         "frame_error_rms": {
-            a: float(np.sqrt(np.mean((at_ticks[f"tau_{a}"] - est[f"tau_{a}"])[obs] ** 2)))
-            for a in ("surge", "sway", "yaw")
+            a: rms((at_ticks[f"tau_{a}"] - est[f"tau_{a}"])[obs]) for a in ("surge", "sway", "yaw")
         },
         "service_timing": stats,
     }  # fmt: skip

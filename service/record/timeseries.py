@@ -147,7 +147,8 @@ def settling_time(t: np.ndarray, position_error: np.ndarray, tol: float) -> floa
     return None if last + 1 >= t.size else float(t[last + 1])
 
 
-def _rms(x: np.ndarray) -> float | None:
+def rms(x: np.ndarray) -> float | None:
+    """Root mean square of ``x``, None over no samples (a run shorter than its window)."""
     return float(np.sqrt(np.mean(x * x))) if x.size else None
 
 
@@ -169,10 +170,10 @@ def summary(
         "settling_time_5cm_s": settling_time(t, pos, POSITION_TOLERANCE),
         "steady_window_s": [lo, hi],
         "steady_rms": {
-            "x_e_m": _rms(ex[w]),
-            "y_e_m": _rms(ey[w]),
-            "psi_e_rad": _rms(epsi[w]),
-            "position_m": _rms(pos[w]),
+            "x_e_m": rms(ex[w]),
+            "y_e_m": rms(ey[w]),
+            "psi_e_rad": rms(epsi[w]),
+            "position_m": rms(pos[w]),
         },
         "steady_max_position_error_m": float(pos[w].max()) if w.any() else None,
         "max_abs_tau": {
@@ -181,7 +182,7 @@ def summary(
         },
         "observer_after_s": observer_after,
         "observer_rms_error": {
-            axis: _rms(ts[f"b_{axis}"][obs] - ts[f"bhat_{axis}"][obs])
+            axis: rms(ts[f"b_{axis}"][obs] - ts[f"bhat_{axis}"][obs])
             for axis in ("surge", "sway", "yaw")
         },
     }

@@ -69,6 +69,7 @@ ARDUPILOT_TRAITS = VehicleTraits(
         (dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
         (dialect.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"),
     ),
+    streams_in_lockstep=True,
     mode=ROVER_MANUAL,
     mode_name="MANUAL",
 )

@@ -1,0 +1,139 @@
+"""The physics' hold of ArduPilot's clock for the service's ticks (plant_sim.ardupilot.gate)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from plant_sim.__main__ import main as plant_sim_main
+from plant_sim.ardupilot.cli import build_physics
+from plant_sim.ardupilot.gate import TickGate, pack_tick
+from plant_sim.ardupilot.json_backend import build_servo_packet
+from plant_sim.ardupilot.server import PhysicsServer
+from plant_sim.scenario import Scenario
+from service.config.arguments import run
+
+HORIZON = 0.0125  # [s] a 10 ms control period and 2.5 ms
+
+
+@pytest.fixture
+def pipe() -> Iterator[tuple[TickGate, int]]:
+    r, w = os.pipe()
+    gate = TickGate(r, HORIZON, timeout=0.05)
+    try:
+        yield gate, w
+    finally:
+        gate.close()
+        os.close(w)
+
+
+def test_nothing_is_held_before_the_first_tick(pipe: tuple[TickGate, int]) -> None:
+    gate, _ = pipe
+    gate.hold(100.0)
+    assert gate.counters.holds == 0
+
+
+def test_a_frame_within_the_horizon_of_the_latest_tick_goes_on(
+    pipe: tuple[TickGate, int],
+) -> None:
+    gate, w = pipe
+    os.write(w, pack_tick(1.00) + pack_tick(1.01))
+    gate.hold(1.01 + HORIZON)
+    assert gate.latest == 1.01
+    assert gate.counters.ticks == 2
+    assert gate.counters.holds == 0
+
+
+def test_a_frame_past_the_horizon_waits_for_the_next_tick(pipe: tuple[TickGate, int]) -> None:
+    gate, w = pipe
+    os.write(w, pack_tick(1.00))
+    gate.timeout = 5.0
+    later = threading.Timer(0.02, lambda: os.write(w, pack_tick(1.01)))
+    later.start()
+    start = time.monotonic()
+    gate.hold(1.0 + HORIZON + 0.001)
+    later.join()
+    assert time.monotonic() - start >= 0.015
+    assert gate.counters.holds == 1
+    assert gate.counters.timeouts == 0
+    assert gate.latest == 1.01
+
+
+def test_a_silent_service_slows_the_run_but_never_hangs_it(pipe: tuple[TickGate, int]) -> None:
+    gate, w = pipe
+    os.write(w, pack_tick(1.00))
+    gate.hold(2.0)
+    gate.hold(2.0)
+    assert gate.counters.holds == 2
+    assert gate.counters.timeouts == 2
+
+
+def test_nothing_is_held_once_the_writer_closed_its_end() -> None:
+    r, w = os.pipe()
+    gate = TickGate(r, HORIZON, timeout=5.0)
+    os.write(w, pack_tick(1.00))
+    os.close(w)
+    start = time.monotonic()
+    gate.hold(2.0)
+    assert time.monotonic() - start < 1.0
+    assert not gate.open
+    gate.close()
+
+
+def test_a_record_split_across_reads_is_put_back_together(pipe: tuple[TickGate, int]) -> None:
+    gate, w = pipe
+    record = pack_tick(3.25)
+    os.write(w, record[:3])
+    gate.hold(0.0)
+    assert gate.counters.ticks == 0
+    os.write(w, record[3:])
+    gate.hold(0.0)
+    assert gate.latest == 3.25
+
+
+def test_the_horizon_must_be_a_positive_time() -> None:
+    with pytest.raises(ValueError, match="tick horizon: expected a positive time"):
+        TickGate(0, 0.0)
+
+
+def test_the_physics_server_steps_to_the_horizon_then_holds(paper: Scenario) -> None:
+    r, w = os.pipe()
+    gate = TickGate(r, HORIZON, timeout=0.05)
+    server = PhysicsServer(build_physics(paper), port=0, gate=gate)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ardupilot:
+        ardupilot.bind(("127.0.0.1", 0))
+        sender = ardupilot.getsockname()
+        try:
+            os.write(w, pack_tick(0.0))
+            for count in range(10):  # 10 frames at 800 Hz: 12.5 ms, the horizon
+                server.handle(build_servo_packet(800, count, (1500,) * 16), sender)
+            assert gate.counters.holds == 0
+            assert server.physics.t == pytest.approx(HORIZON)
+            server.handle(build_servo_packet(800, 10, (1500,) * 16), sender)
+            assert gate.counters.holds == 1  # no tick came: let through after the time-out
+            assert gate.counters.timeouts == 1
+            os.write(w, pack_tick(0.01))
+            server.handle(build_servo_packet(800, 11, (1500,) * 16), sender)
+            assert gate.counters.holds == 1
+        finally:
+            server.sock.close()
+            gate.close()
+            os.close(w)
+
+
+def test_tick_flags_are_checked_in_one_line(
+    paper: Scenario, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["ardupilot-physics", "--scenario", str(paper.path), "--port", "0"]
+    assert run(plant_sim_main, [*base, "--tick-horizon", "0.01"]) == 2
+    assert "error: --tick-horizon: needs --tick-fd" in capsys.readouterr().err
+    assert run(plant_sim_main, [*base, "--tick-fd", "999"]) == 2
+    assert "error: --tick-fd 999: not an open descriptor" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plant_sim_main([*base, "--tick-horizon", "-1", "--tick-fd", "0"])
+    assert "expected a positive time in seconds, got '-1'" in capsys.readouterr().err
