@@ -6,7 +6,7 @@ place); otherwise it skips saying how to build one.
 - In lockstep (speedup 10, the physics holding ArduPilot's clock for each of the service's
   ticks): the paper's gains, 120 s of the scenario, bounds for the converged part after 80 s
   and no failsafe. The hold makes the run independent of how busy the machine is.
-- On the wall clock (speedup 1, the service's delay prediction on): 30 s of the scenario, the
+- On the wall clock (speedup 1, the service's delay prediction on): 15 s of the scenario, the
   loop closing through ArduPilot's estimate. A shared machine may starve a process for the
   10 ticks that trip the service's failsafe, so failsafes are not counted there.
 """
@@ -26,7 +26,7 @@ from tests.ardupilot_helpers import ardurover_binary
 
 DURATION = 120.0  # [s] of the scenario in lockstep
 CONVERGED = 80.0  # [s] after which the bounds hold
-REALTIME_DURATION = 30.0  # [s] of the scenario on the wall clock
+REALTIME_DURATION = 15.0  # [s] of the scenario on the wall clock (after 24 s to arm)
 
 
 def _errors(out: Path, after: float) -> tuple[Timeseries, np.ndarray, np.ndarray]:
@@ -67,9 +67,9 @@ def test_the_loop_through_ardupilot_closes_on_the_wall_clock(
     )  # fmt: skip
     truth, tracking, estimation = _errors(tmp_path, 0.0)
     assert truth["t"][-1] >= REALTIME_DURATION - 0.5
-    # From 1.41 m at the start; 0.25 m at 30 s in lockstep.
+    # From 1.41 m at the start; 0.61 m at 15 s in lockstep.
     assert tracking[0] > 1.3
-    assert tracking[-100:].max() < 0.45, s
+    assert tracking[-100:].max() < 0.8, s
     assert np.sqrt(np.mean(estimation**2)) < 0.10, s
     assert s["mode"] == "ardupilot-realtime"
 

@@ -214,6 +214,22 @@ def test_state_streams_are_asked_for_one_at_a_time(config):
     assert asked == [(0.0, 32.0, 1e4), (0.5, 32.0, 1e4), (0.7, 30.0, 1e4)]
 
 
+@pytest.mark.parametrize("streams_in_lockstep", [True, False])
+def test_in_lockstep_streams_are_asked_for_only_of_a_vehicle_that_streams_on_its_clock(
+    config, streams_in_lockstep
+):
+    traits = VehicleTraits(state_streams=((32, "LOCAL_POSITION_NED"),),
+                           streams_in_lockstep=streams_in_lockstep)  # fmt: skip
+    options = ServiceOptions(arm=False, lockstep=True, status_rate=0.0)
+    drv = Driver(GuidanceSession(config, options, traits))
+    drv.run([(0.0, VehicleHeartbeat(armed=False))], until=1.9)
+    asked = [(t, c.params[0]) for t, c in drv.commands(MAV_CMD_SET_MESSAGE_INTERVAL)]
+    # Retried every 0.5 s while unanswered.
+    assert asked == (
+        [(0.0, 32.0), (0.5, 32.0), (1.0, 32.0), (1.5, 32.0)] if streams_in_lockstep else []
+    )
+
+
 def test_a_vehicle_restart_is_followed_and_armed_again(config):
     drv = realtime(config, arm=True)
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
