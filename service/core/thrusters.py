@@ -36,6 +36,7 @@ PWM values to send, the efforts ArduPilot will apply and the force they will giv
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -99,11 +100,17 @@ class RcInput:
         """``RC_Channel::pwm_to_angle_dz_trim`` truncated to ``int16_t control_in``.
 
         The input is constrained to [min, max]; inside the dead zone it is 0; outside it scales
-        linearly to +-``high_in`` at the ends.
+        linearly to +-``high_in`` at the ends. Looked up in a table of every PWM, built once
+        per calibration and range by :meth:`_control_in` (the service needs it many times a
+        tick, and float32 arithmetic in Python is slow).
         """
+        r_in = min(max(int(pwm_us), self.min_us), self.max_us)
+        return _control_table(self, high_in)[r_in - self.min_us]
+
+    def _control_in(self, r_in: int, high_in: int) -> int:
+        """:meth:`control_in` of a PWM [us] within [min, max], computed as ArduPilot does."""
         trim_high = self.trim_us + self.dead_zone_us
         trim_low = self.trim_us - self.dead_zone_us
-        r_in = min(max(int(pwm_us), self.min_us), self.max_us)
         if r_in > trim_high:
             value = f32(high_in) * f32(r_in - trim_high) / f32(self.max_us - trim_high)
         elif r_in < trim_low:
@@ -132,6 +139,12 @@ class RcInput:
             if err < best_err - 1e-12:
                 best_pwm, best_err = pwm, err
         return best_pwm
+
+
+@functools.cache
+def _control_table(rc: RcInput, high_in: int) -> tuple[int, ...]:
+    """``control_in`` of every PWM from ``rc.min_us`` to ``rc.max_us`` [us]."""
+    return tuple(rc._control_in(pwm, high_in) for pwm in range(rc.min_us, rc.max_us + 1))
 
 
 @dataclass(frozen=True, slots=True)
@@ -284,6 +297,11 @@ class ThrusterFrame:
     thrust_expo: float = 0.0
     rc: RcInputs = field(default_factory=RcInputs)
     servo_channels: tuple[int, ...] = ()
+    # Constants of the inverse map, built once (`effort_model`): not compared or shown.
+    factor_matrix: np.ndarray = field(init=False, repr=False, compare=False)  # n x 3: t, l, s
+    _effort_models: dict[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = field(
+        init=False, repr=False, compare=False, default_factory=dict
+    )
 
     def __post_init__(self) -> None:
         if self.frame_type not in OMNI_FACTORS:
@@ -303,6 +321,8 @@ class ThrusterFrame:
                 "servo_channels", f"expected {n} distinct channels in 1..32, got {channels}"
             )
         object.__setattr__(self, "servo_channels", tuple(channels))
+        factors = np.array([(ft, fl, fs) for ft, fs, fl in self.factors])
+        object.__setattr__(self, "factor_matrix", factors)
         cond = float(np.linalg.cond(effort_matrix(self)))
         if not cond < 1e8:
             raise ParameterError(
@@ -315,6 +335,16 @@ class ThrusterFrame:
     def factors(self) -> tuple[tuple[float, float, float], ...]:
         """ArduPilot's (throttle, steering, lateral) factor per motor."""
         return OMNI_FACTORS[self.frame_type]
+
+    def effort_model(self, signs: tuple[float, ...] | None) -> tuple[np.ndarray, np.ndarray]:
+        """``E(s)`` of :func:`effort_matrix` and its inverse, computed once per sign pattern
+        of the motor outputs (None: all forward); the service asks for them every tick."""
+        models = self._effort_models
+        model = models.get(signs)
+        if model is None:
+            e = effort_matrix(self, signs)
+            model = models[signs] = (e, np.linalg.inv(e))
+        return model
 
 
 # RC input -> efforts ----------------------------------------------------------------------
@@ -481,20 +511,20 @@ def efforts_for_force(frame: ThrusterFrame, tau: Sequence[float]) -> EffortComma
     happens; the result says so and gives the force that will act.
     """
     target = np.asarray(tau, dtype=float).reshape(3)
-    a = np.array([(ft, fl, fs) for ft, fs, fl in frame.factors])
-    signs: np.ndarray | None = None
+    a = frame.factor_matrix
+    signs: tuple[float, ...] | None = None
     e = np.zeros(3)
     for _ in range(len(frame.thrusters) + 2):
-        e = np.linalg.solve(effort_matrix(frame, signs), target)
-        new_signs = np.sign(a @ e)
-        if signs is not None and np.array_equal(new_signs, signs):
+        e = frame.effort_model(signs)[1] @ target
+        new_signs = tuple(np.sign(a @ e).tolist())
+        if signs is not None and new_signs == signs:
             break
         signs = new_signs
     requested = Efforts(float(e[0]), float(e[1]), float(e[2]))
     largest = max(1.0, float(np.max(np.abs(a @ e))), abs(e[0]) + abs(e[2]))
     scale = 1.0 / largest
     applied = Efforts(*(float(x * scale) for x in e))
-    force = effort_matrix(frame, signs) @ (e * scale)
+    force = frame.effort_model(signs)[0] @ (e * scale)
     return EffortCommand(
         requested, applied, (float(force[0]), float(force[1]), float(force[2])), scale, scale < 1
     )
