@@ -137,3 +137,30 @@ def test_tick_flags_are_checked_in_one_line(
     with pytest.raises(SystemExit):
         plant_sim_main([*base, "--tick-horizon", "-1", "--tick-fd", "0"])
     assert "expected a positive time in seconds, got '-1'" in capsys.readouterr().err
+
+
+def test_the_delay_from_a_tick_to_the_thrust_it_changed_is_measured(paper: Scenario) -> None:
+    r, w = os.pipe()
+    gate = TickGate(r, HORIZON, timeout=0.05)
+    server = PhysicsServer(build_physics(paper), port=0, gate=gate)
+    still, ahead, turn = (1500,) * 16, (1600,) + (1500,) * 15, (1500, 1600) + (1500,) * 14
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ardupilot:
+        ardupilot.bind(("127.0.0.1", 0))
+        sender = ardupilot.getsockname()
+        try:
+            server.handle(build_servo_packet(800, 0, still), sender)  # before any tick
+            os.write(w, pack_tick(0.0))
+            for count, pwm in enumerate([still] * 3 + [ahead, turn], start=1):
+                server.handle(build_servo_packet(800, count, pwm), sender)
+            # The first change after the tick, 4 frames of 1.25 ms on; the second is not its.
+            assert server.delays == pytest.approx([0.005])
+            os.write(w, pack_tick(0.0075))
+            for count, pwm in enumerate([turn] * 3 + [ahead], start=6):
+                server.handle(build_servo_packet(800, count, pwm), sender)
+            assert server.delays == pytest.approx([0.005, 0.01125 - 0.0075])  # frame 9 at 11.25 ms
+            figures = server.report().figures()["tick_to_thrust"]
+            assert figures["count"] == 2 and figures["max_ms"] == pytest.approx(5.0)
+        finally:
+            server.sock.close()
+            gate.close()
+            os.close(w)

@@ -11,6 +11,7 @@ The vessel file the scenario names must have a ``frame:`` section (:mod:`service
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -31,6 +32,7 @@ from service.config.arguments import (
     add_ready_fd,
     integer,
     output_dir,
+    output_file,
     ready_signal,
     seconds,
 )
@@ -78,6 +80,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="stop after this much physics time [s] (default: until interrupted)",
     )  # fmt: skip
     p.add_argument("--quaternion", action="store_true", help="send the attitude as a quaternion")
+    p.add_argument(
+        "--stats", type=Path, metavar="FILE",
+        help="write the run's figures (frames, speed, the hold, tick-to-thrust delay) as JSON "
+        "on exit",
+    )  # fmt: skip
     p.add_argument(
         "--tick-fd", type=integer(0, 2**16), metavar="FD",
         help="hold ArduPilot's clock for the guidance ticks reported on this inherited pipe "
@@ -155,6 +162,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate {args.rate}: must be a positive number of rows per second")
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: not a UDP port")
+    if args.stats is not None:
+        output_file(args.stats, "--stats")
     writer = None
     if args.out is not None:
         writer = TimeseriesWriter(output_dir(args.out, "--out") / "timeseries.csv")
@@ -193,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
             log.info("first thrust at %.3f s of physics time", physics.thrust_started)
         for reason, count in report.bad_datagrams.items():
             log.info("bad datagrams: %d x %s", count, reason)
+        if args.stats is not None:
+            args.stats.write_text(json.dumps(report.figures(), indent=2) + "\n", encoding="utf-8")
     finally:
         if writer is not None:
             writer.close()

@@ -124,6 +124,7 @@ class OmniBoatPhysics:
         self._frame_rate: int | None = None
         self.counters = PhysicsCounters()
         self.thrust_started: float | None = None  # [s] physics time of the first thrust
+        self.pwm_changed_at: float | None = None  # [s] start of the frame of the latest change
         self._pwm: tuple[int, ...] | None = None  # the latest motor PWM and its force
         self._pwm_force: Vec3 = (0.0, 0.0, 0.0)
         # Mid-frame (u, v, r) and nu_dot of the latest step, for the accelerometer; None
@@ -146,6 +147,7 @@ class OmniBoatPhysics:
         pwm = self.motor_pwm(packet)
         if pwm != self._pwm:
             self._pwm, self._pwm_force = pwm, force_from_pwm(self.frame, pwm)
+            self.pwm_changed_at = self.t
             if self.thrust_started is None and any(self._pwm_force):
                 self.thrust_started = self.t
         self.step(self._pwm_force, 1.0 / packet.frame_rate)

@@ -8,11 +8,15 @@ by reason and reported once per reason through :mod:`logging`; no datagram stops
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
 
 from plant_sim.ardupilot.gate import GateCounters, TickGate
 from plant_sim.ardupilot.json_backend import BadDatagram, build_reply, parse_servo_packet
@@ -35,6 +39,32 @@ class ServerReport:
     wall_time: float  # [s] from the first servo packet to the end
     peers: int  # distinct addresses that sent valid servo packets
     gate: GateCounters | None = None  # the hold for the service's ticks (None: no hold)
+    # [s] of ArduPilot's time from a tick's state to the first frame with the motor PWM it
+    # changed (with the hold: the delay the loop sees)
+    delays: list[float] = field(default_factory=list)
+
+    def delay_figures(self) -> dict[str, float | int | None]:
+        """p50, p99 and max of `delays` [ms], and how many."""
+        d = np.asarray(self.delays) * 1e3
+        if not d.size:
+            return {"count": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+        p50, p99 = np.percentile(d, [50, 99])
+        return {"count": int(d.size), "p50_ms": float(p50), "p99_ms": float(p99),
+                "max_ms": float(d.max())}  # fmt: skip
+
+    def figures(self) -> dict[str, Any]:
+        """Everything, for ``--stats``."""
+        return {
+            "frames": self.frames,
+            "resends": self.resends,
+            "bad_datagrams": self.bad_datagrams,
+            "sim_time_s": self.sim_time,
+            "wall_time_s": self.wall_time,
+            "speed_x_realtime": self.speed,
+            "peers": self.peers,
+            "hold": None if self.gate is None else asdict(self.gate),
+            "tick_to_thrust": self.delay_figures(),
+        }
 
     @property
     def speed(self) -> float:
@@ -44,6 +74,13 @@ class ServerReport:
     def line(self) -> str:
         """One line for the log."""
         bad = sum(self.bad_datagrams.values())
+        d = self.delay_figures()
+        delay = (
+            ""
+            if d["count"] == 0
+            else f"; from a tick's state to the thrust p50 {d['p50_ms']:.2f} ms, "
+            f"p99 {d['p99_ms']:.2f} ms, max {d['max_ms']:.2f} ms"
+        )
         return (
             f"{self.frames} frames, {self.sim_time:.2f} s of physics in {self.wall_time:.2f} s "
             f"wall ({self.speed:.1f}x), {self.resends} re-sends answered, {bad} bad datagrams, "
@@ -54,6 +91,7 @@ class ServerReport:
                 else f"; held {self.gate.holds} frames for the service's ticks "
                 f"({self.gate.held_s:.2f} s wall, {self.gate.timeouts} let through on time-out)"
             )
+            + delay
         )
 
 
@@ -97,6 +135,9 @@ class PhysicsServer:
         self._peers: set[tuple[str, int]] = set()
         self._first_packet_wall: float | None = None
         self._send_errors: Counter[str] = Counter()
+        self.delays: list[float] = []  # [s] see ServerReport.delays
+        self._seen_change: float | None = None
+        self._delay_tick = -math.inf
 
     def stop(self) -> None:
         """Ask :meth:`serve` to return (from another thread or a signal handler)."""
@@ -137,6 +178,12 @@ class PhysicsServer:
         if self.gate is not None:
             self.gate.hold(self.physics.t + 1.0 / packet.frame_rate)
         state = self.physics.on_packet(packet)
+        changed = self.physics.pwm_changed_at
+        if self.gate is not None and changed is not None and changed != self._seen_change:
+            self._seen_change = changed
+            if self.gate.latest > self._delay_tick:  # the first change since that tick
+                self._delay_tick = self.gate.latest
+                self.delays.append(changed - self.gate.latest)
         try:
             reply = build_reply(state, quaternion=self.quaternion)
         except ValueError as exc:
@@ -170,4 +217,5 @@ class PhysicsServer:
             wall_time=wall,
             peers=len(self._peers),
             gate=None if self.gate is None else self.gate.counters,
+            delays=list(self.delays),
         )

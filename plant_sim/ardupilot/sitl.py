@@ -23,6 +23,7 @@ against truth).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -206,7 +207,7 @@ def run_ardupilot_sitl(
         procs["physics"] = start_ready(
             [sys.executable, "-m", "plant_sim", "ardupilot-physics", "--scenario",
              str(scenario.path), "--port", str(json_port(instance)), "--out", str(out_dir),
-             "--disturbance-start", "signal", *hold],
+             "--disturbance-start", "signal", "--stats", str(out_dir / "physics.json"), *hold],
             logs["physics"], env, "ArduPilot physics", pass_fds=(tick_r,) if hold else (),
         )  # fmt: skip
         if tick_r >= 0:
@@ -363,6 +364,8 @@ def _outputs(
         for a in ("surge", "sway", "yaw")
     }
     stats = service.timing.figures()
+    physics_file = out_dir / "physics.json"
+    physics = json.loads(physics_file.read_text()) if physics_file.is_file() else {}
     extra: dict[str, Any] = {
         "mode": "ardupilot-lockstep" if service.options.lockstep else "ardupilot-realtime",
         "wall_time_s": wall,
@@ -375,6 +378,10 @@ def _outputs(
             "failsafe_events": service.node.failsafe_events,
             "rc_saturated": getattr(service.codec, "saturated", None),
             "ekf_origin_offset_m": getattr(service.codec, "offset", None),
+            # Lockstep: from a tick's state (time_boot_ms) to the first physics frame with the
+            # motor PWM it changed, on ArduPilot's clock; the hold's waits (physics.json).
+            "tick_to_thrust": physics.get("tick_to_thrust"),
+            "hold": physics.get("hold"),
         },
         "control_error_rms": {  # ArduPilot's estimate against the reference
             "x_e_m": rms(ex_c[w]), "y_e_m": rms(ey_c[w]),
@@ -481,6 +488,11 @@ def main_ardupilot_sitl(args: Any) -> int:
     print(f"steady RMS: control (estimate - reference) {_mm(c['position_m'])}, estimation "
           f"(estimate - truth) {_mm(e['position_m'])}, heading bias "
           f"{_deg(e['psi_mean_rad'])}")  # fmt: skip
+    delay = s["ardupilot"]["tick_to_thrust"]
+    if delay and delay["count"]:
+        print(f"delay from a tick's state to the thrust (ArduPilot's clock): p50 "
+              f"{delay['p50_ms']:.1f} ms, p99 {delay['p99_ms']:.1f} ms, max "
+              f"{delay['max_ms']:.1f} ms over {delay['count']} ticks")  # fmt: skip
     for line in notes:
         print(line)
     return 0
