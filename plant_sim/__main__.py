@@ -31,7 +31,9 @@ from service import reporting
 from service.config.arguments import (
     ArgumentParser,
     UsageError,
+    add_done_fd,
     add_ready_fd,
+    done_signal,
     output_dir,
     output_file,
     ready_signal,
@@ -83,6 +85,7 @@ def _parser() -> ArgumentParser:
     )
     v.add_argument("--stats", type=Path, metavar="FILE", help="on stop, write figures (JSON)")
     add_ready_fd(v)
+    add_done_fd(v)
     v.add_argument(
         "--signing-key",
         type=Path,
@@ -199,6 +202,8 @@ def main_serve(a: argparse.Namespace) -> int:
         ready_signal(a.ready_fd)()
     with stop_on_signals() as stop:
         server.run(stop)
+    if a.done_fd is not None:
+        done_signal(a.done_fd)()
     c = server.vessel.counters
     print(
         f"plant_sim: stopped at t={server.vessel.t:.2f} s; setpoints accepted "

@@ -178,16 +178,10 @@ def _stop(proc: subprocess.Popen[bytes]) -> int:
     return proc.wait()
 
 
-END_OF_RUN = b"plant_sim: stopped at"  # the vehicle's last log line
-
-
-def _ended(log: Path) -> bool:
-    try:
-        with log.open("rb") as fh:
-            fh.seek(max(0, log.stat().st_size - 400))
-            return END_OF_RUN in fh.read()
-    except OSError:
-        return False
+def _ended(done: int) -> bool:
+    """The vehicle wrote ``done`` on its end-of-run pipe (or closed it: it exited)."""
+    readable, _, _ = select.select([done], [], [], 0.0)
+    return bool(readable)
 
 
 def _count_rows(path: Path, state: dict[str, Any]) -> int:
@@ -245,10 +239,18 @@ def run_sitl(
     start = time.perf_counter()
     names = ("vehicle", "service") if relay is None else ("vehicle", "service", "relay")
     logs = {name: open(out_dir / f"{name}.log", "wb") for name in names}  # noqa: SIM115
+    done_r = -1  # the vehicle's end-of-run pipe (--done-fd), read end
     try:
         if run.relay_cmd is not None:  # first: the vehicle's clock starts when it does
             run.processes["relay"] = start_ready(run.relay_cmd, logs["relay"], env, "relay")
-        run.processes["vehicle"] = start_ready(run.vehicle_cmd, logs["vehicle"], env, "vehicle")
+        done_r, done_w = os.pipe()
+        try:
+            run.processes["vehicle"] = start_ready(
+                [*run.vehicle_cmd, "--done-fd", str(done_w)], logs["vehicle"], env, "vehicle",
+                pass_fds=(done_w,),
+            )  # fmt: skip
+        finally:
+            os.close(done_w)
         run.processes["service"] = subprocess.Popen(
             run.service_cmd, stdout=logs["service"], stderr=subprocess.STDOUT, env=env
         )
@@ -257,8 +259,7 @@ def run_sitl(
             share_one_cpu([p.pid for p in run.processes.values()])
         rows: dict[str, Any] = {}
         last_count = 0.0
-        vehicle_log = out_dir / "vehicle.log"
-        while vehicle.poll() is None and not _ended(vehicle_log):
+        while vehicle.poll() is None and not _ended(done_r):
             if time.perf_counter() - start > limit:
                 raise SitlError(f"the run did not finish within {limit:.0f} s")
             if service.poll() is not None:
@@ -293,6 +294,8 @@ def run_sitl(
             _stop(proc)
         for fh in logs.values():
             fh.close()
+        if done_r >= 0:
+            os.close(done_r)
     wall = time.perf_counter() - start
     ts = Timeseries.read_csv(out_dir / "timeseries.csv")
     extra = {

@@ -39,6 +39,7 @@ def assert_matches_single(result: BatchResult, i: int, single: dict) -> None:
         assert got["steady_rms"][key] == pytest.approx(value, rel=1e-12, abs=0.0), key
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_zero_sigma_batch_equals_single_vessel_run(short: Scenario) -> None:
     single = summary(simulate(short), short.steady_window, short.observer_after)
     assert single["settling_time_5cm_s"] is not None  # the check below is not vacuous
@@ -51,6 +52,7 @@ def test_zero_sigma_batch_equals_single_vessel_run(short: Scenario) -> None:
         assert_matches_single(result, i, single)
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_each_vessel_follows_its_own_seed(short: Scenario) -> None:
     extra = {"time_constant": GM_TC, "sigma": GM_SIGMA, "seed": 0}
     result = batch_run(short, [5, 5, 7], extra)

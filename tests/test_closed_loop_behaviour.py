@@ -229,6 +229,7 @@ def test_line_from_yaml_is_tracked(tmp_path):
     _check_tracked(ts, "line")
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_waypoints_from_yaml_are_tracked(tmp_path):
     points = [[0.0, 0.0], [5.0, 0.0], [5.0, 5.0], [0.0, 5.0]]
     ts = _reference_run(tmp_path, {"type": "waypoints", "points": points, "speed": 0.1})
@@ -268,6 +269,7 @@ def _lumped_model_error(scale: float | None, vessel_alt: bool) -> float:
     return float(np.max(np.abs(delta)))
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 @pytest.mark.parametrize(
     ("nominal", "scale", "alt"),
     [({"scale": 1.3}, 1.3, False), ({"scale": 0.7}, 0.7, False),

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import re
 import signal
 import socket
 import subprocess
@@ -681,11 +680,8 @@ def test_sigint_and_sigterm_stop_either_process_with_its_outputs_whole(
     assert "guidance: stopped (failsafe setpoint sent)" in slog.read_text()
     svc = json.loads((tmp_path / "service.json").read_text())
     assert svc["setpoints"] > 0
-    stopped = re.search(r"plant_sim: stopped at t=([0-9.]+) s", vlog.read_text())
-    assert stopped is not None
-    t_stop = float(stopped.group(1))
     veh = json.loads((out / "stats.json").read_text())
-    assert veh["sim_time_s"] == pytest.approx(t_stop, abs=0.01)
+    t_stop = veh["sim_time_s"]
     ts = read_record(out)
     assert abs(ts["t"][-1] - t_stop) <= PERIOD + 1e-9  # rows up to the stop, none lost
     counts = read_tlog(out / "vehicle.tlog")

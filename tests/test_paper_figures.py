@@ -176,6 +176,7 @@ def test_predictor_agrees_with_closed_forms(predicted: ind.Figures) -> None:
     )
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_sampling_offset_is_first_order_in_the_period(
     paper: Scenario, paper_run: Timeseries, predicted: ind.Figures
 ) -> None:

@@ -53,6 +53,7 @@ def test_rows_are_one_per_tick_with_true_and_estimated_disturbance(paper, paper_
     assert paper_run["psi"][-1] > 2 * math.pi
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_integrator_matches_solve_ivp_at_tight_tolerance(paper):
     """RK4 at the control period against DOP853 at rtol 1e-11 over the same held forces."""
     g = paper.guidance
@@ -95,6 +96,7 @@ def test_substeps_change_nothing_that_matters(paper):
     np.testing.assert_allclose(one, ten, atol=1e-12)
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_heading_measured_in_zero_two_pi_past_314_s(paper):
     """psi_d = 0.02 t passes 2 pi at 314 s; a heading measured in [0, 2 pi) must not make the
     ship spin (the law wraps the yaw error)."""

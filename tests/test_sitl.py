@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import select
 import subprocess
 import sys
 
@@ -10,6 +12,7 @@ import numpy as np
 import pytest
 
 from plant_sim.simulate import simulate
+from plant_sim.sitl import free_udp_port
 from service.record.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import scenario_file
@@ -116,3 +119,27 @@ def test_sitl_rejects_a_bad_scenario_in_one_line(tmp_path):
     proc = _sitl("--scenario", str(bad), "--out", str(tmp_path / "o"), timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "simulation.duration" in proc.stderr
+
+
+@pytest.mark.slow  # a process on the wall clock
+def test_the_vehicle_says_done_on_its_end_of_run_pipe(tmp_path):
+    """The supervisor learns that the run has ended from ``--done-fd``, not from a log line."""
+    r, w = os.pipe()
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "plant_sim", "serve", "--scenario", str(PAPER), "--mavlink",
+             f"udpin:127.0.0.1:{free_udp_port()}", "--duration", "0.3", "--no-telemetry",
+             "--out", str(tmp_path), "--done-fd", str(w)],
+            cwd=ROOT, pass_fds=(w,), stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        os.close(w)
+        w = -1
+        readable, _, _ = select.select([r], [], [], 60.0)
+        assert readable, "no word on the end-of-run pipe within 60 s"
+        assert os.read(r, 16) == b"done\n"
+        assert proc.wait(30) == 0
+        assert (tmp_path / "timeseries.csv").is_file()  # the outputs are written before it
+    finally:
+        os.close(r)
+        if w >= 0:
+            os.close(w)

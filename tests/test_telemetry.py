@@ -696,6 +696,7 @@ def test_record_cli_until_sigterm(paper: Scenario, endpoint: str, tmp_path: Path
     assert np.all(ts["b_sway"] == -1.0)
 
 
+@pytest.mark.slow  # seconds of closed-loop simulation: not for the fast lane
 def test_plot_writes_the_four_figures(tmp_path: Path) -> None:
     t = np.arange(200) * 0.01
     data = np.zeros((t.size, len(RECORD_COLUMNS)))

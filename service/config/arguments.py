@@ -146,7 +146,8 @@ def run(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None 
         return 130
 
 
-READY = b"ready\n"
+READY = b"ready\n"  # --ready-fd: listening
+DONE = b"done\n"  # --done-fd: the run has ended (outputs written)
 
 
 def add_ready_fd(parser: argparse.ArgumentParser) -> None:
@@ -160,18 +161,38 @@ def add_ready_fd(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_done_fd(parser: argparse.ArgumentParser) -> None:
+    """Add ``--done-fd FD`` (see `done_signal`) to ``parser``."""
+    parser.add_argument(
+        "--done-fd",
+        type=integer(0, 2**16),
+        metavar="FD",
+        help="write 'done' to this inherited file descriptor when the run has ended and its "
+        "outputs are written, then close it (a supervisor's end-of-run channel)",
+    )
+
+
 def ready_signal(fd: int) -> Callable[[], None]:
     """A call that writes ``ready`` to the inherited file descriptor ``fd`` and closes it: how a
     child process tells its supervisor (``plant_sim sitl``, a test) that it is listening,
     without anyone parsing its log."""
+    return _fd_signal(fd, READY)
 
-    def signal_ready() -> None:
+
+def done_signal(fd: int) -> Callable[[], None]:
+    """A call that writes ``done`` to the inherited file descriptor ``fd`` and closes it: the
+    run has ended (the supervisor may stop the other processes at once)."""
+    return _fd_signal(fd, DONE)
+
+
+def _fd_signal(fd: int, word: bytes) -> Callable[[], None]:
+    def signal() -> None:
         try:
-            os.write(fd, READY)
+            os.write(fd, word)
         finally:
             os.close(fd)
 
-    return signal_ready
+    return signal
 
 
 @contextlib.contextmanager
