@@ -13,16 +13,19 @@ place); otherwise it skips saying how to build one.
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from plant_sim.ardupilot.cli import SIGNAL, _start_disturbance, build_physics
-from plant_sim.ardupilot.sitl import extra_parameters, run_ardupilot_sitl
+from plant_sim.ardupilot.sitl import GCS_PORT, extra_parameters, run_ardupilot_sitl
 from plant_sim.scenario import Scenario
 from service.record.timeseries import Timeseries
-from tests.ardupilot_helpers import ardurover_binary
+from tests.ardupilot_helpers import ardurover_binary, free_instance
 
 DURATION = 120.0  # [s] of the scenario in lockstep
 CONVERGED = 80.0  # [s] after which the bounds hold
@@ -40,11 +43,68 @@ def _errors(out: Path, after: float) -> tuple[Timeseries, np.ndarray, np.ndarray
     return truth, tracking, estimation
 
 
+class GroundStation(threading.Thread):
+    """A ground station on ArduPilot's SERIAL1 during a run: the boat's positions it sees."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(daemon=True)
+        self.port = port
+        self.positions: list[tuple[float, float]] = []  # [deg] GLOBAL_POSITION_INT lat, lon
+        self.armed = False
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        deadline = time.monotonic() + 120.0
+        link = None
+        while link is None and not self.done.is_set() and time.monotonic() < deadline:
+            try:
+                link = mavutil.mavlink_connection(
+                    f"tcp:127.0.0.1:{self.port}", source_system=250, autoreconnect=False
+                )
+            except OSError:
+                time.sleep(0.5)
+        if link is None:
+            return
+        asked = 0.0
+        while not self.done.is_set():
+            now = time.monotonic()
+            if now - asked > 1.0:  # until streaming; a ground station asks for what it shows
+                asked = now
+                link.mav.command_long_send(
+                    1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                    mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2e5, 0, 0, 0, 0, 0,
+                )  # fmt: skip
+            msg = link.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT"], timeout=0.2)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == 1:
+                self.armed |= bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif msg.get_type() == "GLOBAL_POSITION_INT":
+                self.positions.append((msg.lat * 1e-7, msg.lon * 1e-7))
+        link.close()
+
+
 @pytest.mark.slow
 def test_the_paper_ellipse_through_ardupilot_in_lockstep_tracks_against_the_truth(
     paper: Scenario, tmp_path: Path
 ) -> None:
-    s, _ = run_ardupilot_sitl(paper, tmp_path, ardurover_binary(), speedup=10.0, duration=DURATION)
+    binary = ardurover_binary()
+    instance = free_instance()
+    gcs = GroundStation(GCS_PORT + 10 * instance)
+    gcs.start()
+    try:
+        s, _ = run_ardupilot_sitl(
+            paper, tmp_path, binary, speedup=10.0, duration=DURATION, instance=instance,
+        )  # fmt: skip
+    finally:
+        gcs.done.set()
+        gcs.join(5.0)
+    # A ground station on ArduPilot's own port sees the boat armed and moving (metres).
+    assert gcs.armed
+    assert len(gcs.positions) > 10
+    lat = np.array([p[0] for p in gcs.positions])
+    lon = np.array([p[1] for p in gcs.positions])
+    assert np.ptp(lat) * 111e3 > 2.0 and np.ptp(lon) * 111e3 * np.cos(np.radians(lat[0])) > 2.0
     truth, tracking, estimation = _errors(tmp_path, CONVERGED)
     assert truth["t"][-1] >= DURATION - 0.5
     # Within the EKF's error (a few cm) and the observer's lag; without the hold the paper's

@@ -168,8 +168,12 @@ def run_ardupilot_sitl(
     speedup: float = 10.0,
     realtime: bool = False,
     duration: float | None = None,
+    instance: int | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Run the scenario through ArduPilot and write its outputs; returns the summary and notes.
+
+    ``instance``: ArduPilot's ``-I`` (its ports; default the first free one from 3), so that a
+    caller knows where a ground station attaches (`GCS_PORT` + 10 instance).
 
     Raises
     ------
@@ -182,7 +186,7 @@ def run_ardupilot_sitl(
     defaults = binary.parents[3] / "Tools" / "autotest" / "default_params" / "rover.parm"
     if not defaults.is_file():
         raise SitlError(f"no {defaults} beside the ardurover binary")
-    instance = free_instance()
+    instance = free_instance() if instance is None else instance
     if instance is None:
         raise SitlError("no free ArduPilot instance ports (-I 3..39)")
     out_dir.mkdir(parents=True, exist_ok=True)
