@@ -72,9 +72,14 @@ class TickGate:
         self._partial = b""
 
     def hold(self, t_next: float) -> None:
-        """Return once a frame ending at ``t_next`` [s] may be stepped (or the hold ran out)."""
-        self._read(0.0)
-        if not self.open or self.latest == -math.inf or t_next <= self.latest + self.horizon:
+        """Return once a frame ending at ``t_next`` [s] may be stepped (or the hold ran out).
+
+        The pipe is read only when the latest tick known does not already allow the frame: a
+        system call less on most frames (800 a second of ArduPilot's time)."""
+        if not self.open or t_next <= self.latest + self.horizon:
+            return
+        self.poll()
+        if self.latest == -math.inf or t_next <= self.latest + self.horizon:
             return
         self.counters.holds += 1
         start = time.monotonic()
@@ -86,6 +91,10 @@ class TickGate:
                 break
             self._read(left)
         self.counters.held_s += time.monotonic() - start
+
+    def poll(self) -> None:
+        """Take the tick reports already in the pipe, without waiting."""
+        self._read(0.0)
 
     def _read(self, wait: float) -> None:
         """Take every tick report in the pipe, waiting up to ``wait`` [s] for the first."""

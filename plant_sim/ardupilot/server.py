@@ -181,6 +181,7 @@ class PhysicsServer:
         changed = self.physics.pwm_changed_at
         if self.gate is not None and changed is not None and changed != self._seen_change:
             self._seen_change = changed
+            self.gate.poll()  # the tick that changed it was reported before ArduPilot read it
             if self.gate.latest > self._delay_tick:  # the first change since that tick
                 self._delay_tick = self.gate.latest
                 self.delays.append(changed - self.gate.latest)
