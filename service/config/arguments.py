@@ -152,23 +152,21 @@ DONE = b"done\n"  # --done-fd: the run has ended (outputs written)
 
 def add_ready_fd(parser: argparse.ArgumentParser) -> None:
     """Add ``--ready-fd FD`` (see `ready_signal`) to ``parser``."""
-    parser.add_argument(
-        "--ready-fd",
-        type=integer(0, 2**16),
-        metavar="FD",
-        help="write 'ready' to this inherited file descriptor once listening, then close it "
-        "(a supervisor's readiness channel)",
-    )
+    _add_fd(parser, "--ready-fd", "'ready' to this inherited file descriptor once listening")
 
 
 def add_done_fd(parser: argparse.ArgumentParser) -> None:
     """Add ``--done-fd FD`` (see `done_signal`) to ``parser``."""
+    _add_fd(parser, "--done-fd", "'done' to this inherited file descriptor when the run has "
+            "ended and its outputs are written")  # fmt: skip
+
+
+def _add_fd(parser: argparse.ArgumentParser, flag: str, what: str) -> None:
     parser.add_argument(
-        "--done-fd",
+        flag,
         type=integer(0, 2**16),
         metavar="FD",
-        help="write 'done' to this inherited file descriptor when the run has ended and its "
-        "outputs are written, then close it (a supervisor's end-of-run channel)",
+        help=f"write {what}, then close it (a supervisor's channel, instead of reading logs)",
     )
 
 
