@@ -414,7 +414,8 @@ def _outputs(
 
 
 def _tracks_figure(truth: Timeseries, est: Timeseries, out_dir: Path) -> Path | None:
-    """The truth, ArduPilot's estimate and the reference in the x-y plane (y east, x north)."""
+    """The truth, ArduPilot's estimate and the reference in the x-y plane (y east, x north),
+    and beside it the three distances between them over time (log scale: cm matter here)."""
     try:
         import matplotlib
 
@@ -422,15 +423,27 @@ def _tracks_figure(truth: Timeseries, est: Timeseries, out_dir: Path) -> Path | 
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, (ax, ax_e) = plt.subplots(1, 2, figsize=(11, 5), width_ratios=(1, 1.4))
     ax.plot(est["y_d"], est["x_d"], "k--", lw=1, label="reference")
     ax.plot(truth["y"], truth["x"], lw=1, label="truth (physics)")
     ax.plot(est["y"], est["x"], lw=1, label="ArduPilot's estimate (EKF)")
     ax.set_xlabel("y east [m]")
     ax.set_ylabel("x north [m]")
     ax.set_aspect("equal")
-    ax.legend()
+    ax.legend(loc="center", fontsize="small")
     ax.set_title("through ArduPilot Rover")
+    t = est["t"]
+    pairs = (
+        ("truth - reference (tracking)", truth["x"] - est["x_d"], truth["y"] - est["y_d"]),
+        ("estimate - reference (control)", est["x"] - est["x_d"], est["y"] - est["y_d"]),
+        ("estimate - truth (estimation)", est["x"] - truth["x"], est["y"] - truth["y"]),
+    )
+    for label, dx, dy in pairs:
+        ax_e.semilogy(t, np.maximum(np.hypot(dx, dy), 1e-4), lw=0.8, label=label)
+    ax_e.set_xlabel("t [s]")
+    ax_e.set_ylabel("position error [m]")
+    ax_e.grid(True, which="both", lw=0.3)
+    ax_e.legend(fontsize="small")
     path = out_dir / "fig5_ardupilot_tracks.png"
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
