@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.ardupilot.sitl import (
-    DEFAULT_BINARY,
     ardurover_binary,
     build_hint,
     run_ardupilot_sitl,
@@ -76,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     binary = ardurover_binary(a.ardurover)
     if binary is None:
-        print(build_hint(a.ardurover or DEFAULT_BINARY), file=sys.stderr)
+        print(build_hint(a.ardurover), file=sys.stderr)
         return 2
     scenario = load_scenario(a.scenario)
     t0 = time.perf_counter()

@@ -6,7 +6,6 @@ binary or a lack of free ports skips the test with a one-line reason.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -19,7 +18,7 @@ def ardurover_binary() -> Path:
     how to build one."""
     binary = sitl.ardurover_binary()
     if binary is None:
-        pytest.skip(sitl.build_hint(Path(os.environ.get("ARDUROVER") or sitl.DEFAULT_BINARY)))
+        pytest.skip(sitl.build_hint())
     return binary
 
 

@@ -70,14 +70,22 @@ STOP_GRACE = 5.0  # [s, wall]
 ESTIMATE_COLUMNS = (*COLUMNS, "t_vehicle")  # estimate.csv: the record, then ArduPilot's clock
 
 
+def ardurover_path(path: str | Path | None = None) -> Path:
+    """Where to look for ``ardurover``: ``path``, else ``$ARDUROVER``, else the build script's
+    default place."""
+    return Path(path or os.environ.get("ARDUROVER") or DEFAULT_BINARY).expanduser()
+
+
 def ardurover_binary(path: str | Path | None = None) -> Path | None:
-    """``path``, else ``$ARDUROVER``, else the build script's default place; None if absent."""
-    chosen = Path(path or os.environ.get("ARDUROVER") or DEFAULT_BINARY).expanduser()
+    """The binary at `ardurover_path` (``path``, ``$ARDUROVER``, the default); None if absent."""
+    chosen = ardurover_path(path)
     return chosen if chosen.is_file() else None
 
 
-def build_hint(path: Path) -> str:
-    """One line saying where no binary was found and how to build one."""
+def build_hint(path: str | Path | None = None) -> str:
+    """One line saying where no binary was found (`ardurover_path` of ``path``) and how to
+    build one."""
+    path = ardurover_path(path)
     return (
         f"no ardurover at {path} (set ARDUROVER or --ardurover, or build it with "
         "../shared/ardupilot/build-rover-sitl.sh MIRRORS)"
@@ -477,10 +485,7 @@ def main_ardupilot_sitl(args: Any) -> int:
 
     binary = ardurover_binary(args.ardurover)
     if binary is None:
-        raise UsageError(
-            "--ardurover: "
-            + build_hint(Path(args.ardurover or os.environ.get("ARDUROVER") or DEFAULT_BINARY))
-        )
+        raise UsageError("--ardurover: " + build_hint(args.ardurover))
     speedup = 1.0 if args.realtime and args.speedup == DEFAULT_SPEEDUP else args.speedup
     if not (math.isfinite(speedup) and speedup > 0):
         raise UsageError(f"--speedup: expected a positive factor, got {speedup:g}")
