@@ -184,13 +184,13 @@ def done_signal(fd: int) -> Callable[[], None]:
 
 
 def _fd_signal(fd: int, word: bytes) -> Callable[[], None]:
-    def signal() -> None:
+    def send() -> None:  # not "signal": that is the module stop_on_signals uses
         try:
             os.write(fd, word)
         finally:
             os.close(fd)
 
-    return signal
+    return send
 
 
 @contextlib.contextmanager
