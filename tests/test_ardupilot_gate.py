@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -15,8 +18,13 @@ from plant_sim.ardupilot.cli import build_physics
 from plant_sim.ardupilot.gate import TickGate, pack_tick
 from plant_sim.ardupilot.json_backend import build_servo_packet
 from plant_sim.ardupilot.server import PhysicsServer
+from plant_sim.ardupilot.sitl import ESTIMATE_COLUMNS, Recorder
 from plant_sim.scenario import Scenario
+from protocol.types import ForceSetpoint, VesselState
 from service.config.arguments import run
+from service.core.reference import ReferencePoint
+from service.node import TickOutput
+from service.record.timeseries import Timeseries, TimeseriesWriter
 
 HORIZON = 0.0125  # [s] a 10 ms control period and 2.5 ms
 
@@ -164,3 +172,31 @@ def test_the_delay_from_a_tick_to_the_thrust_it_changed_is_measured(paper: Scena
             server.sock.close()
             gate.close()
             os.close(w)
+
+
+def test_a_tick_report_that_cannot_be_written_is_counted_and_the_tick_still_recorded(
+    tmp_path: Path,
+) -> None:
+    r, w = os.pipe()
+    os.close(r)  # the physics has gone: writes fail with EPIPE
+    writer = TimeseriesWriter(tmp_path / "estimate.csv", columns=ESTIMATE_COLUMNS)
+    stop = threading.Event()
+    rec = Recorder(writer, 10.0, lambda: None, stop, tick_fd=w)
+    state = VesselState(1.0, 0.5, 0.2, 0.1, 0.0, 0.0, 0.0)
+    out = TickOutput(
+        setpoint=ForceSetpoint(1.0, 1.0, 1, 1.0, 0.0, 0.0, False),
+        step=SimpleNamespace(b_hat=(0.1, 0.2, 0.3)),  # type: ignore[arg-type]
+        reference=ReferencePoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        reference_time=0.0,
+        state=state,
+    )
+    try:
+        previous = signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # as Python starts
+        rec(out, 1.0, None)  # type: ignore[arg-type]
+    finally:
+        signal.signal(signal.SIGPIPE, previous)
+        writer.close()
+        os.close(w)
+    assert rec.tick_reports_lost == 1
+    assert rec.rows == 1
+    assert len(Timeseries.read_csv(tmp_path / "estimate.csv")) == 1

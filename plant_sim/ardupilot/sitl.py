@@ -129,12 +129,16 @@ class Recorder:
     t0: float | None = None  # [s] ArduPilot's time of the first tracking tick
     rows: int = 0
     failsafe_ticks: int = 0
+    tick_reports_lost: int = 0  # pipe writes that failed (full, or the physics gone)
     why: str | None = None  # why the run was stopped early (None: it was not)
 
     def __call__(self, out: TickOutput, now: float, timing: TickTiming) -> None:
         st, sp, step, ref = out.state, out.setpoint, out.step, out.reference
         if self.tick_fd is not None:  # after the setpoint went out: ArduPilot may go on
-            os.write(self.tick_fd, pack_tick(st.time_s))
+            try:
+                os.write(self.tick_fd, pack_tick(st.time_s))
+            except OSError:  # the hold times out instead; the tick is still recorded
+                self.tick_reports_lost += 1
         if step is None or ref is None:
             if self.t0 is not None:
                 self.failsafe_ticks += 1
@@ -387,6 +391,7 @@ def _outputs(
             "speedup": speedup,
             "armed_and_tracking_at_s": recorder.t0,
             "failsafe_ticks": recorder.failsafe_ticks,
+            "tick_reports_lost": recorder.tick_reports_lost,
             "failsafe_events": service.node.failsafe_events,
             "rc_saturated": getattr(service.codec, "saturated", None),
             "ekf_origin_offset_m": getattr(service.codec, "offset", None),
