@@ -14,7 +14,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import signal
 import sys
 from pathlib import Path
@@ -30,6 +29,7 @@ from service.config.arguments import (
     ArgumentParser,
     UsageError,
     add_ready_fd,
+    fd_problem,
     integer,
     output_dir,
     output_file,
@@ -221,12 +221,9 @@ def _gate(args: argparse.Namespace, scenario: Scenario) -> TickGate | None:
             raise UsageError("--tick-horizon: needs --tick-fd")
         return None
     horizon = default_tick_horizon(scenario) if args.tick_horizon is None else args.tick_horizon
-    try:
-        os.fstat(args.tick_fd)
-    except OSError as exc:
-        raise UsageError(
-            f"--tick-fd {args.tick_fd}: not an open descriptor ({exc.strerror})"
-        ) from None
+    problem = fd_problem(args.tick_fd)
+    if problem is not None:
+        raise UsageError(f"--tick-fd {args.tick_fd}: not an open descriptor ({problem})")
     return TickGate(args.tick_fd, horizon)
 
 

@@ -161,10 +161,28 @@ def add_done_fd(parser: argparse.ArgumentParser) -> None:
             "ended and its outputs are written")  # fmt: skip
 
 
+def fd_problem(fd: int) -> str | None:
+    """Why ``fd`` is not an open file descriptor of this process (None: it is)."""
+    try:
+        os.fstat(fd)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def inherited_fd(text: str) -> int:
+    """A ``type=`` for an open, inherited file descriptor (a supervisor's pipe)."""
+    fd = integer(0, 2**16)(text)
+    problem = fd_problem(fd)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"{fd}: not an open descriptor ({problem})")
+    return fd
+
+
 def _add_fd(parser: argparse.ArgumentParser, flag: str, what: str) -> None:
     parser.add_argument(
         flag,
-        type=integer(0, 2**16),
+        type=inherited_fd,
         metavar="FD",
         help=f"write {what}, then close it (a supervisor's channel, instead of reading logs)",
     )
