@@ -45,13 +45,29 @@ class Reports:
         return sum(self.counts.values())
 
 
+class _Stderr(logging.StreamHandler):
+    """A handler that writes to whatever `sys.stderr` is when a record comes.
+
+    An entry point run in-process (a test's ``main([...])``, an embedding script) may outlive
+    the stream that was stderr when it configured logging; a handler bound to that stream would
+    then fail on every record of a thread still running.
+    """
+
+    @property
+    def stream(self) -> object:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: object) -> None:
+        pass  # StreamHandler.__init__ assigns one; the property always answers sys.stderr
+
+
 def configure(level: int = logging.INFO) -> None:
     """Log ``name: message`` lines to stderr, flushed per record (a supervisor reads them live)."""
     root = logging.getLogger()
-    if any(getattr(h, "_marine", False) for h in root.handlers):
+    if any(isinstance(h, _Stderr) for h in root.handlers):
         return
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _Stderr()
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
-    handler._marine = True  # type: ignore[attr-defined]
     root.addHandler(handler)
     root.setLevel(level)

@@ -611,3 +611,31 @@ def _cli(argv: list[str]) -> int | str | None:
         return cli_main(argv)
     except SystemExit as exc:  # argparse's own errors exit from inside parse_args
         return exc.code
+
+
+def test_entry_point_logging_writes_to_the_stderr_of_the_moment(monkeypatch):
+    """`reporting.configure` (what ``main`` runs) follows `sys.stderr`: an entry point run
+    in-process whose thread logs after the stream it started with was closed (pytest closes
+    each test's capture) neither fails the record nor loses it."""
+    import io
+    import logging
+
+    from service import reporting
+
+    root = logging.getLogger()
+    before = list(root.handlers)
+    first, second = io.StringIO(), io.StringIO()
+    monkeypatch.setattr(sys, "stderr", first)
+    try:
+        reporting.configure()
+        reporting.configure()  # once only
+        added = [h for h in root.handlers if h not in before]
+        assert len(added) == 1
+        first.close()
+        monkeypatch.setattr(sys, "stderr", second)
+        logging.getLogger("guidance").warning("after the first stream closed")
+        assert second.getvalue() == "guidance: after the first stream closed\n"
+    finally:
+        for h in root.handlers:
+            if h not in before:
+                root.removeHandler(h)

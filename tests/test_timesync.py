@@ -181,8 +181,8 @@ def test_the_service_answers_a_vehicles_timesync_request() -> None:
             msg = receive(vehicle, "TIMESYNC")
             if msg.tc1 != 0:
                 break
-            # The service's own request, once it saw the vehicle: answer it as ArduPilot does.
-            vehicle.mav.timesync_send(round(time.monotonic() * 1e9), msg.ts1)
+            # The service's own request, once it saw the vehicle: left unanswered here, since an
+            # answer on our clock would be the least-delayed sample the check below meets.
         after = time.monotonic()
         assert msg.ts1 == 4242
         assert before * 1e9 <= msg.tc1 <= after * 1e9  # the service's monotonic clock [ns]
