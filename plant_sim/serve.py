@@ -37,7 +37,7 @@ import logging
 import select
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,21 +46,14 @@ import numpy as np
 
 from plant_sim import session as vs
 from plant_sim.codec import AUTOPILOT_COMPONENT, SitlVehicleLink
+from plant_sim.recorder import VehicleRecord
 from plant_sim.scenario import Scenario
 from plant_sim.session import LOCKSTEP_RESEND, VehicleSession
-from plant_sim.truth import SimTruthPublisher
 from plant_sim.vehicle import SimulatedVessel
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
 from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule, format_address
 from protocol.signing import enable_signing, signature_counts
-from protocol.tlog import TlogWriter
 from protocol.types import GeodeticOrigin
-from service.record.timeseries import (
-    DISTURBANCE_COLUMNS,
-    STATE_COLUMNS,
-    TAU_COLUMNS,
-    TimeseriesWriter,
-)
 from service.telemetry.session import SessionSettings
 
 __all__ = ["AUTOPILOT_COMPONENT", "LOCKSTEP_RESEND", "ServeSettings", "VehicleServer"]
@@ -105,22 +98,11 @@ class VehicleServer:
         self.duration = scenario.duration if settings.duration is None else settings.duration
         self.origin = GeodeticOrigin(*scenario.origin)
         self.origin.validate()
-        self.writer: TimeseriesWriter | None = None
-        self.tlog: TlogWriter | None = None
-        if settings.out_dir is not None:
-            settings.out_dir.mkdir(parents=True, exist_ok=True)
-            self.writer = TimeseriesWriter(settings.out_dir / "timeseries.csv")
-            self.tlog = TlogWriter(settings.out_dir / "vehicle.tlog")
-        self.truth: SimTruthPublisher | None = None
-        if settings.telemetry is not None:
-            self.truth = SimTruthPublisher(
-                self.sysid,
-                settings=settings.telemetry,
-                decimation=settings.telemetry_decimation,
-                on_problem=log.warning,
-            ).start()
-        sink = self._on_row if (self.writer or self.truth) else None
-        self.vessel = SimulatedVessel(scenario, row_sink=sink)
+        self.record = VehicleRecord(
+            settings.out_dir, settings.telemetry, self.sysid, settings.telemetry_decimation
+        )
+        self.tlog = self.record.tlog
+        self.vessel = SimulatedVessel(scenario, row_sink=self.record.row_sink)
         self.session = VehicleSession(
             scenario, self.vessel, lockstep=settings.lockstep, duration=self.duration
         )
@@ -136,18 +118,6 @@ class VehicleServer:
         self.codec = SitlVehicleLink(self.link.mav, self.sysid, self.origin, self.session.reports)
         self.codec.signature_rejections = self.signature_rejections
         self._send_errors = 0
-
-    def _on_row(self, row: Sequence[float]) -> None:
-        """One control tick's record: to the CSV and, on zenoh, the truth (vessel/N/sim/)."""
-        if self.writer is not None:
-            self.writer.write_row(row)
-        if self.truth is not None:
-            self.truth.publish(
-                row[0],
-                row[STATE_COLUMNS],
-                row[DISTURBANCE_COLUMNS],
-                tau_applied=row[TAU_COLUMNS],
-            )
 
     @property
     def round_trips(self) -> Any:
@@ -292,13 +262,9 @@ class VehicleServer:
     def close(self) -> None:
         """Flush and close outputs and the link; write the figures if asked."""
         self.vessel.flush_rows()
-        if self.truth is not None:
-            self.truth.close()
+        self.record.close_truth()
         if self.settings.stats_path is not None:
             self.settings.stats_path.write_text(json.dumps(self.figures(), indent=2) + "\n")
-        if self.writer is not None:
-            self.writer.close()
-        if self.tlog is not None:
-            self.tlog.close()
+        self.record.close()
         with contextlib.suppress(OSError):
             self.link.close()

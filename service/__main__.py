@@ -26,6 +26,12 @@ from service.config.arguments import (
     run,
 )
 from service.config.guidance import load_guidance
+from service.link import (
+    DEFAULT_COMPONENT_ID,
+    DEFAULT_TARGET_COMPONENT,
+    DEFAULT_TARGET_SYSTEM,
+    LinkSettings,
+)
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
 from service.telemetry.session import SessionSettings, add_session_arguments, build_config
 from service.vehicles import PROFILES
@@ -55,14 +61,14 @@ def _parser() -> ArgumentParser:
     p.add_argument(
         "--target-system",
         type=integer(1, 255),
-        default=runtime.DEFAULT_TARGET_SYSTEM,
+        default=DEFAULT_TARGET_SYSTEM,
         metavar="N",
         help="vehicle system id (default %(default)s)",
     )
     p.add_argument(
         "--target-component",
         type=integer(0, 255),
-        default=runtime.DEFAULT_TARGET_COMPONENT,
+        default=DEFAULT_TARGET_COMPONENT,
         metavar="N",
         help="vehicle component id (default %(default)s, the autopilot)",
     )
@@ -76,7 +82,7 @@ def _parser() -> ArgumentParser:
     p.add_argument(
         "--component-id",
         type=integer(0, 255),
-        default=runtime.DEFAULT_COMPONENT_ID,
+        default=DEFAULT_COMPONENT_ID,
         metavar="N",
         help="our component id (default %(default)s, MAV_COMP_ID_ONBOARD_COMPUTER)",
     )
@@ -146,7 +152,7 @@ def _main(argv: Sequence[str] | None) -> int:
         signing_key = None if args.signing_key is None else load_key(args.signing_key)
     except SigningKeyError as exc:
         raise UsageError(f"--signing-key: {exc}") from None
-    link = runtime.LinkSettings(
+    link = LinkSettings(
         connection=args.mavlink,
         target_system=args.target_system,
         target_component=args.target_component,

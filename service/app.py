@@ -17,7 +17,8 @@ from typing import Any
 from protocol.signing import signature_counts
 from service.config.arguments import stop_on_signals
 from service.config.guidance import GuidanceConfig
-from service.runtime import GuidanceService, LinkSettings
+from service.link import LinkSettings
+from service.runtime import GuidanceService
 from service.session import ServiceOptions
 from service.telemetry.session import SessionSettings
 from service.timing import MS_PER_S

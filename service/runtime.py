@@ -30,14 +30,12 @@ import select
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
-from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule
-from protocol.signing import enable_signing
+from protocol.mavlink import peer_binding
 from protocol.types import GuidanceStatus, MessageRejected
 from service.config.guidance import GuidanceConfig
+from service.link import LinkSettings
 from service.node import TickOutput
 from service.session import (
     DEFAULT_HEARTBEAT_TIMEOUT,
@@ -54,14 +52,10 @@ from service.timing import TickTiming, TimingLog
 from service.vehicles import profile
 
 __all__ = [
-    "DEFAULT_COMPONENT_ID",
     "DEFAULT_HEARTBEAT_TIMEOUT",
     "DEFAULT_STATUS_RATE",
-    "DEFAULT_TARGET_COMPONENT",
-    "DEFAULT_TARGET_SYSTEM",
     "EARLY_TICK_WINDOW",
     "GuidanceService",
-    "LinkSettings",
     "ServiceOptions",
     "StatusHook",
     "TickHook",
@@ -69,9 +63,6 @@ __all__ = [
     "TimingLog",
 ]
 
-DEFAULT_TARGET_SYSTEM = 1  # [-] the vehicle's MAVLink system id
-DEFAULT_TARGET_COMPONENT = dialect.MAV_COMP_ID_AUTOPILOT1  # [-] the vehicle's autopilot
-DEFAULT_COMPONENT_ID = GUIDANCE_COMPONENT  # [-] our component id (191)
 MAX_WAIT = 0.05  # [s] longest single wait, so a stop request is seen promptly
 MAX_DRAIN = 1000  # [-] messages handled per wake-up before the schedule is checked again
 EMPTY_WAKEUPS_BEFORE_BACKOFF = 8  # [-] readable-but-empty wake-ups in a row before backing off
@@ -82,58 +73,6 @@ log = logging.getLogger("guidance")
 
 TickHook = Callable[[TickOutput, float, TickTiming], None]
 StatusHook = Callable[[GuidanceStatus], None]
-
-
-@dataclass(frozen=True, slots=True)
-class LinkSettings:
-    """Where and as whom the service talks MAVLink.
-
-    Attributes
-    ----------
-    connection : str
-        A pymavlink connection string (see `protocol.mavlink.open_link`).
-    target_system, target_component : int
-        The vehicle's system and component ids.
-    system_id : int or None
-        Our system id; None: the target's (a companion computer shares its vehicle's id).
-    component_id : int
-        Our component id.
-    baud : int
-        Serial baud rate [bit/s]; ignored for network links.
-    signing_key : bytes or None
-        MAVLink 2 signing key (32 bytes, see `protocol.signing.load_key`): sign everything
-        sent and accept only frames signed with it. None: no signing.
-    """
-
-    connection: str
-    target_system: int = DEFAULT_TARGET_SYSTEM
-    target_component: int = DEFAULT_TARGET_COMPONENT
-    system_id: int | None = None
-    component_id: int = DEFAULT_COMPONENT_ID
-    baud: int = 115200
-    signing_key: bytes | None = field(default=None, repr=False)
-
-    @property
-    def own_system(self) -> int:
-        """Our system id."""
-        return self.target_system if self.system_id is None else self.system_id
-
-    def open(self, peer_timeout: float = DEFAULT_PEER_TIMEOUT) -> Any:
-        """Open the link (raises `protocol.mavlink.LinkError` naming the connection).
-
-        A listening link follows the address that proves itself the target vehicle with its
-        HEARTBEAT, and another only after ``peer_timeout`` [s] of silence (`protocol.peer`).
-        """
-        link = open_link(
-            self.connection,
-            source_system=self.own_system,
-            source_component=self.component_id,
-            baud=self.baud,
-            peer=PeerRule(self.target_system, self.target_component, peer_timeout),
-        )
-        if self.signing_key is not None:
-            enable_signing(link, self.signing_key)
-        return link
 
 
 class GuidanceService:

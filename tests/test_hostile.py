@@ -75,8 +75,9 @@ from protocol.types import (
     VesselState,
 )
 from service.config.guidance import GuidanceConfig, load_guidance
+from service.link import LinkSettings
 from service.record.timeseries import Timeseries
-from service.runtime import GuidanceService, LinkSettings, ServiceOptions
+from service.runtime import GuidanceService, ServiceOptions
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 VEHICLE = (1, AUTOPILOT_COMPONENT)  # the vehicle's ids

@@ -36,7 +36,8 @@ from protocol.peer import Admission, DropReason, PeerBinding, PeerRule, format_a
 from protocol.signing import enable_signing, new_signed_mav
 from protocol.types import GuidanceStatus, VesselState
 from service.config.guidance import load_guidance
-from service.runtime import GuidanceService, LinkSettings, ServiceOptions
+from service.link import LinkSettings
+from service.runtime import GuidanceService, ServiceOptions
 from service.telemetry.schema import status_sample
 from tests.conftest import PAPER
 from tests.sitl_helpers import log_lines, receive

@@ -38,10 +38,10 @@ from protocol.mavlink import bound_address, dialect, new_mav, open_link, peer_bi
 from protocol.types import ForceSetpoint, GuidanceMode, GuidanceSetpointFlags, VesselState
 from service.__main__ import main as cli_main
 from service.config.guidance import GuidanceConfig, load_guidance
+from service.link import LinkSettings
 from service.runtime import (
     EARLY_TICK_WINDOW,
     GuidanceService,
-    LinkSettings,
     ServiceOptions,
     TickTiming,
 )
@@ -623,19 +623,14 @@ def test_entry_point_logging_writes_to_the_stderr_of_the_moment(monkeypatch):
     from service import reporting
 
     root = logging.getLogger()
-    before = list(root.handlers)
+    # As on a fresh start: an earlier test's in-process main may have configured it already.
+    monkeypatch.setattr(root, "handlers", [])
     first, second = io.StringIO(), io.StringIO()
     monkeypatch.setattr(sys, "stderr", first)
-    try:
-        reporting.configure()
-        reporting.configure()  # once only
-        added = [h for h in root.handlers if h not in before]
-        assert len(added) == 1
-        first.close()
-        monkeypatch.setattr(sys, "stderr", second)
-        logging.getLogger("guidance").warning("after the first stream closed")
-        assert second.getvalue() == "guidance: after the first stream closed\n"
-    finally:
-        for h in root.handlers:
-            if h not in before:
-                root.removeHandler(h)
+    reporting.configure()
+    reporting.configure()  # once only
+    assert len(root.handlers) == 1
+    first.close()
+    monkeypatch.setattr(sys, "stderr", second)
+    logging.getLogger("guidance").warning("after the first stream closed")
+    assert second.getvalue() == "guidance: after the first stream closed\n"

@@ -49,9 +49,10 @@ from plant_sim.sitl import SitlError, start_ready
 from protocol.mavlink import LinkError
 from protocol.types import wrap_angle
 from service.config.guidance import load_guidance
+from service.link import LinkSettings
 from service.node import TickOutput
 from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter, rms
-from service.runtime import GuidanceService, LinkSettings, ServiceOptions
+from service.runtime import GuidanceService, ServiceOptions
 from service.timing import TickTiming
 
 log = logging.getLogger("plant_sim.ardupilot")
