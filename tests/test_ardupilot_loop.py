@@ -74,7 +74,12 @@ class GroundStation(threading.Thread):
                     1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                     mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2e5, 0, 0, 0, 0, 0,
                 )  # fmt: skip
-            msg = link.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT"], timeout=0.2)
+            # blocking: without it recv_match returns at once and this loop would spin, holding
+            # the GIL the in-process service needs for each tick (5 ms a tick, the switch
+            # interval: the run took four times as long).
+            msg = link.recv_match(
+                type=["GLOBAL_POSITION_INT", "HEARTBEAT"], blocking=True, timeout=0.2
+            )
             if msg is None:
                 continue
             if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == 1:

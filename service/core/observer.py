@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from protocol.types import Mat3
 from protocol.types import Vec3Like as Vec3
@@ -47,6 +46,10 @@ class DisturbanceObserver:
     @classmethod
     def create(cls, model: VesselParameters, K0: Mat3, period: float) -> DisturbanceObserver:
         """Precompute the observer's constants."""
+        # Imported here: scipy.linalg is a third of a command's start-up, which a mistake in
+        # its arguments or files should not wait for.
+        import scipy.linalg
+
         k0 = np.array(K0, dtype=float)
         phi = scipy.linalg.expm(-k0 * period)
         return cls(

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from protocol.types import Mat3
 from service.core.backstepping import backstepping
@@ -79,7 +78,7 @@ def spectral_radius(
     # Exact zero-order-hold discretisation of the linearised plant.
     aug = np.zeros((9, 9))
     aug[:6, :6], aug[:6, 6:] = a * period, b * period
-    e = scipy.linalg.expm(aug)
+    e = _expm(aug)
     ad, bd = e[:6, :6], e[:6, 6:]
 
     def control(z: np.ndarray) -> np.ndarray:
@@ -165,8 +164,15 @@ def _zoh(a: np.ndarray, b: np.ndarray, length: float) -> tuple[np.ndarray, np.nd
     n, m = b.shape
     aug = np.zeros((n + m, n + m))
     aug[:n, :n], aug[:n, n:] = a * length, b * length
-    e = scipy.linalg.expm(aug)
+    e = _expm(aug)
     return e[:n, :n], e[:n, n:]
+
+
+def _expm(a: np.ndarray) -> np.ndarray:
+    """The matrix exponential (scipy.linalg imported on first use, as in `observer`)."""
+    import scipy.linalg
+
+    return np.asarray(scipy.linalg.expm(a))
 
 
 def _plant_jacobian(model: VesselParameters) -> tuple[np.ndarray, np.ndarray]:
