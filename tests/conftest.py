@@ -9,8 +9,10 @@ import pytest
 from hypothesis import settings
 
 from plant_sim.scenario import Scenario, load_scenario
+from plant_sim.simulate import simulate
 from service.config.vessel import load_vessel
 from service.core.model import VesselParameters
+from service.record.timeseries import Timeseries
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
@@ -40,3 +42,9 @@ def vessel() -> VesselParameters:
 @pytest.fixture(scope="session")
 def paper() -> Scenario:
     return load_scenario(PAPER)
+
+
+@pytest.fixture(scope="session")
+def paper_run(paper: Scenario) -> Timeseries:
+    """The paper's 400 s scenario run in-process, once for the session (tests only read it)."""
+    return simulate(paper)

@@ -88,9 +88,9 @@ def test_gauss_markov_statistics():
         rho = float(np.corrcoef(x[:-1, i], x[1:, i])[0, 1])
         assert rho == pytest.approx(math.exp(-dt / tc[i]), abs=0.005), f"lag-1 rho of axis {i}"
     # The first value is already stationary: across seeds its std is sigma (200 seeds: 5 %).
-    first = np.array([GaussMarkov(tc, sigma, seed=s, dt=dt)(0.0) for s in range(400)])
+    first = np.array(GaussMarkov(tc, sigma, seed=range(400), dt=dt)(0.0))  # (3, 400), batched
     for i in range(3):
-        assert 0.85 * sigma[i] <= float(np.std(first[:, i])) <= 1.15 * sigma[i]
+        assert 0.85 * sigma[i] <= float(np.std(first[i])) <= 1.15 * sigma[i]
 
 
 def test_gauss_markov_is_deterministic_continuous_and_batched():
@@ -175,11 +175,10 @@ def test_gauss_markov_axes_are_independent():
     """Each axis draws its own normal numbers: across seeds the first values (and values
     later on) of two axes are uncorrelated (200 seeds: |r| < 4 / sqrt(200) = 0.28)."""
     for t in (0.0, 3.0):
-        x = np.array(
-            [GaussMarkov((1.0, 1.0, 1.0), (1.0, 2.0, 3.0), s, 0.01)(t) for s in range(200)]
-        )
+        # Batched (one value per seed, the same as 200 single runs: see the batched test).
+        x = np.array(GaussMarkov((1.0, 1.0, 1.0), (1.0, 2.0, 3.0), range(200), 0.01)(t))
         for i, j in ((0, 1), (0, 2), (1, 2)):
-            r = float(np.corrcoef(x[:, i], x[:, j])[0, 1])
+            r = float(np.corrcoef(x[i], x[j])[0, 1])
             assert abs(r) < 0.28, f"axes {i} and {j} correlated at t = {t}: r = {r:.3f}"
 
 

@@ -57,11 +57,6 @@ def predicted() -> ind.Figures:
     return ind.predict_paper_figures()
 
 
-@pytest.fixture(scope="module")
-def paper_run(paper: Scenario) -> Timeseries:
-    return simulate(paper)
-
-
 def project_figures(ts: Timeseries) -> dict[str, float]:
     """The project's figures, through its own summary (what the README and summary.json say)."""
     s = summary(ts, (200.0, 400.0), 50.0)

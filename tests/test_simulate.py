@@ -21,11 +21,6 @@ from service.record.timeseries import COLUMNS, Timeseries, summary, tracking_err
 from tests.conftest import PAPER, ROOT
 
 
-@pytest.fixture(scope="module")
-def paper_run(paper) -> Timeseries:
-    return simulate(paper)
-
-
 def test_paper_converges_and_tracks_at_millimetres(paper_run):
     s = summary(paper_run, (200.0, 400.0), 50.0)
     assert s["settling_time_5cm_s"] is not None and s["settling_time_5cm_s"] < 65.0

@@ -11,7 +11,6 @@ import sys
 import numpy as np
 import pytest
 
-from plant_sim.simulate import simulate
 from plant_sim.sitl import free_udp_port
 from service.record.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
@@ -38,13 +37,13 @@ def _sitl(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_lockstep_sitl_matches_in_process_simulation(tmp_path, paper):
+def test_lockstep_sitl_matches_in_process_simulation(tmp_path, paper_run):
     out = tmp_path / "sitl"
     proc = _sitl("--scenario", str(PAPER), "--out", str(out), timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "steady RMS" in proc.stdout
     sitl = Timeseries.read_csv(out / "timeseries.csv")
-    ref = simulate(paper)
+    ref = paper_run
     assert len(sitl) == len(ref) == 40001
     np.testing.assert_allclose(sitl["t"], ref["t"], atol=1e-9)
     for col in ("x", "y"):
