@@ -32,6 +32,7 @@ from service.config.arguments import (
     ArgumentParser,
     UsageError,
     add_done_fd,
+    add_events_fd,
     add_ready_fd,
     done_signal,
     output_dir,
@@ -86,6 +87,7 @@ def _parser() -> ArgumentParser:
     v.add_argument("--stats", type=Path, metavar="FILE", help="on stop, write figures (JSON)")
     add_ready_fd(v)
     add_done_fd(v)
+    add_events_fd(v)
     v.add_argument(
         "--signing-key",
         type=Path,
@@ -200,7 +202,7 @@ def main_serve(a: argparse.Namespace) -> int:
     print(f"plant_sim: vehicle {sysid} on {settings.connection} ({mode})", file=sys.stderr)
     if a.ready_fd is not None:
         ready_signal(a.ready_fd)()
-    with stop_on_signals() as stop:
+    with reporting.events_to(a.events_fd), stop_on_signals() as stop:
         server.run(stop)
     if a.done_fd is not None:
         done_signal(a.done_fd)()

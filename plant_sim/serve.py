@@ -54,6 +54,7 @@ from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_bindin
 from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule, format_address
 from protocol.signing import enable_signing, signature_counts
 from protocol.types import GeodeticOrigin
+from service.reporting import milestone
 from service.telemetry.session import SessionSettings
 
 __all__ = ["AUTOPILOT_COMPONENT", "LOCKSTEP_RESEND", "ServeSettings", "VehicleServer"]
@@ -173,7 +174,9 @@ class VehicleServer:
         drop of each kind."""
         assert self.peer is not None
         for event in self.peer.take_events():
-            log.info("%s", event.describe(self.peer.rule))
+            peer = event.kind == "peer"
+            extra = milestone("peer", address=format_address(event.address)) if peer else None
+            log.info("%s", event.describe(self.peer.rule), extra=extra)
             if event.kind == "peer":
                 note = f"MAVLink peer {format_address(event.address)}".encode()
                 self.send(self.link.mav.statustext_encode(dialect.MAV_SEVERITY_NOTICE, note))

@@ -27,7 +27,7 @@ from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol.mapping import usec_from_seconds
 from protocol.types import ForceSetpoint, VesselState
-from service.reporting import Reports
+from service.reporting import Reports, milestone
 from service.session import HEARTBEAT_PERIOD
 
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
@@ -328,11 +328,10 @@ class VehicleSession:
 
     def _events(self) -> None:
         """Vessel events (arming, timeouts) as STATUSTEXT and on the log."""
-        for text in self.vessel.take_events():
-            timeout = "timeout" in text
-            log.log(
-                logging.WARNING if timeout else logging.INFO, "t=%.2f s: %s", self.vessel.t, text
-            )
+        for name, text in self.vessel.take_events():
+            timeout = name == "setpoint_timeout"
+            level = logging.WARNING if timeout else logging.INFO
+            log.log(level, "t=%.2f s: %s", self.vessel.t, text, extra=milestone(name))
             self._outbox.append(
                 SendText(SEVERITY_WARNING if timeout else SEVERITY_INFO, text[:STATUSTEXT_LENGTH])
             )

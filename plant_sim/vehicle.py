@@ -49,7 +49,7 @@ class VehicleCounters:
     timeouts: int = 0  # setpoint-timeout events (zero force applied)
     arm_changes: int = 0
     messages_rejected: int = 0
-    events: list[str] = field(default_factory=list)
+    events: list[tuple[str, str]] = field(default_factory=list)  # (milestone, text), unsent
 
 
 class SimulatedVessel:
@@ -99,7 +99,8 @@ class SimulatedVessel:
         """Arm or disarm (MAV_CMD_COMPONENT_ARM_DISARM)."""
         if armed != self.armed:
             self.counters.arm_changes += 1
-            self.counters.events.append("armed" if armed else "disarmed")
+            state = "armed" if armed else "disarmed"
+            self.counters.events.append((state, state))
         self.armed = armed
 
     def on_setpoint(self, sp: ForceSetpoint, now: float) -> bool:
@@ -119,7 +120,7 @@ class SimulatedVessel:
             self._context = sp.context
         if self._timed_out:
             self._timed_out = False
-            self.counters.events.append("setpoints resumed")
+            self.counters.events.append(("setpoints_resumed", "setpoints resumed"))
         self.counters.setpoints_accepted += 1
         return True
 
@@ -173,7 +174,10 @@ class SimulatedVessel:
             self._timed_out = True
             self.counters.timeouts += 1
             self.counters.events.append(
-                f"setpoint timeout: no setpoint for {self.timeout:g} s, applying zero force"
+                (
+                    "setpoint_timeout",
+                    f"setpoint timeout: no setpoint for {self.timeout:g} s, applying zero force",
+                )
             )
 
     def _record(self, t: float) -> None:
@@ -195,7 +199,8 @@ class SimulatedVessel:
                 self.row_sink(row)
         self._rows.clear()
 
-    def take_events(self) -> list[str]:
-        """Events since the last call (for STATUSTEXT and the log)."""
+    def take_events(self) -> list[tuple[str, str]]:
+        """Events since the last call, ``(milestone name, text)`` (for STATUSTEXT and the
+        log)."""
         events, self.counters.events = self.counters.events, []
         return events

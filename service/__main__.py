@@ -18,6 +18,7 @@ from service import app, reporting, runtime
 from service.config.arguments import (
     ArgumentParser,
     UsageError,
+    add_events_fd,
     add_ready_fd,
     integer,
     number,
@@ -137,6 +138,7 @@ def _parser() -> ArgumentParser:
         help="on stop, write the loop's timing figures and counters here (JSON)",
     )
     add_ready_fd(p)
+    add_events_fd(p)
     return p
 
 
@@ -175,17 +177,18 @@ def _main(argv: Sequence[str] | None) -> int:
         telemetry = SessionSettings.from_args(args)
         build_config(telemetry)  # a bad --zenoh-config fails here, in one line
     try:
-        return app.main(
-            config,
-            link,
-            options,
-            stats_path=args.stats,
-            telemetry=telemetry,
-            telemetry_decimation=args.telemetry_decimation,
-            config_path=args.config,
-            vehicle=args.vehicle,
-            ready=None if args.ready_fd is None else ready_signal(args.ready_fd),
-        )
+        with reporting.events_to(args.events_fd):
+            return app.main(
+                config,
+                link,
+                options,
+                stats_path=args.stats,
+                telemetry=telemetry,
+                telemetry_decimation=args.telemetry_decimation,
+                config_path=args.config,
+                vehicle=args.vehicle,
+                ready=None if args.ready_fd is None else ready_signal(args.ready_fd),
+            )
     except LinkError as exc:
         raise UsageError(f"--mavlink: {exc}") from None
     except ValueError as exc:  # a profile that cannot work with this config (no frame)

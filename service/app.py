@@ -18,6 +18,7 @@ from protocol.signing import signature_counts
 from service.config.arguments import stop_on_signals
 from service.config.guidance import GuidanceConfig
 from service.link import LinkSettings
+from service.reporting import milestone
 from service.runtime import GuidanceService
 from service.session import ServiceOptions
 from service.telemetry.session import SessionSettings
@@ -95,6 +96,7 @@ def main(
     log.info(
         "stopped (failsafe setpoint sent); %s; overruns %d; rejected %d",
         service.timing.summary(), service.node.overruns, service.node.rejected,
+        extra=milestone("stopped"),
     )  # fmt: skip
     if stats_path is not None:
         node = service.node

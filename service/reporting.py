@@ -8,15 +8,26 @@ counts go into ``--stats`` and status.
 `configure` sets up the command-line entry points' logging: one line per record on stderr,
 ``name: message`` (the logger names are ``guidance`` and ``plant_sim``), so a log reads the same
 whichever process wrote it.
+
+Milestones (the vehicle armed, a failsafe, a restart followed) are log records that carry a
+machine-readable name (``extra=milestone("failsafe")``). `EventChannel` writes them, one JSON
+line each, to a supervisor's pipe (``--events-fd``): a program learns what happened from names,
+never by matching the log's words, which are for people and may change.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
+import os
 import sys
+from collections.abc import Iterator
 
 ONCE_NOTE = "(reported once; further ones are counted)"
 LOG_FORMAT = "%(name)s: %(message)s"
+EVENT = "event"  # the LogRecord attribute that names a milestone
+EVENT_DETAIL = "event_detail"  # ... and the one that holds its fields
 
 
 class Reports:
@@ -71,3 +82,74 @@ def configure(level: int = logging.INFO) -> None:
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
     root.addHandler(handler)
     root.setLevel(level)
+
+
+def milestone(name: str, **detail: bool | int | float | str) -> dict[str, object]:
+    """The ``extra=`` of a log call that marks milestone ``name``, with ``detail`` fields for
+    its JSON line (see `EventChannel`)."""
+    return {EVENT: name, EVENT_DETAIL: detail}
+
+
+class EventChannel(logging.Handler):
+    """Milestones as JSON lines on an inherited file descriptor (``--events-fd``).
+
+    Each line is ``{"event": name, ...its detail fields, "logger": ..., "text": the log
+    message, "time": UNIX [s]}``; records without a milestone name are ignored. Writes never
+    block the loop: a line the pipe cannot take (a reader that stopped reading, or is gone) is
+    counted in `lost`.
+
+    Parameters
+    ----------
+    fd : int
+        An open, writable descriptor (a pipe); it is made non-blocking, and closed by `close`.
+    """
+
+    def __init__(self, fd: int) -> None:
+        super().__init__(logging.INFO)
+        os.set_blocking(fd, False)
+        self.fd = fd
+        self.lost = 0
+
+    def emit(self, record: logging.LogRecord) -> None:
+        name = getattr(record, EVENT, None)
+        if name is None or self.fd < 0:
+            return
+        line = {"event": name, **getattr(record, EVENT_DETAIL, {}), "logger": record.name,
+                "text": record.getMessage(), "time": record.created}  # fmt: skip
+        data = (json.dumps(line) + "\n").encode()
+        try:
+            # One write: a line within PIPE_BUF (4096 bytes) reaches the reader whole.
+            if os.write(self.fd, data) != len(data):
+                self.lost += 1
+        except OSError:  # full (BlockingIOError) or no reader (BrokenPipeError)
+            self.lost += 1
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self.fd)
+            self.fd = -1
+        super().close()
+
+
+@contextlib.contextmanager
+def events_to(fd: int | None) -> Iterator[EventChannel | None]:
+    """This process's milestones on ``fd`` while the block runs (the entry points'
+    ``--events-fd``; None: nowhere): an `EventChannel` on the root logger, whose level is
+    lowered to INFO if it was higher (milestones are INFO records). The channel is removed and
+    ``fd`` closed after."""
+    if fd is None:
+        yield None
+        return
+    channel = EventChannel(fd)
+    root = logging.getLogger()
+    level = root.level
+    root.addHandler(channel)
+    if root.getEffectiveLevel() > logging.INFO:
+        root.setLevel(logging.INFO)
+    try:
+        yield channel
+    finally:
+        root.removeHandler(channel)
+        root.setLevel(level)
+        channel.close()

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from protocol.types import GuidanceMode, GuidanceStatus, VesselState
 from service.config.guidance import GuidanceConfig
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
-from service.reporting import Reports
+from service.reporting import Reports, milestone
 from service.timesync import ClockSync, PhaseLock
 from service.timing import DEFAULT_TIMING_CAPACITY, TickTiming, TimingLog
 
@@ -509,7 +509,7 @@ class GuidanceSession:
                 self.reports.add(f"vehicle says {event.text}", f"severity {event.severity}")
         elif isinstance(event, PeerReport):
             if event.changed:
-                self._announce(SEVERITY_NOTICE, event.text)
+                self._announce(SEVERITY_NOTICE, event.text, "peer")
             else:
                 self.log.info("%s", event.text)
 
@@ -575,15 +575,26 @@ class GuidanceSession:
         armed = hb.armed
         if not self.node.vehicle_connected:
             state = "armed" if armed else "disarmed"
-            self.log.info("vehicle %d/%d connected (%s)", self.target[0], self.target[1], state)
+            self.log.info(
+                "vehicle %d/%d connected (%s)",
+                self.target[0],
+                self.target[1],
+                state,
+                extra=milestone("vehicle_connected", armed=armed),
+            )
         elif armed != self._vehicle_armed_seen:
-            self.log.info("vehicle %s", "armed" if armed else "disarmed")
+            state = "armed" if armed else "disarmed"
+            self.log.info("vehicle %s", state, extra=milestone(f"vehicle_{state}"))
         self._vehicle_armed_seen = armed
         self._last_vehicle_heartbeat = now
         self.node.on_vehicle_heartbeat(armed)
         if self.traits.mode is not None:
             if hb.custom_mode == self.traits.mode and self._vehicle_mode != hb.custom_mode:
-                self.log.info("vehicle in %s", self.traits.mode_name or f"mode {hb.custom_mode}")
+                self.log.info(
+                    "vehicle in %s",
+                    self.traits.mode_name or f"mode {hb.custom_mode}",
+                    extra=milestone("vehicle_in_mode"),
+                )
             self._vehicle_mode = hb.custom_mode
             self._mode.pending = hb.custom_mode != self.traits.mode
         if armed:
@@ -649,6 +660,7 @@ class GuidanceSession:
             latest,
             time_s,
             "; arming it again" if self.options.arm else "",
+            extra=milestone("vehicle_restarted"),
         )
         self.node.on_vehicle_restart()
         self.clock.reset()
@@ -767,18 +779,16 @@ class GuidanceSession:
         mode = self.node.mode
         if mode == GuidanceMode.FAILSAFE and prev != GuidanceMode.FAILSAFE:
             n = self.node.state_timeout_ticks
-            self._announce(SEVERITY_WARNING, f"failsafe, no new state for {n} ticks")
+            self._announce(SEVERITY_WARNING, f"failsafe, no new state for {n} ticks", "failsafe")
         elif mode == GuidanceMode.TRACKING and prev == GuidanceMode.FAILSAFE:
-            self._announce(SEVERITY_INFO, "tracking resumed")
+            self._announce(SEVERITY_INFO, "tracking resumed", "tracking_resumed")
         self.timing.record(timing)
         self._outbox.append(Ticked(out, now, timing))
 
-    def _announce(self, severity: int, text: str) -> None:
-        """Log a line and say it to the vehicle in a STATUSTEXT."""
-        if severity <= SEVERITY_WARNING:
-            self.log.warning("%s", text)
-        else:
-            self.log.info("%s", text)
+    def _announce(self, severity: int, text: str, event: str) -> None:
+        """Log a line (milestone ``event``) and say it to the vehicle in a STATUSTEXT."""
+        level = logging.WARNING if severity <= SEVERITY_WARNING else logging.INFO
+        self.log.log(level, "%s", text, extra=milestone(event))
         self._outbox.append(Announce(severity, f"guidance: {text}"[:STATUSTEXT_LENGTH]))
 
     def _node_now(self, wall: float) -> float:
@@ -799,6 +809,7 @@ class GuidanceSession:
                 self.target[0],
                 self.target[1],
                 self.options.heartbeat_timeout,
+                extra=milestone("vehicle_lost"),
             )
         if connected:
             if self._mode.due(now) and self.traits.mode is not None:

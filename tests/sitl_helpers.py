@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import select
@@ -68,12 +69,84 @@ def receive(link: Any, kind: str, timeout: float = 2.0) -> Any:
     raise AssertionError(f"no {kind} within {timeout} s")
 
 
-def start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    """Start ``python -m ...`` with output to ``log``."""
+class Events:
+    """A child's ``--events-fd`` pipe: the milestones it reports (JSON lines), read as they
+    come, so a test waits for what happened by name instead of matching its log's words.
+
+    Create it, pass it to `start`, then `wait_for` names; `close` after the child ended.
+    """
+
+    def __init__(self) -> None:
+        self._r, self._w = os.pipe()
+        self.seen: list[dict[str, Any]] = []
+        self._partial = b""
+        self._eof = False
+
+    def child_args(self) -> list[str]:
+        return ["--events-fd", str(self._w)]
+
+    def started(self) -> None:
+        """The child holds the write end now: ours is closed, so its exit reads as EOF."""
+        if self._w >= 0:
+            os.close(self._w)
+            self._w = -1
+
+    def _read(self, timeout: float) -> None:
+        """Take in what the pipe holds (waiting up to ``timeout`` [s] for the first bytes)."""
+        while not self._eof:
+            readable, _, _ = select.select([self._r], [], [], max(0.0, timeout))
+            if not readable:
+                return
+            timeout = 0.0
+            data = os.read(self._r, 65536)
+            if not data:
+                self._eof = True
+                return
+            lines = (self._partial + data).split(b"\n")
+            self._partial = lines.pop()
+            self.seen.extend(json.loads(line) for line in lines if line)
+
+    def names(self) -> list[str]:
+        """The milestones so far, in order (reads what is waiting)."""
+        self._read(0.0)
+        return [e["event"] for e in self.seen]
+
+    def wait_for(self, name: str, timeout: float, after: int = 0) -> dict[str, Any]:
+        """The first milestone ``name`` reported at index ``after`` or later (waiting for it up
+        to ``timeout`` [s]); AssertionError naming what came instead."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self._read(0.0)
+            for event in self.seen[after:]:
+                if event["event"] == name:
+                    return event
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or self._eof:
+                why = "the process ended" if self._eof else f"within {timeout:g} s"
+                raise AssertionError(f"no {name!r} milestone ({why}); got {self.names()}")
+            select.select([self._r], [], [], remaining)
+
+    def close(self) -> None:
+        self.started()
+        if self._r >= 0:
+            os.close(self._r)
+            self._r = -1
+
+
+def start(args: list[str], log: Path, events: Events | None = None) -> subprocess.Popen[bytes]:
+    """Start ``python -m ...`` with output to ``log`` (and milestones to ``events``)."""
     fh = log.open("wb")
-    return subprocess.Popen(
-        [sys.executable, "-m", *args], stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT
+    extra = [] if events is None else events.child_args()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", *args, *extra],
+        stdout=fh,
+        stderr=subprocess.STDOUT,
+        cwd=ROOT,
+        pass_fds=() if events is None else (int(extra[1]),),
     )
+    if events is not None:
+        events.started()
+    return proc
 
 
 def start_when_ready(args: list[str], log: Path, what: str) -> subprocess.Popen[bytes]:

@@ -55,6 +55,7 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("serve: --sysid 0", [*SERVE, UDPIN, "--sysid", "0"], "--sysid: expected 1..255, got 0"),
     ("serve: --ready-fd not open", [*SERVE, UDPIN, "--ready-fd", "999"], "argument --ready-fd: 999: not an open descriptor"),
     ("serve: --done-fd not open", [*SERVE, UDPIN, "--done-fd", "999"], "argument --done-fd: 999: not an open descriptor"),
+    ("serve: --events-fd not open", [*SERVE, UDPIN, "--events-fd", "999"], "argument --events-fd: 999: not an open descriptor"),
     ("serve: --out is a file", [*SERVE, UDPIN, "--out", "{d}/afile"], "--out {d}/afile: not a directory"),
     ("serve: --stats in no directory", [*SERVE, UDPIN, "--stats", "{d}/nodir/s.json"], "directory {d}/nodir does not exist"),
     ("serve: --zenoh-config missing", ["plant_sim", "serve", "--scenario", "{good}", "--mavlink", UDPIN, "--zenoh-config", "{d}/none.json5"], "none.json5: zenoh config file not found"),
@@ -77,6 +78,7 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("service: --target-system 300", [*SVC, UDPOUT, "--target-system", "300"], "--target-system: expected an integer in [1, 255]"),
     ("service: --stats in no directory", [*SVC, UDPOUT, "--stats", "{d}/nodir/s.json"], "directory {d}/nodir does not exist"),
     ("service: --ready-fd not open", [*SVC, UDPOUT, "--ready-fd", "999"], "argument --ready-fd: 999: not an open descriptor"),
+    ("service: --events-fd not a number", [*SVC, UDPOUT, "--events-fd", "x"], "argument --events-fd: expected an integer in [0, 65536], got 'x'"),
     ("service: --listen not an endpoint", ["service", "--config", "{good}", "--mavlink", UDPOUT, "--listen", "nowhere"], "--listen: Endpoints must be of the form"),
     # python -m service.telemetry
     ("telemetry watch: --vessel 300", [*TEL, "watch", "--vessel", "300"], "--vessel: expected a system id in [0, 255]"),

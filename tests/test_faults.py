@@ -39,7 +39,7 @@ from plant_sim.twin import ideal_twin
 from protocol.mavlink import dialect, open_link
 from service.config.arguments import run
 from service.record.timeseries import Timeseries, tracking_errors
-from tests.sitl_helpers import near_reference, start, start_when_ready
+from tests.sitl_helpers import Events, near_reference, start, start_when_ready
 
 pytestmark = pytest.mark.slow  # real-time SITL under faults and a UDP relay on the wall clock
 
@@ -295,42 +295,40 @@ def test_relay_config_round_trips_through_its_command_line():
 
 
 @pytest.fixture
-def procs() -> Iterator[list[subprocess.Popen[bytes]]]:
-    """Processes a test starts; whatever still runs at the end is killed."""
-    started: list[subprocess.Popen[bytes]] = []
+def procs() -> Iterator[list[subprocess.Popen[bytes] | Events]]:
+    """Processes a test starts (and their milestone pipes); whatever still runs at the end is
+    killed, and the pipes are closed."""
+    started: list[subprocess.Popen[bytes] | Events] = []
     yield started
     for p in started:
-        if p.poll() is None:
+        if isinstance(p, Events):
+            p.close()
+        elif p.poll() is None:
             p.kill()
             p.wait(STOP_TIMEOUT)
 
 
-def vehicle(procs: list, scen: Path, port: int, out: Path, log: Path) -> subprocess.Popen[bytes]:
-    """A real-time vehicle listening on ``port``, recording into ``out``."""
+def vehicle(
+    procs: list, scen: Path, port: int, out: Path, log: Path
+) -> tuple[subprocess.Popen[bytes], Events]:
+    """A real-time vehicle listening on ``port``, recording into ``out``; and its milestones."""
+    events = Events()
     p = start(["plant_sim", "serve", "--scenario", str(scen), "--mavlink",
                f"udpin:127.0.0.1:{port}", "--out", str(out), "--stats", str(out / "stats.json"),
-               *NO_TELEMETRY], log)  # fmt: skip
-    procs.append(p)
-    return p
+               *NO_TELEMETRY], log, events)  # fmt: skip
+    procs.extend((p, events))
+    return p, events
 
 
-def service(procs: list, scen: Path, port: int, stats: Path, log: Path) -> subprocess.Popen[bytes]:
-    """A real-time guidance service sending to ``port``."""
+def service(
+    procs: list, scen: Path, port: int, stats: Path, log: Path
+) -> tuple[subprocess.Popen[bytes], Events]:
+    """A real-time guidance service sending to ``port``; and its milestones."""
+    events = Events()
     p = start(["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{port}",
-               "--stats", str(stats), *NO_TELEMETRY], log)  # fmt: skip
-    procs.append(p)
-    return p
-
-
-def wait_for_text(log: Path, text: str, timeout: float = START_TIMEOUT, after: int = 0) -> float:
-    """Wait until ``log`` holds ``text`` (beyond byte ``after``); return the monotonic time."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with contextlib.suppress(OSError):
-            if text.encode() in log.read_bytes()[after:]:
-                return time.monotonic()
-        time.sleep(0.02)
-    raise AssertionError(f"{log.name}: no {text!r} within {timeout:g} s:\n{_tail(log)}")
+               "--stats", str(stats), *NO_TELEMETRY], log, events)  # fmt: skip
+    procs.extend((p, events))
+    return p, events
 
 
 def _tail(log: Path) -> str:
@@ -509,10 +507,10 @@ def test_a_2_s_outage_gives_zero_force_a_failsafe_and_both_recover(tmp_path, pro
          "--stats", str(tmp_path / "relay.json")], rlog, "relay",
     )  # fmt: skip
     procs.append(relay)
-    v = vehicle(procs, scen, vport, out, vlog)
-    s = service(procs, scen, rport, tmp_path / "service.json", slog)
-    wait_for_text(rlog, "outage over", timeout=START_TIMEOUT + OUTAGE.start + OUTAGE.duration)
-    wait_for_text(vlog, "setpoints resumed", timeout=5.0)
+    v, v_events = vehicle(procs, scen, vport, out, vlog)
+    s, s_events = service(procs, scen, rport, tmp_path / "service.json", slog)
+    timeout = START_TIMEOUT + OUTAGE.start + OUTAGE.duration + 5.0
+    v_events.wait_for("setpoints_resumed", timeout)
     time.sleep(RECOVERY_AFTER + 0.5)
     stop_with(s, signal.SIGINT, slog)  # first: without the vehicle's states it would fail safe
     stop_with(v, signal.SIGINT, vlog)
@@ -531,12 +529,13 @@ def test_a_2_s_outage_gives_zero_force_a_failsafe_and_both_recover(tmp_path, pro
     assert err[back] < RECOVERED_BOUND
     assert err[back] < SHRINK_AFTER_OUTAGE * err[taken]
     assert err[taken : back + 1].max() < err[taken] + 5e-3  # the velocity loop settling
-    service_log = slog.read_text()
-    assert "guidance: failsafe, no new state for 10 ticks" in service_log
-    assert "guidance: tracking resumed" in service_log
+    failsafe = s_events.wait_for("failsafe", 0.0)
+    assert failsafe["text"] == "failsafe, no new state for 10 ticks"  # the words on the log
+    s_events.wait_for("tracking_resumed", 0.0, after=s_events.seen.index(failsafe))
     assert json.loads((tmp_path / "service.json").read_text())["failsafe_events"] == 1
-    vehicle_log = vlog.read_text()
-    assert "setpoint timeout: no setpoint for 0.5 s, applying zero force" in vehicle_log
+    timeout_event = v_events.wait_for("setpoint_timeout", 0.0)
+    assert "no setpoint for 0.5 s, applying zero force" in timeout_event["text"]
+    assert v_events.names().count("setpoint_timeout") == 1
     assert json.loads((out / "stats.json").read_text())["timeouts"] == 1
     counts = json.loads((tmp_path / "relay.json").read_text())["counts"]
     assert counts["to_vehicle"]["dropped_outage"] > 150  # 2 s of 100 Hz setpoints
@@ -569,15 +568,15 @@ def test_killed_service_gives_zero_force_and_a_restarted_service_resumes(tmp_pat
     port = free_udp_port()
     out = tmp_path / "v"
     vlog, slog1, slog2 = (tmp_path / f"{n}.log" for n in ("vehicle", "service1", "service2"))
-    v = vehicle(procs, scen, port, out, vlog)
-    s1 = service(procs, scen, port, tmp_path / "s1.json", slog1)
-    wait_for_text(slog1, "guidance: vehicle armed")
+    v, v_events = vehicle(procs, scen, port, out, vlog)
+    s1, s1_events = service(procs, scen, port, tmp_path / "s1.json", slog1)
+    s1_events.wait_for("vehicle_armed", START_TIMEOUT)
     time.sleep(TRACK_BEFORE_FAULT)
     s1.kill()
     s1.wait(STOP_TIMEOUT)
-    wait_for_text(vlog, "setpoint timeout", timeout=5.0)
-    s2 = service(procs, scen, port, tmp_path / "s2.json", slog2)  # same vehicle port
-    wait_for_text(vlog, "setpoints resumed")
+    v_events.wait_for("setpoint_timeout", 5.0)
+    s2, s2_events = service(procs, scen, port, tmp_path / "s2.json", slog2)  # same vehicle port
+    v_events.wait_for("setpoints_resumed", START_TIMEOUT)
     time.sleep(RESUME_WINDOW[1] + 0.5)
     stop_with(s2, signal.SIGTERM, slog2)
     stop_with(v, signal.SIGTERM, vlog)
@@ -586,7 +585,8 @@ def test_killed_service_gives_zero_force_and_a_restarted_service_resumes(tmp_pat
     first, end = setpoint_gap(ts)
     check_zero_force_within_timeout(ts, first, end)
     _check_resumed(ts, end)
-    assert "guidance: vehicle 1/1 connected (armed)" in slog2.read_text()
+    # The new service finds the vehicle armed already (it kept its state through the gap).
+    assert s2_events.wait_for("vehicle_connected", 0.0)["armed"] is True
     stats = json.loads((out / "stats.json").read_text())
     assert stats["setpoints_stale"] == 0  # the new service's seq restarts: obeyed at once
 
@@ -595,9 +595,9 @@ def test_killed_vehicle_fails_the_service_safe_and_it_follows_a_new_vehicle(tmp_
     scen = near_reference(tmp_path, 60.0)
     port = free_udp_port()
     vlog1, vlog2, slog = (tmp_path / f"{n}.log" for n in ("vehicle1", "vehicle2", "service"))
-    v1 = vehicle(procs, scen, port, tmp_path / "v1", vlog1)
-    s = service(procs, scen, port, tmp_path / "service.json", slog)
-    wait_for_text(slog, "guidance: vehicle armed")
+    v1, _ = vehicle(procs, scen, port, tmp_path / "v1", vlog1)
+    s, s_events = service(procs, scen, port, tmp_path / "service.json", slog)
+    s_events.wait_for("vehicle_armed", START_TIMEOUT)
     time.sleep(TRACK_BEFORE_FAULT)
     v1.kill()
     v1.wait(STOP_TIMEOUT)
@@ -607,10 +607,10 @@ def test_killed_vehicle_fails_the_service_safe_and_it_follows_a_new_vehicle(tmp_
     seen = _listen_as_vehicle(port, seconds=1.0)
     assert seen["failsafe_setpoints"] > 50 and seen["tracking_setpoints"] == 0
     assert seen["status_modes"] and set(seen["status_modes"]) == {dialect.GUIDANCE_MODE_FAILSAFE}
-    assert "guidance: failsafe, no new state for 10 ticks" in slog.read_text()
-    v2 = vehicle(procs, scen, port, tmp_path / "v2", vlog2)  # a new process, same port
-    wait_for_text(slog, "guidance: vehicle restarted")
-    wait_for_text(vlog2, "armed")
+    assert "failsafe" in s_events.names()
+    v2, v2_events = vehicle(procs, scen, port, tmp_path / "v2", vlog2)  # a new process, same port
+    restarted = s_events.wait_for("vehicle_restarted", START_TIMEOUT)
+    v2_events.wait_for("armed", 5.0)
     time.sleep(RESUME_WINDOW[1] + 0.5)
     stop_with(s, signal.SIGINT, slog)
     stop_with(v2, signal.SIGINT, vlog2)
@@ -619,8 +619,7 @@ def test_killed_vehicle_fails_the_service_safe_and_it_follows_a_new_vehicle(tmp_
     guided = np.nonzero(~zero_force(ts))[0]
     assert guided.size > 0, "the new vehicle never got force"
     _check_resumed(ts, int(guided[0]))
-    log = slog.read_text()
-    assert log.index("guidance: vehicle restarted") < log.index("guidance: tracking resumed")
+    s_events.wait_for("tracking_resumed", 0.0, after=s_events.seen.index(restarted))
     assert json.loads((tmp_path / "service.json").read_text())["failsafe_events"] == 1
 
 
@@ -667,17 +666,18 @@ def test_sigint_and_sigterm_stop_either_process_with_its_outputs_whole(
     port = free_udp_port()
     out = tmp_path / "v"
     vlog, slog = tmp_path / "vehicle.log", tmp_path / "service.log"
-    p = {
-        "vehicle": vehicle(procs, scen, port, out, vlog),
-        "service": service(procs, scen, port, tmp_path / "service.json", slog),
-    }
+    (v, _), (s, s_events) = (
+        vehicle(procs, scen, port, out, vlog),
+        service(procs, scen, port, tmp_path / "service.json", slog),
+    )
+    p = {"vehicle": v, "service": s}
     logs = {"vehicle": vlog, "service": slog}
-    wait_for_text(slog, "guidance: vehicle armed")
+    s_events.wait_for("vehicle_armed", START_TIMEOUT)
     second = "vehicle" if first == "service" else "service"
     for name, sig in ((first, first_sig), (second, second_sig)):
         time.sleep(float(rng.uniform(0.2, 1.5)))  # a random moment in the loop's life
         stop_with(p[name], sig, logs[name])
-    assert "guidance: stopped (failsafe setpoint sent)" in slog.read_text()
+    assert s_events.wait_for("stopped", 1.0)["text"].startswith("stopped (failsafe setpoint sent)")
     svc = json.loads((tmp_path / "service.json").read_text())
     assert svc["setpoints"] > 0
     veh = json.loads((out / "stats.json").read_text())

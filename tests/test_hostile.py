@@ -79,6 +79,7 @@ from service.link import LinkSettings
 from service.record.timeseries import Timeseries
 from service.runtime import GuidanceService, ServiceOptions
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
+from tests.sitl_helpers import Events, start
 
 VEHICLE = (1, AUTOPILOT_COMPONENT)  # the vehicle's ids
 SERVICE = (1, dialect.MAV_COMP_ID_ONBOARD_COMPUTER)  # the service's ids (1/191)
@@ -1041,14 +1042,6 @@ def _hostile_batches() -> list[list[Datagram]]:
     return batches
 
 
-def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes], timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while text not in (path.read_text() if path.exists() else ""):
-        assert proc.poll() is None, path.read_text()
-        assert time.monotonic() < deadline, f"{path.name}: no {text!r} within {timeout} s"
-        time.sleep(0.02)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
 def test_lockstep_sitl_under_a_strangers_blast_tracks_exactly_and_answers_nobody(
@@ -1069,23 +1062,26 @@ def test_lockstep_sitl_under_a_strangers_blast_tracks_exactly_and_answers_nobody
         write_new_key(tmp_path / "key")
         key_args = ["--signing-key", str(tmp_path / "key")]
     started, unix_start = time.monotonic(), time.time()
-    vehicle = _start(
+    vehicle_events = Events()
+    vehicle = start(
         ["plant_sim", "serve", "--scenario", str(scen), "--mavlink", f"udpin:127.0.0.1:{port}",
          "--lockstep", "--out", str(out), "--no-telemetry", "--stats", str(vehicle_stats),
          *key_args],
-        tmp_path / "vehicle.log",
+        tmp_path / "vehicle.log", vehicle_events,
     )  # fmt: skip
-    service = _start(
+    service_events = Events()
+    service = start(
         ["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{port}", "--lockstep",
          "--no-telemetry", "--stats", str(service_stats), *key_args],
-        tmp_path / "service.log",
+        tmp_path / "service.log", service_events,
     )  # fmt: skip
     hostile: Hostile | None = None
     try:
         share_one_cpu([vehicle.pid, service.pid])
         # The stranger shows up once the service is the vehicle's peer (before that, on an
         # unsigned link, a forged HEARTBEAT could win the race: see the README's safety notes).
-        _wait_for_line(tmp_path / "vehicle.log", "MAVLink peer is 127.0.0.1:", vehicle, 20.0)
+        peer = vehicle_events.wait_for("peer", 20.0)
+        assert peer["address"].startswith("127.0.0.1:")
         service_ports = udp_ports_of(service.pid)
         assert service_ports, "the service holds no UDP socket"
         hostile = Hostile(port, service_ports[0])
@@ -1106,6 +1102,9 @@ def test_lockstep_sitl_under_a_strangers_blast_tracks_exactly_and_answers_nobody
             hostile.close()
         vehicle_status = _stop(vehicle)
         service_status = _stop(service)
+        service_names = service_events.names()
+        vehicle_events.close()
+        service_events.close()
     assert vehicle_status == 0 and service_status == 0, (tmp_path / "service.log").read_text()
     assert wall < RUN_BOUND
     assert hostile is not None
@@ -1142,7 +1141,7 @@ def test_lockstep_sitl_under_a_strangers_blast_tracks_exactly_and_answers_nobody
     assert "ODOMETRY from another system ignored" not in s["errors"]
     if signed:  # nothing of the stranger's reached the signature checks either
         assert v["signing"]["rejected"] == s["signing"]["rejected"] == 0
-    assert "vehicle restarted" not in (tmp_path / "service.log").read_text()
+    assert "vehicle_restarted" not in service_names  # no forged state passed for a new clock
 
     # The vehicle's .tlog reads back whole, and holds nothing of the stranger's.
     log = mavutil.mavlink_connection(str(out / "vehicle.tlog"))
@@ -1217,10 +1216,11 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
         write_new_key(tmp_path / "key")
         key_args = ["--signing-key", str(tmp_path / "key")]
     out = tmp_path / "out"
-    vehicle = _start(
+    vehicle_events = Events()
+    vehicle = start(
         ["plant_sim", "serve", "--scenario", str(scen), "--mavlink", f"udpin:127.0.0.1:{port}",
          "--no-telemetry", "--stats", str(vehicle_stats), "--out", str(out), *key_args],
-        tmp_path / "vehicle.log",
+        tmp_path / "vehicle.log", vehicle_events,
     )  # fmt: skip
     service = _start(
         ["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{port}",
@@ -1229,7 +1229,8 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
     )  # fmt: skip
     strangers: list[socket.socket] = []
     try:
-        _wait_for_line(tmp_path / "vehicle.log", "MAVLink peer is 127.0.0.1:", vehicle, 20.0)
+        peer = vehicle_events.wait_for("peer", 20.0)
+        assert peer["address"].startswith("127.0.0.1:")
         bound_at = time.monotonic()
         service_port = udp_ports_of(service.pid)[0]
         strangers = _strangers(STRANGERS)
@@ -1257,6 +1258,7 @@ def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
             sock.close()
         service_status = _stop(service)  # first: its last setpoint is a failsafe, at once
         vehicle_status = _stop(vehicle)
+        vehicle_events.close()
     assert vehicle_status == 0 and service_status == 0, (tmp_path / "service.log").read_text()
     v = json.loads(vehicle_stats.read_text())
     s = json.loads(service_stats.read_text())

@@ -625,12 +625,51 @@ def test_entry_point_logging_writes_to_the_stderr_of_the_moment(monkeypatch):
     root = logging.getLogger()
     # As on a fresh start: an earlier test's in-process main may have configured it already.
     monkeypatch.setattr(root, "handlers", [])
+    level = root.level
     first, second = io.StringIO(), io.StringIO()
     monkeypatch.setattr(sys, "stderr", first)
-    reporting.configure()
-    reporting.configure()  # once only
-    assert len(root.handlers) == 1
-    first.close()
-    monkeypatch.setattr(sys, "stderr", second)
-    logging.getLogger("guidance").warning("after the first stream closed")
-    assert second.getvalue() == "guidance: after the first stream closed\n"
+    try:
+        reporting.configure()
+        reporting.configure()  # once only
+        assert len(root.handlers) == 1
+        first.close()
+        monkeypatch.setattr(sys, "stderr", second)
+        logging.getLogger("guidance").warning("after the first stream closed")
+        assert second.getvalue() == "guidance: after the first stream closed\n"
+    finally:
+        root.setLevel(level)
+
+
+def test_milestones_reach_the_events_pipe_as_json_lines_and_never_block():
+    """``--events-fd``: each milestone a JSON line (name, detail, the log's words); records
+    without one stay off it; a pipe nobody reads fills and the rest is counted, not waited
+    for; the descriptor is closed after."""
+    import json
+    import logging
+    import os
+
+    from service import reporting
+
+    log = logging.getLogger("guidance")
+    r, w = os.pipe()
+    try:
+        with reporting.events_to(w) as channel:
+            assert channel is not None
+            log.info("vehicle %s", "armed", extra=reporting.milestone("vehicle_armed"))
+            log.warning("not a milestone")
+            log.info("connected", extra=reporting.milestone("vehicle_connected", armed=True))
+            lines = os.read(r, 65536).decode().splitlines()
+            assert [json.loads(line)["event"] for line in lines] == [
+                "vehicle_armed",
+                "vehicle_connected",
+            ]
+            first, second = (json.loads(line) for line in lines)
+            assert first["text"] == "vehicle armed" and first["logger"] == "guidance"
+            assert second["armed"] is True
+            for _ in range(2000):  # about 200 kB: more than a pipe holds
+                log.info("failsafe", extra=reporting.milestone("failsafe"))
+            assert channel.lost > 0
+        with pytest.raises(OSError):
+            os.fstat(w)  # closed with the channel
+    finally:
+        os.close(r)

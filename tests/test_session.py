@@ -96,13 +96,17 @@ def realtime(config: GuidanceConfig, **options: object) -> Driver:
     return Driver(session)
 
 
-def test_failsafe_comes_exactly_at_the_timeout_tick_and_freezes_the_observer(config):
+def test_failsafe_comes_exactly_at_the_timeout_tick_and_freezes_the_observer(config, caplog):
     drv = realtime(config)
     n = drv.session.node.state_timeout_ticks
     last_state_tick = 20
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
     events += stream(1, last_state_tick + 1)
-    drv.run(events, until=(last_state_tick + n + 5) * T + 0.5 * T)
+    with caplog.at_level("INFO", logger="guidance"):
+        drv.run(events, until=(last_state_tick + n + 5) * T + 0.5 * T)
+    # Each change is a named milestone (what --events-fd carries), once.
+    milestones = [getattr(r, "event", None) for r in caplog.records]
+    assert milestones.count("vehicle_connected") == milestones.count("failsafe") == 1
     sps = drv.setpoints()
     failsafe = [i for i, (_, sp, _) in enumerate(sps) if sp.failsafe]
     # The first setpoint answers the first state (tick 1); tick k uses the state of tick k.
@@ -230,7 +234,7 @@ def test_in_lockstep_streams_are_asked_for_only_of_a_vehicle_that_streams_on_its
     )
 
 
-def test_a_vehicle_restart_is_followed_and_armed_again(config):
+def test_a_vehicle_restart_is_followed_and_armed_again(config, caplog):
     drv = realtime(config, arm=True)
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
     events += [(10.0 + k * T, StateReceived(state(100.0 + k * T))) for k in range(5)]
@@ -240,7 +244,10 @@ def test_a_vehicle_restart_is_followed_and_armed_again(config):
     step = max(T, VEHICLE_RESTART_CONFIRM / (VEHICLE_RESTART_STATES - 1))
     events += [(restart_at + k * step, StateReceived(state(0.01 * (k + 1)))) for k in range(n)]
     events += [(restart_at + 0.01, VehicleHeartbeat(armed=False))]
-    drv.run(events, until=restart_at + n * step)
+    with caplog.at_level("INFO", logger="guidance"):
+        drv.run(events, until=restart_at + n * step)
+    restarted = [r for r in caplog.records if getattr(r, "event", None) == "vehicle_restarted"]
+    assert len(restarted) == 1
     node = drv.session.node
     assert drv.session.node.rejected == VEHICLE_RESTART_STATES - 1  # the old clock's stragglers
     assert node._state is not None and node._state.time_s == pytest.approx(0.01 * n)

@@ -52,7 +52,7 @@ def test_arming_is_acknowledged_and_a_bad_parameter_denied(paper):
     assert any(isinstance(o, SendHeartbeat) and o.armed for o in outs)
 
 
-def test_a_held_setpoint_times_out_after_half_a_second_to_zero_force(paper):
+def test_a_held_setpoint_times_out_after_half_a_second_to_zero_force(paper, caplog):
     s = session(paper, lockstep=False)
     arm(s, 0.0)
     sp = ForceSetpoint(0.1, 0.1, 1, 2.0, 0.0, 0.0, False)
@@ -61,10 +61,13 @@ def test_a_held_setpoint_times_out_after_half_a_second_to_zero_force(paper):
     assert timeout == pytest.approx(0.5)
     s.poll(0.1 + timeout - 0.01)
     assert s.vessel.applied_force(s.vessel.t) == (2.0, 0.0, 0.0)
-    outs = s.poll(0.1 + timeout + 0.01)
+    with caplog.at_level("INFO", logger="plant_sim"):
+        outs = s.poll(0.1 + timeout + 0.01)
     assert s.vessel.applied_force(s.vessel.t) == (0.0, 0.0, 0.0)
     texts = [o.text for o in outs if isinstance(o, SendText)]
     assert any("timeout" in t for t in texts), texts
+    milestones = [getattr(r, "event", None) for r in caplog.records]
+    assert milestones[-1] == "setpoint_timeout" and milestones.count("setpoint_timeout") == 1
     assert s.vessel.counters.timeouts == 1
 
 

@@ -161,6 +161,12 @@ def add_done_fd(parser: argparse.ArgumentParser) -> None:
             "ended and its outputs are written")  # fmt: skip
 
 
+def add_events_fd(parser: argparse.ArgumentParser) -> None:
+    """Add ``--events-fd FD`` (see `service.reporting.EventChannel`) to ``parser``."""
+    _add_fd(parser, "--events-fd", "milestones (armed, failsafe, restart, ...) as JSON lines to "
+            "this inherited file descriptor")  # fmt: skip
+
+
 def fd_problem(fd: int) -> str | None:
     """Why ``fd`` is not an open file descriptor of this process (None: it is)."""
     try:
