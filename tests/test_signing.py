@@ -47,7 +47,7 @@ from service.node import GuidanceNode
 from service.record.timeseries import Timeseries, summary
 from service.telemetry import schema
 from tests.conftest import PAPER, ROOT
-from tests.sitl_helpers import scenario_file, start, stop
+from tests.sitl_helpers import Events, scenario_file, start, stop
 
 KEY = bytes(range(1, KEY_BYTES + 1))  # the fleet's key in these tests
 WRONG_KEY = hashlib.sha256(b"not the key").digest()
@@ -636,11 +636,12 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     vehicle_port = free_udp_port()
     out = tmp_path / "out"
     vstats, sstats = tmp_path / "vehicle.json", tmp_path / "service.json"
+    vehicle_events = Events()
     vehicle = start(
         ["plant_sim", "serve", "--scenario", str(scen), "--mavlink",
          f"udpin:127.0.0.1:{vehicle_port}", "--lockstep", "--out", str(out), "--no-telemetry",
          "--stats", str(vstats), "--signing-key", str(key)],
-        tmp_path / "vehicle.log",
+        tmp_path / "vehicle.log", vehicle_events,
     )  # fmt: skip
     relay = Relay(vehicle_port)
     service = start(
@@ -664,6 +665,8 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
         stop(service)
         stop(vehicle)
         relay.close()
+        vehicle_milestones = vehicle_events.names()
+        vehicle_events.close()
     vehicle_log = (tmp_path / "vehicle.log").read_text()
     service_log = (tmp_path / "service.log").read_text()
 
@@ -673,7 +676,7 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     s = summary(ts, (duration / 2, duration), duration)
     assert s["steady_rms"]["position_m"] < STEADY_RMS_BOUND
     assert float(abs(ts["tau_surge"]).max()) < 10.0  # the 100 N setpoints never applied
-    assert "disarmed" not in vehicle_log
+    assert "armed" in vehicle_milestones and "disarmed" not in vehicle_milestones
     v = json.loads(vstats.read_text())
     # The seq was never poisoned: nothing rejected, and a stale setpoint only where the real
     # service re-sent an answer (lockstep: a state it answered came again after 50 ms, when the
