@@ -177,7 +177,7 @@ class VehicleServer:
             peer = event.kind == "peer"
             extra = milestone("peer", address=format_address(event.address)) if peer else None
             log.info("%s", event.describe(self.peer.rule), extra=extra)
-            if event.kind == "peer":
+            if peer:
                 note = f"MAVLink peer {format_address(event.address)}".encode()
                 self.send(self.link.mav.statustext_encode(dialect.MAV_SEVERITY_NOTICE, note))
 
