@@ -31,7 +31,8 @@ EVENT_DETAIL = "event_detail"  # ... and the one that holds its fields
 
 
 class Reports:
-    """Counts problems per kind and logs the first of each kind.
+    """Counts problems per kind and logs the first of each kind (milestone ``problem``, with
+    the ``kind``).
 
     Parameters
     ----------
@@ -47,8 +48,9 @@ class Reports:
         """Count one problem of ``kind``; log it if it is the first. True if it was."""
         n = self.counts.get(kind, 0)
         self.counts[kind] = n + 1
-        if n == 0:
-            self.logger.warning("%s: %s %s", kind, detail, ONCE_NOTE)
+        if n == 0:  # a milestone too: a supervisor learns of each new kind of problem
+            extra = milestone("problem", kind=kind)
+            self.logger.warning("%s: %s %s", kind, detail, ONCE_NOTE, extra=extra)
         return n == 0
 
     def total(self) -> int:

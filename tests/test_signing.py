@@ -644,10 +644,11 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
         tmp_path / "vehicle.log", vehicle_events,
     )  # fmt: skip
     relay = Relay(vehicle_port)
+    service_events = Events()
     service = start(
         ["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{relay.port}",
          "--lockstep", "--no-telemetry", "--stats", str(sstats), "--signing-key", str(key)],
-        tmp_path / "service.log",
+        tmp_path / "service.log", service_events,
     )  # fmt: skip
     try:
         for r in range(1, ROUNDS + 1):
@@ -666,7 +667,9 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
         stop(vehicle)
         relay.close()
         vehicle_milestones = vehicle_events.names()
+        service_events.names()
         vehicle_events.close()
+        service_events.close()
     vehicle_log = (tmp_path / "vehicle.log").read_text()
     service_log = (tmp_path / "service.log").read_text()
 
@@ -695,8 +698,9 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     }
     assert v["signing"]["accepted"] > 2000
     # Counted where an operator looks: vehicle stderr and STATUSTEXT once per kind, SYS_STATUS.
+    problems = [e["kind"] for e in vehicle_events.seen if e["event"] == "problem"]
     for kind in ("unsigned", "bad signature", "too new", "replayed"):
-        assert vehicle_log.count(f"signing rejected {kind}:") == 1, vehicle_log
+        assert problems.count(f"signing rejected {kind}") == 1, vehicle_log
     texts = [m.text for m in relay.decoded if m.get_type() == "STATUSTEXT"]
     assert "signing rejected unsigned from 1/191" in texts
     assert "signing rejected too new from 1/191" in texts
@@ -714,6 +718,7 @@ def test_attacks_on_a_signed_sitl_are_rejected_and_counted_while_the_service_kee
     assert st["signing"]["replayed"] == 3 * ROUNDS
     assert st["rejected_signature"] == 6 * ROUNDS
     assert st["peer"]["dropped"]["stranger"] == 6 * ROUNDS
-    assert "signing rejected unsigned: ODOMETRY from 1/1" in service_log
+    unsigned = [e for e in service_events.seen if e.get("kind") == "signing rejected unsigned"]
+    assert len(unsigned) == 1 and "ODOMETRY from 1/1" in unsigned[0]["text"], service_log
     statuses = [m for m in relay.decoded if m.get_type() == "GUIDANCE_STATUS"]
     assert max(m.rejected for m in statuses) >= 6 * ROUNDS
