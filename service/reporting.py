@@ -28,6 +28,9 @@ ONCE_NOTE = "(reported once; further ones are counted)"
 LOG_FORMAT = "%(name)s: %(message)s"
 EVENT = "event"  # the LogRecord attribute that names a milestone
 EVENT_DETAIL = "event_detail"  # ... and the one that holds its fields
+# [chars] of a milestone's log text on its JSON line: escaped to ASCII (at most 6 bytes a
+# character) the line stays within PIPE_BUF (4096 bytes), so a write is whole or not at all.
+EVENT_TEXT_LIMIT = 512
 
 
 class Reports:
@@ -117,11 +120,10 @@ class EventChannel(logging.Handler):
         if name is None or self.fd < 0:
             return
         line = {"event": name, **getattr(record, EVENT_DETAIL, {}), "logger": record.name,
-                "text": record.getMessage(), "time": record.created}  # fmt: skip
+                "text": record.getMessage()[:EVENT_TEXT_LIMIT], "time": record.created}  # fmt: skip
         data = (json.dumps(line) + "\n").encode()
         try:
-            # One write: a line within PIPE_BUF (4096 bytes) reaches the reader whole.
-            if os.write(self.fd, data) != len(data):
+            if os.write(self.fd, data) != len(data):  # a pipe writes a short line whole
                 self.lost += 1
         except OSError:  # full (BlockingIOError) or no reader (BrokenPipeError)
             self.lost += 1

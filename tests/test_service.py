@@ -666,6 +666,9 @@ def test_milestones_reach_the_events_pipe_as_json_lines_and_never_block():
             first, second = (json.loads(line) for line in lines)
             assert first["text"] == "vehicle armed" and first["logger"] == "guidance"
             assert second["armed"] is True
+            log.warning("x" * 10_000, extra=reporting.milestone("problem", kind="long"))
+            long = json.loads(os.read(r, 65536))
+            assert long["text"] == "x" * reporting.EVENT_TEXT_LIMIT  # a line the pipe takes whole
             for _ in range(2000):  # about 200 kB: more than a pipe holds
                 log.info("failsafe", extra=reporting.milestone("failsafe"))
             assert channel.lost > 0
