@@ -20,6 +20,7 @@ goes unstable.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable
@@ -301,11 +302,10 @@ def _predicted_state(
     from ``-age`` to ``-age + horizon`` through the same segments and RK4 sub-steps as
     :class:`~service.core.prediction.Predictor` (each step linearised at rest from the code).
     """
-    predictor = Predictor(nominal, period)
+    max_step = Predictor(nominal, period).max_step
     start, end = -age, -age + horizon
     edges = [-(i * period) for i in range(n + 1, -1, -1)]  # -(n+1) T .. 0
     cuts = sorted({start, end, *[e for e in edges if start < e < end]})
-    steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
     p = np.zeros((6, dim))
     p[:, :6] = np.eye(6)
     for a, b in itertools.pairwise(cuts):
@@ -313,20 +313,28 @@ def _predicted_state(
         force = np.zeros((3, dim))
         force[:, 9 + 3 * i : 12 + 3 * i] = np.eye(3)
         force = force + b_hat
-        count = substeps(b - a, predictor.max_step)
-        h = (b - a) / count
-        if h not in steps:
-
-            def rk4(z: np.ndarray, h: float = h) -> tuple[float, ...]:
-                x = (z[0], z[1], z[2], z[3], z[4], z[5])
-                return predictor.step(x, z[6], z[7], z[8], h)
-
-            jac = _jacobian(rk4, np.zeros(9))
-            steps[h] = (jac[:, :6], jac[:, 6:])
-        s, r = steps[h]
+        count = substeps(b - a, max_step)
+        s, r = _rk4_jacobian(nominal, period, (b - a) / count)
         for _ in range(count):
             p = s @ p + r @ force
     return p
+
+
+@functools.lru_cache(maxsize=256)
+def _rk4_jacobian(
+    nominal: VesselParameters, period: float, h: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One predictor RK4 step of ``h`` [s] linearised at rest: ``(d x' / d x, d x' / d tau)``
+    (the same for every age of a delay search: computed once)."""
+    step = Predictor(nominal, period).step
+
+    def rk4(z: np.ndarray) -> tuple[float, ...]:
+        return step((z[0], z[1], z[2], z[3], z[4], z[5]), z[6], z[7], z[8], h)
+
+    jac = _jacobian(rk4, np.zeros(9))
+    s, r = jac[:, :6], jac[:, 6:]
+    s.flags.writeable = r.flags.writeable = False  # shared by the cache
+    return s, r
 
 
 def delay_limits(
