@@ -5,6 +5,8 @@ Prints:
 * the loopback UDP round trip of this machine (two processes, plain sockets), the baseline;
 * the paper's 400 s scenario in process (no MAVLink), the floor the lockstep SITL is measured
   against;
+* one tick's messages through the codec (ODOMETRY and GUIDANCE_FORCE_SETPOINT: our validated
+  encode, pymavlink's pack and parse, our validated decode), the rest of that floor;
 * the same in lockstep over MAVLink: wall time and speed-up over real time, end to end
   (process start to outputs; target >= 50x) and of the loop alone, and the cost per tick of
   both processes together (target <= 120 us, telemetry on as the SITL runs it), beside the
@@ -25,6 +27,7 @@ import select
 import socket
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -34,6 +37,9 @@ import yaml
 from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate
 from plant_sim.sitl import run_sitl, telemetry_args
+from protocol import mapping
+from protocol.mavlink import GUIDANCE_COMPONENT, new_mav
+from protocol.types import ForceSetpoint, VesselState
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
@@ -64,6 +70,38 @@ def loopback_round_trip(rounds: int = 3000) -> np.ndarray:
     os.waitpid(pid, 0)
     a.close()
     b.close()
+    return out
+
+
+def codec_per_tick(rounds: int = 3000) -> dict[str, float]:
+    """Median cost [us] of each step one lockstep tick puts its two messages through."""
+    vehicle, service = new_mav(1, 1), new_mav(1, GUIDANCE_COMPONENT)
+    state = VesselState(12.34, 1.0, 2.0, 0.5, 0.1, 0.02, 0.01)
+    setpoint = ForceSetpoint(12.34, 12.34, 7, 1.0, 2.0, 0.5, False)
+    odometry = mapping.encode_odometry(vehicle, state)
+    odometry_bytes = odometry.pack(vehicle)
+    command = mapping.encode_force_setpoint(service, setpoint, target_system=1, target_component=1)
+    command_bytes = command.pack(service)
+    steps: dict[str, Callable[[], object]] = {
+        "ODOMETRY encode": lambda: mapping.encode_odometry(vehicle, state),
+        "ODOMETRY pack": lambda: odometry.pack(vehicle),
+        "ODOMETRY parse": lambda: service.parse_char(odometry_bytes),
+        "ODOMETRY decode": lambda: mapping.decode_odometry(odometry),
+        "setpoint encode": lambda: mapping.encode_force_setpoint(
+            service, setpoint, target_system=1, target_component=1
+        ),
+        "setpoint pack": lambda: command.pack(service),
+        "setpoint parse": lambda: vehicle.parse_char(command_bytes),
+        "setpoint decode": lambda: mapping.decode_force_setpoint(command),
+    }
+    out = {}
+    for name, step in steps.items():
+        times = np.empty(rounds)
+        for i in range(rounds):
+            t0 = time.perf_counter_ns()
+            step()
+            times[i] = time.perf_counter_ns() - t0
+        out[name] = float(np.median(times)) * 1e-3
     return out
 
 
@@ -122,6 +160,20 @@ def main() -> None:
         print(f"\nin process, paper scenario {lock_s:g} s at 100 Hz (no MAVLink): "
               f"{wall_in:.2f} s = {lock_s / wall_in:.0f}x real time, "
               f"{wall_in / ticks_in * 1e6:.0f} us per tick")  # fmt: skip
+        codec = codec_per_tick()
+        codec_us = sum(codec.values())
+        floor = wall_in / ticks_in * 1e6 + codec_us + b50 * 1e3
+        print(
+            f"\ncodec, one tick's two messages (median): {codec_us:.0f} us = "
+            + ", ".join(f"{k} {v:.1f}" for k, v in codec.items())
+        )
+        pymavlink_us = sum(v for k, v in codec.items() if k.endswith(("pack", "parse")))
+        bare = floor - codec_us + pymavlink_us
+        print(
+            f"floor of a lockstep tick: in process + codec + loopback round trip = {floor:.0f} "
+            f"us; {bare:.0f} us with pymavlink's pack and parse alone (no checks of ours); the "
+            f"120 us target is {'above' if bare < 120 else 'below'} both"
+        )
 
         summary, svc, veh, wall = _run(_scenario_copy(tmp, lock_s), tmp / "lockstep", False)
         loop = veh["loop_wall_s"]
@@ -134,7 +186,8 @@ def main() -> None:
               f"{lock_s / loop:.1f}x real time")  # fmt: skip
         print(f"  per tick {per_tick:.0f} us (target <= 120 us: "
               f"{'PASS' if per_tick <= 120 else 'MISS'}; in process "
-              f"{wall_in / ticks_in * 1e6:.0f} us, loopback round trip {b50 * 1e3:.0f} us); "
+              f"{wall_in / ticks_in * 1e6:.0f} us, codec {codec_us:.0f} us, loopback round "
+              f"trip {b50 * 1e3:.0f} us, floor {floor:.0f} us); "
               f"setpoints {veh['setpoints_accepted']}, stale {veh['setpoints_stale']}; "
               f"settled below 5 cm at "
               f"{summary['settling_time_5cm_s']} s")  # fmt: skip
