@@ -56,6 +56,7 @@ from protocol.signing import enable_signing, signature_counts
 from protocol.types import GeodeticOrigin
 from service.reporting import milestone
 from service.telemetry.session import SessionSettings
+from service.timing import percentiles_ms
 
 __all__ = ["AUTOPILOT_COMPONENT", "LOCKSTEP_RESEND", "ServeSettings", "VehicleServer"]
 
@@ -240,18 +241,13 @@ class VehicleServer:
     def figures(self) -> dict[str, Any]:
         """Counters and round-trip percentiles (ODOMETRY sent to the setpoint computed from it
         received) [ms]."""
-        rt = np.asarray(self.session.round_trips) * 1e3
+        rt = np.asarray(self.session.round_trips)
         c = self.vessel.counters
         return {
             "sim_time_s": self.vessel.t,
             "loop_wall_s": self.session.loop_wall,
             "ticks": self.session.ticks,
-            "round_trip": {
-                "count": int(rt.size),
-                "p50_ms": float(np.percentile(rt, 50)) if rt.size else None,
-                "p99_ms": float(np.percentile(rt, 99)) if rt.size else None,
-                "max_ms": float(rt.max()) if rt.size else None,
-            },
+            "round_trip": {"count": int(rt.size), **percentiles_ms(rt)},
             "setpoints_accepted": c.setpoints_accepted,
             "setpoints_stale": c.setpoints_stale_seq,
             "setpoints_rejected": c.setpoints_rejected,

@@ -82,8 +82,10 @@ class Events:
         self._partial = b""
         self._eof = False
 
-    def child_args(self) -> list[str]:
-        return ["--events-fd", str(self._w)]
+    @property
+    def write_fd(self) -> int:
+        """The end the child inherits (``--events-fd``)."""
+        return self._w
 
     def started(self) -> None:
         """The child holds the write end now: ours is closed, so its exit reads as EOF."""
@@ -136,13 +138,14 @@ class Events:
 def start(args: list[str], log: Path, events: Events | None = None) -> subprocess.Popen[bytes]:
     """Start ``python -m ...`` with output to ``log`` (and milestones to ``events``)."""
     fh = log.open("wb")
-    extra = [] if events is None else events.child_args()
+    fds = () if events is None else (events.write_fd,)
+    extra = [] if events is None else ["--events-fd", str(events.write_fd)]
     proc = subprocess.Popen(
         [sys.executable, "-m", *args, *extra],
         stdout=fh,
         stderr=subprocess.STDOUT,
         cwd=ROOT,
-        pass_fds=() if events is None else (int(extra[1]),),
+        pass_fds=fds,
     )
     if events is not None:
         events.started()

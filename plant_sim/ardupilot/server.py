@@ -21,6 +21,7 @@ import numpy as np
 from plant_sim.ardupilot.gate import GateCounters, TickGate
 from plant_sim.ardupilot.json_backend import BadDatagram, build_reply, parse_servo_packet
 from plant_sim.ardupilot.physics import OmniBoatPhysics
+from service.timing import percentiles_ms
 
 log = logging.getLogger(__name__)
 
@@ -45,12 +46,7 @@ class ServerReport:
 
     def delay_figures(self) -> dict[str, float | int | None]:
         """p50, p99 and max of `delays` [ms], and how many."""
-        d = np.asarray(self.delays) * 1e3
-        if not d.size:
-            return {"count": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
-        p50, p99 = np.percentile(d, [50, 99])
-        return {"count": int(d.size), "p50_ms": float(p50), "p99_ms": float(p99),
-                "max_ms": float(d.max())}  # fmt: skip
+        return {"count": len(self.delays), **percentiles_ms(np.asarray(self.delays))}
 
     def figures(self) -> dict[str, Any]:
         """Everything, for ``--stats``."""
