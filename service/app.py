@@ -5,7 +5,6 @@ flags into this)."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import math
@@ -107,10 +106,7 @@ def main(
             "rejected_signature": node.rejected_signature,
             "signing": signature_counts(service.link),
             "peer": None if service.peer is None else service.peer.figures(),
-            "timesync": {
-                k: _finite_or_none(v)
-                for k, v in dataclasses.asdict(service.clock.figures()).items()
-            },
+            "timesync": service.clock.figures().as_json(),
             "phase_error_ms": _finite_or_none(service.phase.error * MS_PER_S),
             "failsafe_events": node.failsafe_events,
             "setpoints": node.seq,

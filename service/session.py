@@ -436,6 +436,7 @@ class GuidanceSession:
         )
         self.timing = TimingLog(self.options.timing_capacity)
         self.clock = ClockSync()
+        self._clock_keeps_time = True  # as last announced (`_watch_clock`)
         self.phase = PhaseLock()
         self.restart = RestartDetector()
         self.resends = 0
@@ -492,7 +493,9 @@ class GuidanceSession:
             self._on_ack(event)
         elif isinstance(event, TimesyncReceived):
             if event.tc1 != 0:
+                jumps = self.clock.jumps
                 self.clock.receive(event.tc1, event.ts1, now)
+                self._watch_clock(jumps)
             else:  # the vehicle's own request: answer with our clock, as the protocol asks
                 self._outbox.append(TimesyncSend(round(now * 1e9), event.ts1))
         elif isinstance(event, Rejected):
@@ -648,6 +651,9 @@ class GuidanceSession:
             self._latest_receipt = now
             self._latest_time = state.time_s
             self._fresh_state = True
+            jumps = self.clock.jumps
+            self.clock.check_state(state.time_s, now)
+            self._watch_clock(jumps)
             if not math.isnan(self._start):
                 self._start += self.phase.on_arrival(now, self._start, self._period)
 
@@ -764,10 +770,38 @@ class GuidanceSession:
         )
         self._emit(out, now, timing, prev_mode)
 
+    def _watch_clock(self, jumps: int) -> None:
+        """Report a jump of the vehicle's clock (``jumps`` were counted before), and say once
+        when it stops or starts keeping ours again."""
+        if self.clock.jumps > jumps:
+            self.reports.add(
+                "the vehicle's clock jumped",
+                "its time no longer fits the TIMESYNC estimate; the sync restarts and the law "
+                "uses states as received until it has resynced",
+            )
+        keeps = self.clock.keeps_time
+        if keeps == self._clock_keeps_time:
+            return
+        self._clock_keeps_time = keeps
+        skew = 100.0 * self.clock.skew
+        if keeps:
+            self.log.info(
+                "the vehicle's clock keeps ours again (rate %+.2f %%): predicting from its "
+                "sample times", skew, extra=milestone("clock_keeps_time"),
+            )  # fmt: skip
+        else:
+            self.log.warning(
+                "the vehicle's clock runs %+.1f %% off ours: the law uses each state as "
+                "received, without prediction, until it keeps time",
+                skew,
+                extra=milestone("clock_not_keeping_time"),
+            )
+
     def _sample_and_act_times(self, now: float) -> tuple[float, float]:
         """On our clock [s]: when the latest state was sampled, and when a setpoint sent now
-        will act (it acts on arrival); NaN until the clocks are synced (TIMESYNC)."""
-        if self._latest_time is None or not self.clock.synced:
+        will act (it acts on arrival); NaN until the clocks are synced (TIMESYNC), and while
+        the vehicle's clock does not keep ours."""
+        if self._latest_time is None or not self.clock.synced or not self.clock.keeps_time:
             return math.nan, math.nan
         return self.clock.to_local(self._latest_time), now + self.clock.one_way
 

@@ -17,6 +17,16 @@ queueing, so its offset is used; the one-way delay a setpoint meets is half the 
 trip (what a typical datagram sees, not the luckiest). An answer that mirrors no request we sent
 in the last `REQUEST_LIFETIME` is ignored and counted: a replay, or an answer to someone else.
 
+A clock need not keep ours (NTP's and PTP's frequency estimate): a simulator the machine holds
+back runs slow, an autopilot's clock can jump (a reboot, a GPS time fix, a SITL paused). The
+*skew* is the slope of the offset over our time, fitted to the less-delayed half of the recent
+samples once they span `MIN_SPAN`; the offset is carried along it from the least-delayed sample.
+The clock *keeps time* while the skew stays within `MAX_SKEW` (and again once back within
+`RESUME_SKEW`). A sample whose offset no rate from 0 to twice ours explains, or a state stamped
+later than our now (`check_state`), means the clock jumped: the estimate is dropped and rebuilt
+from fast requests, and the jump counted.
+A clock that does not keep time gives no sample times: the state's age on it is not its age.
+
 `PhaseLock` places the fixed-rate tick just after a state is due: it tracks the phase of the
 state arrivals modulo their period and nudges the tick schedule, a little each time, so that the
 tick comes `PhaseLock.lead` after the arrival. The rate stays the configured one; only the phase
@@ -25,9 +35,11 @@ moves, by at most `PhaseLock.max_step` per arrival.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 __all__ = ["ClockSync", "PhaseLock", "SyncFigures"]
 
@@ -38,6 +50,18 @@ FAST_PERIOD = 0.1  # [s]
 SLOW_PERIOD = 1.0  # [s] then one a second
 WINDOW = 16  # [-] round-trip samples kept
 PENDING = 32  # [-] outstanding requests remembered
+MIN_SPAN = 4.0  # [s] of samples before the skew is judged (the fast start spans 1 s)
+MAX_SKEW = 0.01  # [-] rate off ours beyond this: not keeping time (a crystal is off 1e-4)
+RESUME_SKEW = 0.005  # [-] and within this to keep time again (hysteresis)
+FUTURE_TOLERANCE = 0.005  # [s] a state stamped this far past our now: the clock jumped ahead
+
+
+class _Sample(NamedTuple):
+    """One TIMESYNC round trip."""
+
+    rtt: float  # [s]
+    offset: float  # [s] vehicle clock minus ours
+    at: float  # [s] our clock, midway between request and answer
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +74,16 @@ class SyncFigures:
     rtt_median: float  # [s]
     samples: int  # answers used since start
     ignored: int  # answers that mirrored no request of ours
+    skew: float  # [-] the vehicle clock's rate minus ours (NaN before `MIN_SPAN` of samples)
+    keeps_time: bool  # whether the skew is within bounds (no sample times otherwise)
+    jumps: int  # times the vehicle's clock jumped and the estimate was rebuilt
+
+    def as_json(self) -> dict[str, float | int | bool | None]:
+        """The figures with ``None`` for what is not known yet (JSON has no NaN)."""
+        return {
+            k: None if isinstance(v, float) and not math.isfinite(v) else v
+            for k, v in dataclasses.asdict(self).items()
+        }
 
 
 class ClockSync:
@@ -64,13 +98,16 @@ class ClockSync:
     def __init__(self, window: int = WINDOW) -> None:
         if window < 1:
             raise ValueError(f"window must be at least 1, got {window}")
-        self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (rtt, offset) [s]
+        self._samples: deque[_Sample] = deque(maxlen=window)
         self._pending: deque[tuple[int, float]] = deque(maxlen=PENDING)  # (ts1 [ns], sent)
         self._next = -math.inf  # [s] when the next request is due
         self._fast_left = FAST_REQUESTS
         self._last_ts1 = 0  # [ns] strictly increasing request stamps
         self.samples = 0
         self.ignored = 0
+        self.jumps = 0
+        self.skew = math.nan  # [-] see the module notes; NaN until judged
+        self._rate_ok = True
 
     # Requests ---------------------------------------------------------------------------------
 
@@ -110,10 +147,60 @@ class ClockSync:
             return False
         self._pending = deque(((s, a) for s, a in self._pending if s != ts1), maxlen=PENDING)
         rtt = now - sent
-        offset = tc1 / NS_PER_S - (sent + now) / 2.0
-        self._samples.append((rtt, offset))
+        at = (sent + now) / 2.0
+        sample = _Sample(rtt, tc1 / NS_PER_S - at, at)
+        if self._samples and self._stepped(sample):
+            self.jumps += 1
+            self._restart(now)
+        self._samples.append(sample)
         self.samples += 1
+        self._judge_rate()
         return True
+
+    def _stepped(self, sample: _Sample) -> bool:
+        """Whether ``sample``'s offset is further from the estimate than its round trip and any
+        rate from 0 to twice ours could take it since the latest sample: the clock jumped."""
+        best, last = min(self._samples), self._samples[-1]
+        allowed = (sample.rtt + best.rtt) / 2.0 + FUTURE_TOLERANCE + (sample.at - last.at)
+        return abs(sample.offset - self._offset_at(sample.at)) > allowed
+
+    def _restart(self, now: float) -> None:
+        """Drop the estimate and ask again at once, fast (the answers in flight still count)."""
+        self._samples.clear()
+        self._fast_left = FAST_REQUESTS
+        self._next = now
+        self.skew = math.nan
+        self._rate_ok = True
+
+    def _judge_rate(self) -> None:
+        """Fit the skew to the less-delayed half of the samples; update `keeps_time`."""
+        if len(self._samples) < 3 or self._samples[-1].at - self._samples[0].at < MIN_SPAN:
+            self.skew = math.nan
+            return
+        limit = self.rtt_median
+        fit = [s for s in self._samples if s.rtt <= limit]
+        mean_t = sum(s.at for s in fit) / len(fit)
+        mean_o = sum(s.offset for s in fit) / len(fit)
+        var = sum((s.at - mean_t) ** 2 for s in fit)
+        if var <= 0.0:
+            self.skew = math.nan
+            return
+        self.skew = sum((s.at - mean_t) * (s.offset - mean_o) for s in fit) / var
+        if self._rate_ok and abs(self.skew) > MAX_SKEW:
+            self._rate_ok = False
+        elif not self._rate_ok and abs(self.skew) < RESUME_SKEW:
+            self._rate_ok = True
+
+    def check_state(self, vehicle_time: float, now: float) -> bool:
+        """Whether a fresh state stamped ``vehicle_time`` [s] (its clock) and received at
+        ``now`` [s] (ours) fits the estimate. One stamped in our future means the vehicle's
+        clock jumped ahead: the estimate is dropped and rebuilt, the jump counted, and False
+        returned."""
+        if not self._samples or self.to_local(vehicle_time) <= now + FUTURE_TOLERANCE:
+            return True
+        self.jumps += 1
+        self._restart(now)
+        return False
 
     def reset(self) -> None:
         """Forget the estimate (the vehicle restarted: its clock began again) and resync fast."""
@@ -121,6 +208,8 @@ class ClockSync:
         self._pending.clear()
         self._fast_left = FAST_REQUESTS
         self._next = -math.inf
+        self.skew = math.nan
+        self._rate_ok = True
 
     # The estimate -----------------------------------------------------------------------------
 
@@ -130,11 +219,23 @@ class ClockSync:
         return bool(self._samples)
 
     @property
+    def keeps_time(self) -> bool:
+        """Whether the vehicle's clock runs at our rate (within `MAX_SKEW`; module notes). True
+        until the skew can be judged."""
+        return self._rate_ok
+
+    @property
     def offset(self) -> float:
-        """Vehicle clock minus ours [s], from the least-delayed recent sample; NaN unsynced."""
+        """Vehicle clock minus ours [s] now-ish: at the latest sample, carried along the skew from
+        the least-delayed recent one; NaN unsynced."""
         if not self._samples:
             return math.nan
-        return min(self._samples)[1]
+        return self._offset_at(self._samples[-1].at)
+
+    def _offset_at(self, t: float) -> float:
+        best = min(self._samples)
+        skew = self.skew if math.isfinite(self.skew) else 0.0
+        return best.offset + skew * (t - best.at)
 
     @property
     def one_way(self) -> float:
@@ -146,19 +247,30 @@ class ClockSync:
         """Median recent round trip [s]; NaN unsynced."""
         if not self._samples:
             return math.nan
-        rtts = sorted(rtt for rtt, _ in self._samples)
+        rtts = sorted(s.rtt for s in self._samples)
         n = len(rtts)
         return rtts[n // 2] if n % 2 else 0.5 * (rtts[n // 2 - 1] + rtts[n // 2])
 
     def to_local(self, vehicle_time: float) -> float:
         """A vehicle time [s] on our clock (NaN unsynced)."""
-        return vehicle_time - self.offset
+        if not self._samples:
+            return math.nan
+        guess = vehicle_time - self.offset
+        return vehicle_time - self._offset_at(guess)
 
     def figures(self) -> SyncFigures:
         """The estimate and its counts."""
-        rtt_min = min(self._samples)[0] if self._samples else math.nan
+        rtt_min = min(self._samples).rtt if self._samples else math.nan
         return SyncFigures(
-            self.synced, self.offset, rtt_min, self.rtt_median, self.samples, self.ignored
+            synced=self.synced,
+            offset=self.offset,
+            rtt_min=rtt_min,
+            rtt_median=self.rtt_median,
+            samples=self.samples,
+            ignored=self.ignored,
+            skew=self.skew,
+            keeps_time=self.keeps_time,
+            jumps=self.jumps,
         )
 
 

@@ -7,8 +7,15 @@ place); otherwise it skips saying how to build one.
   ticks): the paper's gains, 120 s of the scenario, bounds for the converged part after 80 s
   and no failsafe. The hold makes the run independent of how busy the machine is.
 - On the wall clock (speedup 1, the service's delay prediction on): 15 s of the scenario, the
-  loop closing through ArduPilot's estimate. A shared machine may starve a process for the
-  10 ticks that trip the service's failsafe, so failsafes are not counted there.
+  loop closing through ArduPilot's estimate. What a busy 2-core machine cannot promise here:
+  that ArduPilot keeps real time (held back, its clock runs slow: 0.68-0.71x measured with two
+  higher-priority CPU hogs), and that no process is starved for the 10 ticks that trip the
+  service's failsafe, so failsafes are not counted. What it must promise, and the test asserts:
+  the loop closes. A slow ArduPilot clock once made it diverge (1.41 m to 2.58 m in a full-suite
+  run; 3.69 m reproduced with the hogs): the service's offset-only clock sync aged each state by
+  the lag, up to 4.3 s, and predicted that far ahead. The service now measures the clock's rate
+  and stops predicting while it is off (`service.timesync`); with the hogs the loop then closed
+  to 0.24 m. A failure message gives ArduPilot's speed and what the service saw of its clock.
 """
 
 from __future__ import annotations
@@ -131,11 +138,17 @@ def test_the_loop_through_ardupilot_closes_on_the_wall_clock(
         duration=REALTIME_DURATION,
     )  # fmt: skip
     truth, tracking, estimation = _errors(tmp_path, 0.0)
+    ardupilot = s["ardupilot"]
+    seen = (
+        f"ArduPilot at {ardupilot['physics_speed_x_realtime']:.2f}x the wall clock; its clock as "
+        f"the service saw it: {ardupilot['vehicle_clock']}; service timing "
+        f"{s['service_timing']}"
+    )
     assert truth["t"][-1] >= REALTIME_DURATION - 0.5
     # From 1.41 m at the start; 0.61 m at 15 s in lockstep.
     assert tracking[0] > 1.3
-    assert tracking[-100:].max() < 0.8, s
-    assert np.sqrt(np.mean(estimation**2)) < 0.10, s
+    assert tracking[-100:].max() < 0.8, seen
+    assert np.sqrt(np.mean(estimation**2)) < 0.10, seen
     assert s["mode"] == "ardupilot-realtime"
 
 

@@ -6,8 +6,10 @@ its own `next_wakeup` (and after each event, as the loop does), collecting what 
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,10 +36,14 @@ from service.session import (
     ServiceOptions,
     StateReceived,
     Status,
+    Ticked,
+    TimesyncReceived,
+    TimesyncSend,
     VehicleHeartbeat,
     VehicleText,
     VehicleTraits,
 )
+from service.timesync import NS_PER_S
 from tests import independent as ind
 from tests.conftest import PAPER
 
@@ -293,3 +299,80 @@ def test_heartbeat_and_status_keep_their_rates_on_the_wall_clock(config):
     statuses = [t for t, o in drv.sent if isinstance(o, Status)]
     assert beats == pytest.approx([0.0, 1.0, 2.0, 3.0])
     assert statuses == pytest.approx([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
+
+
+def _run_with_a_vehicle_clock(
+    session: GuidanceSession, clock: Callable[[float], float], until: float
+) -> list[tuple[float, Ticked]]:
+    """States every period (stamped on ``clock``, 1 ms before they arrive) and TIMESYNC
+    answered from ``clock`` over 1 ms each way, until ``until`` [s, ours]; the ticks."""
+    beats = round(until) + 1
+    events: list[tuple[float, int, Event]] = [
+        (float(j), -1 - j, VehicleHeartbeat(armed=True)) for j in range(beats)
+    ]
+    events += [(k * T - LEAD, k, StateReceived(state(clock(k * T - LEAD - 0.001))))
+               for k in range(1, round(until / T))]  # fmt: skip
+    heapq.heapify(events)
+    ticks: list[tuple[float, Ticked]] = []
+    now, n = 0.0, len(events)
+    while True:
+        t = min(session.next_wakeup(), events[0][0] if events else math.inf)
+        if t > until:
+            return ticks
+        now = max(now, t)
+        if events and events[0][0] <= now:
+            session.receive(heapq.heappop(events)[2], now)
+        for out in session.poll(now):
+            if isinstance(out, TimesyncSend) and out.tc1 == 0:
+                n += 1
+                answer = TimesyncReceived(round(clock(now + 0.001) * NS_PER_S), out.ts1)
+                heapq.heappush(events, (now + 0.002, n, answer))
+            elif isinstance(out, Ticked):
+                ticks.append((now, out))
+
+
+def test_a_vehicle_clock_that_does_not_keep_ours_stops_the_prediction_and_says_so_once(
+    config, caplog
+):
+    """A simulator the machine holds back runs slow: on its clock a state's age grows without
+    bound, and the prediction would run seconds ahead. Once the skew is known the law runs on
+    the state as received (no predicted state, no horizon), said once."""
+    drv = realtime(config)
+    with caplog.at_level("INFO", logger="guidance"):
+        ticks = _run_with_a_vehicle_clock(drv.session, lambda t: 100.0 + 0.7 * t, until=12.0)
+    predicted = [t for t, tick in ticks if tick.out.predicted is not None]
+    assert predicted and max(predicted) < 6.0, "predicted after the skew was known"
+    late = [tick for t, tick in ticks if t > 7.0]
+    assert late and all(tick.out.predicted is None for tick in late)
+    assert all(tick.out.step is not None for tick in late), "the law kept running"
+    milestones = [getattr(r, "event", None) for r in caplog.records]
+    assert milestones.count("clock_not_keeping_time") == 1
+    assert not drv.session.clock.keeps_time
+
+
+def test_a_vehicle_clock_that_jumps_ahead_is_resynced_within_a_second_without_a_spike(
+    config, caplog
+):
+    """+10 s mid-run (a GPS time fix, a SITL's pause): the jump is seen at the first TIMESYNC
+    answer or state that does not fit, the clock sync restarts, within a second it predicts
+    again, and the force is the one of the same run without the jump, within a few mN."""
+
+    def clock(t: float) -> float:
+        return 100.0 + t + (10.0 if t >= 5.0 else 0.0)
+
+    with caplog.at_level("INFO", logger="guidance"):
+        drv = realtime(config)
+        ticks = _run_with_a_vehicle_clock(drv.session, clock, until=8.0)
+    assert drv.session.clock.jumps == 1
+    assert any("clock jumped" in r.getMessage() for r in caplog.records)
+    resumed = [t for t, tick in ticks if t > 5.0 and tick.out.predicted is not None]
+    assert resumed and resumed[0] < 6.0, "no prediction within a second of the jump"
+    twin = _run_with_a_vehicle_clock(realtime(config).session, lambda t: 100.0 + t, until=8.0)
+
+    def forces(run: list[tuple[float, Ticked]]) -> np.ndarray:
+        sp = [tick.out.setpoint for t, tick in run if t < 7.95]  # states end at 7.99 s
+        return np.array([(p.surge, p.sway, p.yaw) for p in sp])
+
+    jumped, steady = forces(ticks), forces(twin)
+    assert jumped.shape == steady.shape
+    assert np.abs(jumped - steady).max() < 0.01, "the jump moved the force [N, N m]"

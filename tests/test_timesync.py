@@ -200,3 +200,57 @@ def test_the_service_answers_a_vehicles_timesync_request() -> None:
         thread.join(5.0)
         service.close()
         vehicle.close()
+
+
+# A clock that does not keep ours ------------------------------------------------------------
+
+
+def _answer_at_rate(sync: ClockSync, until: float, rate: float, delay: float = 0.001) -> float:
+    """Answer every request up to ``until`` from a vehicle whose clock runs at ``rate`` times
+    ours (``OFFSET`` at our 0); returns the time of the last answer."""
+    now = answered = 0.0
+    while (now := max(now, sync.next_wakeup())) < until:
+        ts1 = sync.poll(now)
+        assert ts1 is not None
+        tc1 = round((OFFSET + rate * (now + delay)) * NS_PER_S)
+        answered = now + 2 * delay
+        assert sync.receive(tc1, ts1, answered)
+        now = answered
+    return answered
+
+
+def test_a_crystals_drift_is_followed_along_its_skew() -> None:
+    """50 ppm (a cheap crystal) keeps time; the offset is carried along the fitted skew, so
+    it stays right between samples rather than lagging by skew x the window."""
+    sync = ClockSync()
+    last = _answer_at_rate(sync, 60.0, 1.0 + 5e-5)
+    assert sync.keeps_time
+    assert sync.skew == pytest.approx(5e-5, abs=2e-6)
+    truth = OFFSET + 5e-5 * (last - 0.001)  # vehicle minus ours at the last sample
+    assert sync.offset == pytest.approx(truth, abs=2e-6)
+    assert sync.to_local(OFFSET + (1 + 5e-5) * 70.0) == pytest.approx(70.0, abs=1e-4)
+
+
+def test_a_clock_at_70_percent_of_ours_does_not_keep_time_until_it_does_again() -> None:
+    sync = ClockSync()
+    _answer_at_rate(sync, 3.0, 0.7)
+    assert sync.keeps_time and math.isnan(sync.skew), "judged before MIN_SPAN of samples"
+    _answer_at_rate(sync, 8.0, 0.7)
+    assert not sync.keeps_time
+    assert sync.skew == pytest.approx(-0.3, abs=1e-3)
+    assert not sync.figures().keeps_time
+    sync.reset()  # the estimate rebuilt (a restart); the new clock keeps ours
+    _answer_at_rate(sync, 20.0, 1.0)
+    assert sync.keeps_time and abs(sync.skew) < 1e-6
+
+
+def test_a_state_from_our_future_means_the_clock_jumped_and_the_sync_restarts() -> None:
+    sync = ClockSync()
+    for k in range(12):
+        _round_trip(sync, 0.1 * k, 0.001, 0.001)
+    now = 2.0
+    assert sync.check_state(OFFSET + now - 0.004, now), "a state 4 ms old fits"
+    assert sync.check_state(OFFSET + now + 0.004, now), "within the tolerance of our now"
+    assert not sync.check_state(OFFSET + now + 10.0, now), "10 s ahead: a jump"
+    assert sync.jumps == 1 and not sync.synced
+    assert sync.next_wakeup() <= now, "the resync asks at once, fast"

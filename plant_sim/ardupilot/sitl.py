@@ -88,8 +88,8 @@ def build_hint(path: str | Path | None = None) -> str:
     build one."""
     path = ardurover_path(path)
     return (
-        f"no ardurover at {path} (set ARDUROVER or --ardurover, or build it with "
-        "../shared/ardupilot/build-rover-sitl.sh MIRRORS)"
+        f"no ardurover at {path} (set ARDUROVER or --ardurover; to build one from ArduPilot's "
+        "repository: ./waf configure --board sitl && ./waf rover, see docs/ardupilot.md)"
     )
 
 
@@ -400,6 +400,10 @@ def _outputs(
             # motor PWM it changed, on ArduPilot's clock; the hold's waits (physics.json).
             "tick_to_thrust": physics.get("tick_to_thrust"),
             "hold": physics.get("hold"),
+            # ArduPilot's clock against the service's (TIMESYNC): a SITL the machine holds
+            # back runs slow, and the service then stops predicting (`service.timesync`).
+            "vehicle_clock": service.clock.figures().as_json(),
+            "physics_speed_x_realtime": physics.get("speed_x_realtime"),
         },
         "control_error_rms": {  # ArduPilot's estimate against the reference
             "x_e_m": rms(ex_c[w]), "y_e_m": rms(ey_c[w]),
