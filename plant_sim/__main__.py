@@ -274,8 +274,13 @@ def main_sitl(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point."""
+    """Entry point (``python -m plant_sim`` and ``marine-sim``): one line and exit status 2 for
+    bad input."""
     reporting.configure()
+    return run(_main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "simulate":
         return main_simulate(args.scenario, args.out)
@@ -300,4 +305,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run(main))
+    sys.exit(main())

@@ -21,7 +21,6 @@ from plant_sim.ardupilot.server import PhysicsServer
 from plant_sim.ardupilot.sitl import ESTIMATE_COLUMNS, Recorder
 from plant_sim.scenario import Scenario
 from protocol.types import ForceSetpoint, VesselState
-from service.config.arguments import run
 from service.core.reference import ReferencePoint
 from service.node import TickOutput
 from service.record.timeseries import Timeseries, TimeseriesWriter
@@ -138,9 +137,9 @@ def test_tick_flags_are_checked_in_one_line(
     paper: Scenario, capsys: pytest.CaptureFixture[str]
 ) -> None:
     base = ["ardupilot-physics", "--scenario", str(paper.path), "--port", "0"]
-    assert run(plant_sim_main, [*base, "--tick-horizon", "0.01"]) == 2
+    assert plant_sim_main([*base, "--tick-horizon", "0.01"]) == 2
     assert "error: --tick-horizon: needs --tick-fd" in capsys.readouterr().err
-    assert run(plant_sim_main, [*base, "--tick-fd", "999"]) == 2
+    assert plant_sim_main([*base, "--tick-fd", "999"]) == 2
     assert "error: --tick-fd 999: not an open descriptor" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         plant_sim_main([*base, "--tick-horizon", "-1", "--tick-fd", "0"])

@@ -4,30 +4,50 @@ or option with exactly one line on stderr naming what is wrong, exit status 2, n
 
 One table for all the entry points (``python -m plant_sim simulate|serve|sitl|relay``,
 ``python -m service``, ``python -m service.telemetry watch|record|plot|config``, ``python -m
-protocol.signing keygen``), each row run as a subprocess; the rows run a few at a time.
+protocol.signing keygen``). Each row runs in this process, through the entry point's
+``main(argv)`` (what ``python -m`` and the installed scripts call), its stdout and stderr
+captured. A few rows run again as real subprocesses, through ``python -m`` and through the
+installed ``marine-sim`` and ``marine-guidance`` scripts, so the interpreter's own start-up and
+exit status stay covered.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import importlib.util
+import io
 import os
+import shutil
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
+import sysconfig
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import yaml
 
+import plant_sim.__main__
+import protocol.signing
+import service.__main__
+import service.telemetry.__main__
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
-pytestmark = pytest.mark.slow  # one subprocess per row (interpreter start-up)
-
-ROW_TIMEOUT = 30.0  # [s] per command; an error must come at once, not after a run
-WORKERS = 3  # commands at a time (each is mostly interpreter start-up)
+ROW_TIMEOUT = 30.0  # [s] per subprocess; an error must come at once, not after a run
+WORKERS = 3  # subprocesses at a time (each is mostly interpreter start-up)
 HAS_SIGNING = importlib.util.find_spec("protocol.signing") is not None
+
+# The module ``python -m`` runs, and the function it calls.
+ENTRY_POINTS: dict[str, Callable[[Sequence[str] | None], int]] = {
+    "plant_sim": plant_sim.__main__.main,
+    "service": service.__main__.main,
+    "service.telemetry": service.telemetry.__main__.main,
+    "protocol.signing": protocol.signing.main,
+}
 
 # (id, command line, text the one line must contain). In the command line, {d} is a directory
 # of prepared files (see `_write_files`), {good} a valid short scenario, {busy} a UDP port in use.
@@ -135,60 +155,133 @@ def _write_files(d: Path) -> Path:
     return good
 
 
-def _run(args: list[str]) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", *args],
+@dataclass(frozen=True)
+class Outcome:
+    """What a command printed, and its exit status."""
+
+    code: int | str | None
+    stdout: str
+    stderr: str
+
+
+def _in_process(args: list[str]) -> Outcome:
+    """``python -m args[0] args[1:]`` without the interpreter: the entry point's ``main``. An
+    exception that escapes it is what the user would see as a traceback."""
+    module, argv = args[0], args[1:]
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code: int | str | None = ENTRY_POINTS[module](argv)
+        except SystemExit as exc:  # argparse's usage errors
+            code = exc.code
+        except Exception:
+            code = None
+            err.write(traceback.format_exc())
+    return Outcome(code, out.getvalue(), err.getvalue())
+
+
+def _subprocess(command: list[str]) -> Outcome:
+    proc = subprocess.run(
+        command,
         capture_output=True,
         text=True,
         timeout=ROW_TIMEOUT,
         cwd=ROOT,
         env={**os.environ, "ZENOH_CONFIG": ""},
     )
+    return Outcome(proc.returncode, proc.stdout, proc.stderr)
 
 
 @pytest.fixture(scope="module")
-def results(
-    tmp_path_factory: pytest.TempPathFactory,
-) -> Iterator[dict[str, tuple[subprocess.CompletedProcess[str], str]]]:
-    """Every row's outcome and expected text, run a few at a time once for the module."""
+def fill(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+    """The placeholders of the rows: prepared files, a valid scenario, a UDP port in use."""
     d = tmp_path_factory.mktemp("errors")
     good = _write_files(d)
-    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a UDP port held in use
-    busy.bind(("127.0.0.1", 0))
-    fill = {"d": str(d), "good": str(good), "busy": str(busy.getsockname()[1])}
-    rows = ROWS + (KEY_ROWS if HAS_SIGNING else [])
-    try:
-        with concurrent.futures.ThreadPoolExecutor(WORKERS) as pool:
-            done = list(pool.map(lambda row: _run([a.format(**fill) for a in row[1]]), rows))
-    finally:
-        busy.close()
-    yield {row[0]: (proc, row[2].format(**fill)) for row, proc in zip(rows, done, strict=True)}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:  # a UDP port held in use
+        busy.bind(("127.0.0.1", 0))
+        yield {"d": str(d), "good": str(good), "busy": str(busy.getsockname()[1])}
 
 
-def _check(results: dict[str, tuple[subprocess.CompletedProcess[str], str]], name: str) -> None:
-    proc, expected = results[name]
-    lines = proc.stderr.strip().splitlines()
-    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
-    assert len(lines) == 1, f"expected one line on stderr, got {len(lines)}:\n{proc.stderr}"
+ALL_ROWS = {row[0]: row for row in ROWS + (KEY_ROWS if HAS_SIGNING else [])}
+
+
+def _row(name: str, fill: dict[str, str]) -> tuple[list[str], str]:
+    _, args, text = ALL_ROWS[name]
+    return [a.format(**fill) for a in args], text.format(**fill)
+
+
+def _check(outcome: Outcome, expected: str) -> None:
+    lines = outcome.stderr.strip().splitlines()
+    assert "Traceback" not in outcome.stderr + outcome.stdout, outcome.stderr
+    assert len(lines) == 1, f"expected one line on stderr, got {len(lines)}:\n{outcome.stderr}"
     assert expected in lines[0], f"{expected!r} not in {lines[0]!r}"
-    assert proc.returncode == 2, (proc.returncode, lines[0])
+    assert outcome.code == 2, (outcome.code, lines[0])
 
 
+@pytest.fixture
+def no_zenoh_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ZENOH_CONFIG", "")
+
+
+@pytest.mark.usefixtures("no_zenoh_config")
 @pytest.mark.parametrize("name", [row[0] for row in ROWS])
-def test_a_mistake_gives_one_line_naming_it_and_exit_status_2(results, name):
-    _check(results, name)
+def test_a_mistake_gives_one_line_naming_it_and_exit_status_2(fill, name):
+    args, expected = _row(name, fill)
+    _check(_in_process(args), expected)
 
 
+@pytest.mark.usefixtures("no_zenoh_config")
 @pytest.mark.skipif(not HAS_SIGNING, reason="no --signing-key yet (protocol.signing)")
 @pytest.mark.parametrize("name", [row[0] for row in KEY_ROWS])
-def test_a_bad_key_file_gives_one_line_naming_it_and_exit_status_2(results, name):
-    _check(results, name)
+def test_a_bad_key_file_gives_one_line_naming_it_and_exit_status_2(fill, name):
+    args, expected = _row(name, fill)
+    _check(_in_process(args), expected)
 
 
-def test_output_errors_come_before_the_run(results):
+def test_output_errors_come_before_the_run(fill):
     """A bad --out fails at once: the scenario is not simulated first (a 400 s run took 3 s of
     CPU before its outputs hit the file in the way)."""
-    proc, _ = results["simulate: --out is a file"]
-    assert proc.stdout == ""  # no summary: nothing ran
-    proc, _ = results["sitl: --out is a file"]
-    assert "vehicle and guidance service" not in proc.stdout  # no process was started
+    outcome = _in_process(_row("simulate: --out is a file", fill)[0])
+    assert outcome.stdout == ""  # no summary: nothing ran
+    outcome = _in_process(_row("sitl: --out is a file", fill)[0])
+    assert "vehicle and guidance service" not in outcome.stdout  # no process was started
+
+
+def _script(name: str) -> str:
+    """The installed console script ``name`` (pyproject's [project.scripts]), or skip."""
+    path = Path(sysconfig.get_path("scripts")) / name
+    found = str(path) if path.is_file() else shutil.which(name)
+    if found is None:
+        pytest.skip(f"{name} is not installed (pip install -e .)")
+    return found
+
+
+# Rows run again as real processes: one per ``python -m`` module, and each installed script.
+SUBPROCESS_ROWS = [
+    ("python -m", "simulate: missing file"),
+    ("python -m", "relay: --loss 2"),
+    ("python -m", "service: bad connection string"),
+    ("python -m", "telemetry plot: missing file"),
+    ("python -m", "keygen: file exists"),
+    ("marine-sim", "simulate: not YAML"),
+    ("marine-sim", "serve: --sysid 0"),
+    ("marine-guidance", "service: --target-system 300"),
+]
+
+
+@pytest.mark.slow  # interpreter start-ups
+def test_the_installed_commands_give_the_same_one_line(fill):
+    commands = []
+    for how, name in SUBPROCESS_ROWS:
+        if name not in ALL_ROWS:
+            continue
+        args, expected = _row(name, fill)
+        prefix = [sys.executable, "-m", args[0]] if how == "python -m" else [_script(how)]
+        commands.append((f"{how}: {name}", [*prefix, *args[1:]], expected))
+    with concurrent.futures.ThreadPoolExecutor(WORKERS) as pool:
+        outcomes = list(pool.map(lambda c: _subprocess(c[1]), commands))
+    for (label, _, expected), outcome in zip(commands, outcomes, strict=True):
+        try:
+            _check(outcome, expected)
+        except AssertionError as exc:
+            raise AssertionError(f"{label}: {exc}") from None

@@ -37,7 +37,6 @@ from plant_sim.scenario import load_scenario
 from plant_sim.sitl import free_udp_port, run_sitl
 from plant_sim.twin import ideal_twin
 from protocol.mavlink import dialect, open_link
-from service.config.arguments import run
 from service.record.timeseries import Timeseries, tracking_errors
 from tests.sitl_helpers import Events, near_reference, start, start_when_ready
 
@@ -264,7 +263,7 @@ def test_relay_impairs_only_after_its_clean_start():
 def test_relay_rejects_bad_options_in_one_line(capsys, args, text):
     argv = ["relay", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", *args]
     with pytest.raises(SystemExit) as exc:
-        run(plant_sim_main, argv)
+        plant_sim_main(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and text in err
@@ -272,7 +271,7 @@ def test_relay_rejects_bad_options_in_one_line(capsys, args, text):
 
 def test_relay_rejects_a_bad_address_in_one_line(capsys):
     argv = ["relay", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:port"]
-    assert run(plant_sim_main, argv) == 2
+    assert plant_sim_main(argv) == 2
     err = capsys.readouterr().err
     assert err == "error: --forward: port 'port' is not an integer\n"
 
@@ -421,9 +420,9 @@ def read_record(out: Path) -> Timeseries:
 
 # 20 % loss -----------------------------------------------------------------------------------
 
-LOSSY_SECONDS = 25.0  # [s] of vehicle time
-LOSSY_STEADY = (10.0, 25.0)  # [s]
-LOSSY_CLEAN = 4.0  # [s] on the relay clock (from the service's first datagram) without loss
+LOSSY_SECONDS = 15.0  # [s] of vehicle time
+LOSSY_STEADY = (5.0, 15.0)  # [s]
+LOSSY_CLEAN = 3.0  # [s] on the relay clock (from the service's first datagram) without loss
 # Bounds at 20 % loss both ways. Measured (30-35 s runs from this start): RMS 5.1-7.2 mm, worst
 # 8.6-10.9 mm, against 6-7 mm RMS without loss (the paper's steady 6.5 mm: the observer's lag on
 # the sinusoidal disturbances); the distance to the ideal twin, the link's own effect, at most

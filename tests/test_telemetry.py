@@ -26,7 +26,6 @@ import zenoh
 from plant_sim.scenario import Scenario
 from plant_sim.truth import SimTruthPublisher
 from protocol.types import VesselState
-from service.config.arguments import run
 from service.node import GuidanceNode, TickOutput
 from service.record.figures import FIGURE_FILES
 from service.record.timeseries import COLUMNS, Timeseries
@@ -220,7 +219,7 @@ def test_cli_bad_options_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[st
     ]
     for argv in argvs:
         try:
-            code = run(main, argv)
+            code = main(argv)
         except SystemExit as exc:  # argparse's own errors
             code = int(exc.code or 0)
         assert code == 2, argv
@@ -426,6 +425,7 @@ def hammer(tel: TelemetryPublisher, n: int = 5000) -> float:
 
 
 @pytest.mark.slow
+@pytest.mark.exclusive  # it times single calls: the machine to itself
 def test_unreachable_peer_never_blocks_and_is_reported_once() -> None:
     closed = f"tcp/127.0.0.1:{free_port()}"
     problems: list[str] = []
@@ -444,6 +444,7 @@ def test_unreachable_peer_never_blocks_and_is_reported_once() -> None:
     assert closed in problems[0] and "control continues" in problems[0]
 
 
+@pytest.mark.exclusive  # it times single calls: the machine to itself
 @pytest.mark.parametrize("case", ["bad file", "no router"])
 def test_session_that_cannot_open_never_blocks_and_is_reported_once(
     tmp_path: Path, case: str
@@ -708,7 +709,7 @@ def test_plot_writes_the_four_figures(tmp_path: Path) -> None:
     rec = tmp_path / "rec.csv"
     Timeseries(data, RECORD_COLUMNS).write_csv(rec)
     out = tmp_path / "figs"
-    assert run(main, ["plot", str(rec), "--out", str(out)]) == 0
+    assert main(["plot", str(rec), "--out", str(out)]) == 0
     for name in FIGURE_FILES:
         assert (out / name).stat().st_size > 1000
 

@@ -32,7 +32,6 @@ import pytest
 import trustme
 import zenoh
 
-from service.config.arguments import run
 from service.telemetry import schema
 from service.telemetry.__main__ import main
 from service.telemetry.client import Event, Watcher, query_config
@@ -435,7 +434,7 @@ def test_tls_config_errors_give_one_line(
     # and through the command line: exit status 2, one line
     for name in ("MARINE_TLS_DIR", "MARINE_TLS_NAME", "MARINE_VESSEL_HOST"):
         monkeypatch.delenv(name, raising=False)
-    assert run(main, ["watch", "--zenoh-config", str(SHORE_TLS), "--duration", "1"]) == 2
+    assert main(["watch", "--zenoh-config", str(SHORE_TLS), "--duration", "1"]) == 2
     err_text = capsys.readouterr().err
     assert err_text.count("\n") == 1 and "MARINE_TLS_DIR" in err_text, err_text
 
