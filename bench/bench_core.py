@@ -240,7 +240,7 @@ def bench_scenario(scenario: Scenario, judged: bool) -> list[Row]:
             f"{scenario.guidance.rate:g} Hz (simulate)",
             f"{wall:.3f} s (median of 3)",
             f"<= {SCENARIO_TARGET_S:g} s",
-            _status(wall <= SCENARIO_TARGET_S) if judged else "n/a (quick)",
+            _status(wall <= SCENARIO_TARGET_S) if judged else "not judged",
         ),
         Row("  per tick (controller + RK4 + recorder)", f"{1e6 * wall / ticks:.1f} us"),
     ]
@@ -336,6 +336,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--skip-batch", action="store_true", help="skip the batch benchmarks")
     parser.add_argument("--scenario", type=Path, default=PAPER, help="scenario YAML file")
+    parser.add_argument(
+        "--yardstick",
+        action="store_true",
+        help="only the scenario run in process, not judged: the hour's yardstick that other "
+        "timings (the test suite's, in .ci/run) are read against",
+    )
     args = parser.parse_args(argv)
 
     scenario = load_scenario(args.scenario)
@@ -345,6 +351,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenario = dataclasses.replace(
             scenario, duration=QUICK_DURATION, steady_window=(lo * scale, hi * scale)
         )
+    if args.yardstick:
+        print(format_table(bench_scenario(scenario, judged=False)))
+        return 0
     judged = not args.quick
     for line in environment():
         print(line)

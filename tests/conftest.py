@@ -1,8 +1,11 @@
-"""Shared fixtures: the repository's vessel and scenario files."""
+"""Shared fixtures: the repository's vessel and scenario files; the machine's share under
+pytest-xdist."""
 
 from __future__ import annotations
 
+import fcntl
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -48,3 +51,24 @@ def paper() -> Scenario:
 def paper_run(paper: Scenario) -> Timeseries:
     """The paper's 400 s scenario run in-process, once for the session (tests only read it)."""
     return simulate(paper)
+
+
+@pytest.fixture(autouse=True)
+def _machine_share(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[None]:
+    """Under pytest-xdist (``-n 2``), a test marked ``exclusive`` runs while no other test
+    does: it measures the machine's timing (missed deadlines, lateness), which a CPU-bound test
+    on the other worker would take its share of. Every other test holds a shared lock, the
+    exclusive ones the exclusive lock, both behind a gate that the exclusive ones hold while
+    they wait, so that they are not starved (flock locks between the worker processes)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        yield
+        return
+    shared = tmp_path_factory.getbasetemp().parent  # the run's folder, above each worker's
+    exclusive = request.node.get_closest_marker("exclusive") is not None
+    with (shared / "machine.gate").open("a") as gate, (shared / "machine.lock").open("a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+        yield  # the lock goes with the file

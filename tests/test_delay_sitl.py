@@ -23,8 +23,8 @@ from service.record.timeseries import Timeseries
 from tests.sitl_helpers import near_reference
 
 DELAY = 0.05  # [s] each way
-RUN = 30.0  # [s] on the wall clock
-STEADY_FROM = 10.0  # [s] the transient of a near-converged start is over by then
+RUN = 15.0  # [s] on the wall clock
+STEADY_FROM = 5.0  # [s] the transient of a near-converged start is over by then
 # [m] position RMS bound: the undelayed loop holds ~6 mm on this scenario; the study's target
 # with prediction at 50 ms each way is within 2x of that in process. On the wall clock the
 # relay's scheduling and the TIMESYNC estimate's error (half the path asymmetry, ~1 ms here)

@@ -1199,6 +1199,7 @@ def _received(socks: list[socket.socket]) -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.exclusive  # it counts the service's missed deadlines: the machine to itself
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
 def test_a_thousand_strangers_get_nothing_and_change_nothing_in_real_time(
     tmp_path: Path, signed: bool
@@ -1342,6 +1343,7 @@ class StreamingVehicle:
 
 
 @pytest.mark.slow
+@pytest.mark.exclusive  # it measures the service's lateness: the machine to itself
 def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config):
     """About 10^5 garbage datagrams a second (60 kB random, empty, no-magic runs, datagrams of
     300 bad frames) for 1.5 s. The drain stops at each deadline (`_drain(until)`), and the

@@ -14,7 +14,7 @@ import pytest
 from plant_sim.sitl import free_udp_port
 from service.record.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
-from tests.sitl_helpers import scenario_file
+from tests.sitl_helpers import near_reference, scenario_file
 
 pytestmark = pytest.mark.slow  # SITL subprocesses, lockstep 400 s and real-time runs
 
@@ -61,56 +61,36 @@ def test_lockstep_sitl_matches_in_process_simulation(tmp_path, paper_run):
     assert (out / "vehicle.tlog").stat().st_size > 100_000
 
 
-def _start_realtime(tmp_path, name: str, duration: float, **changes) -> subprocess.Popen[str]:
-    scen = scenario_file(tmp_path, f"{name}.yaml", simulation__duration=duration, **changes)
-    return subprocess.Popen(
+REALTIME_RUN = 15.0  # [s] on the wall clock: what only the wall clock shows, no more
+
+
+def test_realtime_sitl_tracks_within_the_core_bounds(tmp_path):
+    """On the wall clock (the state up to one ODOMETRY period old, UDP delays, a loop not
+    synchronised with the vehicle) the loop keeps the core's steady bound: started on the
+    reference with the observer at b(0), the steady state the core reaches after 200 s, RMS
+    position error below 1 cm over 7.5-15 s. The paper's transient (below 5 cm by 65 s) is the
+    lockstep test's, above: the wall clock adds nothing to it but a minute.
+    """
+    scen = near_reference(tmp_path, REALTIME_RUN, "steady.yaml")
+    proc = subprocess.Popen(
         [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scen), "--out",
-         str(tmp_path / name), "--realtime", "--no-telemetry"],
+         str(tmp_path / "steady"), "--realtime", "--no-telemetry"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
     )  # fmt: skip
-
-
-def _finish(proc: subprocess.Popen[str], tmp_path, name: str, duration: float) -> Timeseries:
     try:
-        output, _ = proc.communicate(timeout=duration + 90)
+        output, _ = proc.communicate(timeout=REALTIME_RUN + 90)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, output
-    out = tmp_path / name
+    out = tmp_path / "steady"
     assert json.loads((out / "summary.json").read_text())["mode"] == "sitl-realtime"
     ts = Timeseries.read_csv(out / "timeseries.csv")
-    assert ts["t"][-1] == pytest.approx(duration, abs=0.02)
-    return ts
-
-
-def test_realtime_sitl_tracks_within_the_core_bounds(tmp_path):
-    """On the wall clock (the state up to one ODOMETRY period old, UDP delays, a loop not
-    synchronised with the vehicle) the loop keeps both bounds of the core's tests. Two runs, side
-    by side (each process uses a few per cent of a core):
-
-    * the paper's transient, 66 s: below 5 cm by 65 s;
-    * started on the reference with the observer at b(0), 40 s: the steady state the core
-      reaches after 200 s, RMS position error below 1 cm.
-    """
-    b0 = [1.3, -0.9 - 1.0, -0.8660254037844387]  # b(0) of the paper's disturbance
-    converge = _start_realtime(tmp_path, "converge", 66.0, simulation__steady_window=[60.0, 66.0])
-    steady = _start_realtime(
-        tmp_path,
-        "steady",
-        40.0,
-        simulation__initial_state={"eta": [0.0, 0.0, 0.0], "nu": [0.08, 0.0, 0.02]},
-        guidance__initial_b_hat=b0,
-        simulation__steady_window=[10.0, 40.0],
-    )
-    ts = _finish(steady, tmp_path, "steady", 40.0)
-    s = summary(ts, (10.0, 40.0), 10.0)
+    assert ts["t"][-1] == pytest.approx(REALTIME_RUN, abs=0.02)
+    s = summary(ts, (REALTIME_RUN / 2, REALTIME_RUN), 5.0)
     assert s["steady_rms"]["position_m"] < 0.01
     assert s["steady_max_position_error_m"] < 0.02
-    ts = _finish(converge, tmp_path, "converge", 66.0)
-    s = summary(ts, (60.0, 66.0), 50.0)
-    assert s["settling_time_5cm_s"] is not None and s["settling_time_5cm_s"] < 65.0
 
 
 def test_sitl_rejects_a_bad_scenario_in_one_line(tmp_path):

@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -26,11 +25,17 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+RUN = 10.0  # [s] on the wall clock
+# Samples of each stream the client must see: 3 s at 100 Hz. The client joins once the
+# service answers its config query, 1-4 s into the run on a busy machine.
+WANTED = 300
+
+
 @pytest.mark.slow  # real-time SITL with zenoh
 def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     port = _free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    scen = scenario_file(tmp_path, simulation__duration=8.0, simulation__steady_window=[4.0, 8.0])
+    scen = scenario_file(tmp_path, simulation__duration=RUN, simulation__steady_window=[4.0, RUN])
     proc = subprocess.Popen(
         [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scen), "--out",
          str(tmp_path / "out"), "--realtime", "--telemetry", endpoint],
@@ -38,14 +43,20 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     )  # fmt: skip
     got: dict[str, list[dict]] = {"telemetry": [], "status": [], "state": [], "disturbance": []}
     alive: list[str] = []
-    lock = threading.Lock()
+    arrived = threading.Condition()
 
     def on(kind: str):
         def cb(sample: zenoh.Sample) -> None:
-            with lock:
+            with arrived:
                 got[kind].append(json.loads(sample.payload.to_bytes()))
+                arrived.notify_all()
 
         return cb
+
+    def enough() -> bool:  # WANTED samples of each stream, the last status tracking
+        return all(len(got[k]) > WANTED for k in ("telemetry", "state", "disturbance")) and bool(
+            got["status"] and got["status"][-1]["mode"] == "TRACKING"
+        )
 
     conf = zenoh.Config()
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -62,8 +73,8 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
                 ),
             ]
             config = query_config(session, 1, timeout=15.0)
-            time.sleep(4.0)
-            with lock:
+            with arrived:  # all of it comes within the run
+                arrived.wait_for(enough, timeout=RUN + 30.0)
                 snapshot = {k: list(v) for k, v in got.items()}
             del subs
         assert proc.wait(60) == 0, proc.stdout.read().decode() if proc.stdout else ""
@@ -74,7 +85,7 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     assert config is not None and config["config"]["rate_hz"] == 100.0
     assert config["version"]
     tel = snapshot["telemetry"]
-    assert len(tel) > 250  # 100 Hz for about 4 s
+    assert len(tel) > WANTED, f"{len(tel)} telemetry samples"
     seqs = [s["seq"] for s in tel]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost on loopback
     last = tel[-1]
@@ -110,6 +121,6 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
         worst = float(np.max(err - transient))
         assert worst < 1.5 * bound, f"telemetry bhat_{axis} is {worst:.3f} beyond its band"
     assert snapshot["status"] and snapshot["status"][-1]["mode"] == "TRACKING"
-    assert len(snapshot["state"]) > 250 and len(snapshot["disturbance"]) > 250
+    assert len(snapshot["state"]) > WANTED and len(snapshot["disturbance"]) > WANTED
     assert any("vessel/1/guidance/alive" in a for a in alive)
     assert any("vessel/1/sim/alive" in a for a in alive)

@@ -41,7 +41,7 @@ def pwm_for_rc(steering: int = TRIM, throttle: int = TRIM, lateral: int = TRIM) 
 
 
 def test_mixer_reproduces_the_measured_omnix_outputs_at_1800_us() -> None:
-    # ../shared/ardupilot/README.md, measured on ArduPilot master SITL with FRAME_TYPE 2.
+    # docs/ardupilot.md, measured on ArduPilot master 90700977c5 SITL with FRAME_TYPE 2.
     assert pwm_for_rc(throttle=1800) == (1785, 1785, 1785, 1785)
     assert pwm_for_rc(steering=1800) == (1213, 1213, 1787, 1787)
     assert pwm_for_rc(lateral=1800) == (1215, 1785, 1215, 1785)
