@@ -35,13 +35,13 @@ from plant_sim.batch import batch_run  # noqa: E402
 from plant_sim.closed_loop import run_closed_loop  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import simulate, tick_count  # noqa: E402
+from protocol.types import wrap_angle  # noqa: E402
 from service.core.controller import GuidanceController, StepOutput  # noqa: E402
 from service.core.model import (  # noqa: E402
     coriolis_matrix,
     damping_matrix,
     mass_matrix,
     rotation,
-    wrap_angle,
 )
 from service.core.reference import ReferencePoint  # noqa: E402
 

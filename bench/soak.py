@@ -23,6 +23,7 @@ import contextlib
 import itertools
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -35,7 +36,7 @@ import numpy as np
 from study_faults import cell_scenario  # bench/ is on sys.path when run as a script
 
 from plant_sim.relay import Impairments, RelayConfig
-from plant_sim.sitl import END_OF_RUN, commands, free_udp_port, relay_command, start_ready
+from plant_sim.sitl import commands, free_udp_port, relay_command, start_ready
 from service.record.timeseries import Timeseries, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,14 +71,16 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
     proc.wait()
 
 
-def _popen(cmd: list[str], log: Any, env: dict[str, str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+def _popen(
+    cmd: list[str], log: Any, env: dict[str, str], pass_fds: tuple[int, ...] = ()
+) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, pass_fds=pass_fds)
 
 
-def _ended(log: Path) -> bool:
-    with contextlib.suppress(OSError):
-        return END_OF_RUN in log.read_bytes()[-400:]
-    return False
+def _ended(done: int) -> bool:
+    """The vehicle wrote ``done`` on its end-of-run pipe (``--done-fd``), or closed it."""
+    readable, _, _ = select.select([done], [], [], 0.0)
+    return bool(readable)
 
 
 def growth(samples: list[tuple[float, float]], warmup: float) -> tuple[float, float, float]:
@@ -110,15 +113,19 @@ def soak(a: argparse.Namespace, out: Path) -> dict[str, Any]:
     logs = {n: (out / f"{n}.log").open("wb") for n in ("relay", "vehicle", "service")}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     samples: dict[str, list[tuple[float, float]]] = {"vehicle": [], "service": []}
+    done_r, done_w = os.pipe()  # the vehicle says "done" on it when its run has ended
     try:
         procs["relay"] = start_ready(relay_cmd, logs["relay"], env, "relay", READY_TIMEOUT)
-        for name, cmd in (("vehicle", run.vehicle_cmd), ("service", run.service_cmd)):
-            procs[name] = _popen(cmd, logs[name], env)
+        vehicle_cmd = [*run.vehicle_cmd, "--done-fd", str(done_w)]
+        procs["vehicle"] = _popen(vehicle_cmd, logs["vehicle"], env, pass_fds=(done_w,))
+        os.close(done_w)
+        done_w = -1
+        procs["service"] = _popen(run.service_cmd, logs["service"], env)
         start = time.monotonic()
         next_sample = start
         next_report = start + a.report
         limit = start + seconds + 120.0
-        while procs["vehicle"].poll() is None and not _ended(out / "vehicle.log"):
+        while procs["vehicle"].poll() is None and not _ended(done_r):
             now = time.monotonic()
             if now > limit:
                 raise RuntimeError("the vehicle did not finish in time")
@@ -146,6 +153,9 @@ def soak(a: argparse.Namespace, out: Path) -> dict[str, Any]:
             _stop(proc)
         for fh in logs.values():
             fh.close()
+        for fd in (done_r, done_w):
+            if fd >= 0:
+                os.close(fd)
     svc = json.loads((out / "service_stats.json").read_text())
     veh = json.loads((out / "vehicle_stats.json").read_text())
     rel = json.loads((out / "relay_stats.json").read_text())["counts"]
