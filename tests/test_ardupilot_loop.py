@@ -120,7 +120,7 @@ def test_the_paper_ellipse_through_ardupilot_in_lockstep_tracks_against_the_trut
     truth, tracking, estimation = _errors(tmp_path, CONVERGED)
     assert truth["t"][-1] >= DURATION - 0.5
     # Within the EKF's error (a few cm) and the observer's lag; without the hold the paper's
-    # yaw gain rang here at 0.2-1.5 m (README, "ArduPilot Rover").
+    # yaw gain rang here at 0.2-1.5 m (docs/ardupilot.md, "The clock in the SITL").
     assert np.sqrt(np.mean(tracking**2)) < 0.06, s
     assert tracking.max() < 0.10, s
     # The estimate the service tracks with is the EKF's, a few cm from the truth.

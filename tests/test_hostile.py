@@ -1079,7 +1079,7 @@ def test_lockstep_sitl_under_a_strangers_blast_tracks_exactly_and_answers_nobody
     try:
         share_one_cpu([vehicle.pid, service.pid])
         # The stranger shows up once the service is the vehicle's peer (before that, on an
-        # unsigned link, a forged HEARTBEAT could win the race: see the README's safety notes).
+        # unsigned link, a forged HEARTBEAT could win the race: see docs/faults.md).
         peer = vehicle_events.wait_for("peer", 20.0)
         assert peer["address"].startswith("127.0.0.1:")
         service_ports = udp_ports_of(service.pid)

@@ -3,10 +3,11 @@
 ArduPilot's JSON backend waits for the physics' reply before its clock moves on, so the
 physics can hold it. Without a hold, ArduPilot is in lockstep with the physics only: its clock
 runs on (by the speedup) while the service reads a state and answers, and the force acts
-tens of ms of ArduPilot's time late (README, "ArduPilot Rover"). With the hold, the service
-reports each tick's state time (ArduPilot's ``time_boot_ms``) on an inherited pipe, and the
-physics does not step past ``last tick + horizon`` until the next report: ArduPilot waits for
-the service at every tick, and the run's result no longer depends on how busy the machine is.
+tens of ms of ArduPilot's time late (docs/ardupilot.md, "The clock in the SITL"). With the hold,
+the service reports each tick's state time (ArduPilot's ``time_boot_ms``) on an inherited pipe,
+and the physics does not step past ``last tick + horizon`` until the next report: ArduPilot
+waits for the service at every tick, and the run's result no longer depends on how busy the
+machine is.
 
 The horizon is a control period plus how late the next state may come (one stream interval
 and one ArduPilot loop): far enough that ArduPilot sends the state the next tick needs, near

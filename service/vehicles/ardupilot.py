@@ -1,6 +1,6 @@
 """ArduPilot Rover on an omni boat frame: the state from LOCAL_POSITION_NED and ATTITUDE, the force
 as RC_CHANNELS_OVERRIDE in MANUAL (the only way a MAVLink peer commands sway on Rover; facts in
-``../shared/ardupilot/README.md``).
+``docs/ardupilot.md``).
 
 State
     LOCAL_POSITION_NED (x north, y east, NED velocity) and ATTITUDE (yaw, yaw rate) carry the
@@ -34,7 +34,7 @@ Failsafe
     A failsafe setpoint releases the three channels (0: back to the pilot's RC). ArduPilot
     releases them itself after RC_OVERRIDE_TIME without an override and, with FS_GCS_ENABLE,
     holds the boat (FS_ACTION 2, Hold) when our HEARTBEAT stops: see
-    ``deploy/ardupilot/cybership2-omni.parm`` and the README.
+    ``deploy/ardupilot/cybership2-omni.parm`` and docs/ardupilot.md.
 """
 
 from __future__ import annotations
