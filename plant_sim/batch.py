@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.closed_loop import State, run_closed_loop
+from plant_sim.closed_loop import run_closed_loop
 from plant_sim.disturbance import Disturbance, disturbance_from_list
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
-from protocol.types import wrap_angle
+from protocol.types import StateLike, wrap_angle
 from service.config.fields import ConfigError
 from service.core.controller import StepOutput
 from service.core.reference import ReferencePoint
@@ -161,7 +161,7 @@ class StreamingRecorder:
         self,
         k: int,
         t: float,
-        x: State,
+        x: StateLike,
         ref: ReferencePoint,
         out: StepOutput,
         b: tuple[Any, Any, Any],

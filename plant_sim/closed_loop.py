@@ -16,23 +16,23 @@ from typing import Any
 
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import integrate
+from protocol.types import StateLike
 from service.core.controller import GuidanceController, StepOutput
 from service.core.model import VesselParameters, vessel_derivative
 from service.core.reference import Reference, ReferencePoint
 
-State = tuple[Any, ...]
-Recorder = Callable[[int, float, State, ReferencePoint, StepOutput, tuple[Any, Any, Any]], None]
+Recorder = Callable[[int, float, StateLike, ReferencePoint, StepOutput, tuple[Any, Any, Any]], None]
 """``recorder(k, t, x, ref, step, b)``: called once per tick with the state at the tick, the
 reference sample, the controller's output and the true disturbance at the tick."""
-Measurement = Callable[[State], State]
+Measurement = Callable[[StateLike], StateLike]
 
 
 def plant_rhs(
     truth: VesselParameters, disturbance: Disturbance, tau: tuple[Any, Any, Any]
-) -> Callable[[float, State], State]:
+) -> Callable[[float, StateLike], StateLike]:
     """``x_dot = f(t, x)`` of the true vessel with ``tau`` held and ``b(t)`` added."""
 
-    def f(t: float, x: State) -> State:
+    def f(t: float, x: StateLike) -> StateLike:
         b0, b1, b2 = disturbance(t)
         return vessel_derivative(truth, x, (tau[0] + b0, tau[1] + b1, tau[2] + b2))
 
@@ -44,7 +44,7 @@ def run_closed_loop(
     reference: Reference,
     truth: VesselParameters,
     disturbance: Disturbance,
-    x0: State,
+    x0: StateLike,
     b_hat0: tuple[Any, Any, Any],
     ticks: int,
     recorder: Recorder,
@@ -52,7 +52,7 @@ def run_closed_loop(
     substeps: int = 1,
     measure: Measurement | None = None,
     progress: Callable[[int], None] | None = None,
-) -> State:
+) -> StateLike:
     """Run ``ticks`` control ticks (``t = 0 .. (ticks - 1) T``) and return the state after.
 
     Parameters

@@ -36,7 +36,7 @@ from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from protocol.types import VesselState
 from service.node import GuidanceNode
-from service.record.timeseries import COLUMNS, Timeseries
+from service.record.timeseries import COLUMNS, Timeseries, row
 
 NS = 1_000_000_000  # [ns/s]
 _SETPOINT, _PROBE, _TIMEOUT, _SAMPLE, _STATE, _TICK = range(6)  # event order at one instant
@@ -155,7 +155,7 @@ def run_delayed(
     rows: list[tuple[float, ...]] = []
     horizons: list[float] = []
     errors: list[float] = []
-    probes: dict[int, tuple[int, float, float]] = {}  # seq -> (row, x_hat, y_hat)
+    probes: dict[int, tuple[int, float, float]] = {}  # seq -> (row index, x_hat, y_hat)
     timeouts = lost_states = lost_setpoints = 0
     while events:
         t_ns, kind, _, data = heapq.heappop(events)
@@ -175,8 +175,8 @@ def run_delayed(
                 force = (0.0, 0.0, 0.0)
                 timeouts += 1
         elif kind == _PROBE:
-            row, xh, yh = probes.pop(data)
-            errors[row] = math.hypot(x[0] - xh, x[1] - yh)
+            k_row, xh, yh = probes.pop(data)
+            errors[k_row] = math.hypot(x[0] - xh, x[1] - yh)
         elif kind == _SAMPLE:
             push(t_ns + sample_ns, _SAMPLE)
             d = delay_ns(link.up)
@@ -204,7 +204,7 @@ def run_delayed(
             ref = config.reference(t - node.reference_start)
             b = disturbance(t)
             b_hat = out.step.b_hat if out.step is not None else (math.nan,) * 3
-            rows.append((t, *x, *ref.pos, *force, *b, *b_hat))
+            rows.append(row(t=t, state=x, reference=ref.pos, tau=force, b=b, b_hat=b_hat))
             horizons.append(out.horizon)
             errors.append(math.nan)
             if out.predicted is not None and d is not None:

@@ -9,13 +9,13 @@ tuples of components (floats, or arrays of shape (n,) for a batch).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
-State = tuple[Any, ...]
-Rhs = Callable[[float, State], State]
+from protocol.types import StateLike
+
+Rhs = Callable[[float, StateLike], StateLike]
 
 
-def rk4_step(f: Rhs, t: float, x: State, h: float) -> State:
+def rk4_step(f: Rhs, t: float, x: StateLike, h: float) -> StateLike:
     """One classical Runge-Kutta 4 step of ``x_dot = f(t, x)`` from ``t`` to ``t + h``."""
     h2 = 0.5 * h
     k1 = f(t, x)
@@ -28,7 +28,7 @@ def rk4_step(f: Rhs, t: float, x: State, h: float) -> State:
     )
 
 
-def integrate(f: Rhs, t: float, x: State, period: float, substeps: int = 1) -> State:
+def integrate(f: Rhs, t: float, x: StateLike, period: float, substeps: int = 1) -> StateLike:
     """Advance ``x`` by one control ``period`` in ``substeps`` RK4 steps."""
     h = period / substeps
     for i in range(substeps):

@@ -7,11 +7,12 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.closed_loop import Measurement, State, run_closed_loop
+from plant_sim.closed_loop import Measurement, run_closed_loop
 from plant_sim.scenario import Scenario
+from protocol.types import StateLike
 from service.core.controller import StepOutput
 from service.core.reference import ReferencePoint
-from service.record.timeseries import COLUMNS, Timeseries
+from service.record.timeseries import COLUMNS, Timeseries, row
 
 
 class TimeseriesRecorder:
@@ -25,12 +26,12 @@ class TimeseriesRecorder:
         self,
         k: int,
         t: float,
-        x: State,
+        x: StateLike,
         ref: ReferencePoint,
         out: StepOutput,
         b: tuple[Any, Any, Any],
     ) -> None:
-        self.data[k] = (t, *x, *ref.pos, *out.tau, *b, *out.b_hat)
+        self.data[k] = row(t=t, state=x, reference=ref.pos, tau=out.tau, b=b, b_hat=out.b_hat)
         self.count = k + 1
 
     def timeseries(self) -> Timeseries:

@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.closed_loop import State, run_closed_loop
+from plant_sim.closed_loop import run_closed_loop
 from plant_sim.scenario import Scenario
+from protocol.types import StateLike
 from service.core.controller import StepOutput
 from service.core.reference import ReferencePoint
 from service.record.timeseries import Timeseries
@@ -114,7 +115,12 @@ def ideal_twin(ts: Timeseries, scenario: Scenario) -> TwinComparison:
         return disturbance(t + start)
 
     def record(
-        k: int, t: float, x: State, ref: ReferencePoint, out: StepOutput, b: tuple[Any, Any, Any]
+        k: int,
+        t: float,
+        x: StateLike,
+        ref: ReferencePoint,
+        out: StepOutput,
+        b: tuple[Any, Any, Any],
     ) -> None:
         xy[k] = x[0], x[1]
 

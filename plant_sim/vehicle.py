@@ -33,9 +33,9 @@ from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from protocol.types import ForceSetpoint, GuidanceContext, Vec3, VesselState
+from service.record.timeseries import NAN3, row
 
 ZERO: Vec3 = (0.0, 0.0, 0.0)
-NAN3: Vec3 = (math.nan, math.nan, math.nan)
 RowSink = Callable[[Sequence[float]], None]
 
 
@@ -189,14 +189,14 @@ class SimulatedVessel:
         c = self._context
         ref = (c.ref_x, c.ref_y, c.ref_psi) if c else NAN3
         b_hat = (c.bhat_surge, c.bhat_sway, c.bhat_yaw) if c else NAN3
-        self._rows.append((t, *self.x, *ref, *tau, *b, *b_hat))
+        self._rows.append(row(t=t, state=self.x, reference=ref, tau=tau, b=b, b_hat=b_hat))
 
     def flush_rows(self) -> None:
         """Hand recorded rows to the sink. Kept apart from :meth:`advance` so a lockstep vehicle
         can send its next state first and format rows while the controller computes."""
         if self.row_sink is not None:
-            for row in self._rows:
-                self.row_sink(row)
+            for recorded in self._rows:
+                self.row_sink(recorded)
         self._rows.clear()
 
     def take_events(self) -> list[tuple[str, str]]:

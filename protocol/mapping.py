@@ -67,6 +67,7 @@ import struct
 from dataclasses import replace
 from typing import Any
 
+from protocol.constants import MS_PER_S, US_PER_S
 from protocol.mavlink import dialect
 from protocol.types import (
     ANGLE_WRAP_TOLERANCE,
@@ -111,8 +112,6 @@ DEGE7_PER_DEG = 1.0e7  # [degE7/deg] GLOBAL_POSITION_INT lat, lon scale
 MM_PER_M = 1000.0  # [mm/m] GLOBAL_POSITION_INT alt scale
 CM_PER_M = 100.0  # [cm/m] GLOBAL_POSITION_INT velocity scale
 CDEG_PER_DEG = 100.0  # [cdeg/deg] GLOBAL_POSITION_INT hdg scale
-US_PER_S = 1_000_000  # [us/s]
-MS_PER_S = 1000.0  # [ms/s]
 BOOT_MS_MODULUS = 2**32  # [ms] time_boot_ms (uint32) wraps after about 49.7 days
 
 _FLOAT32 = struct.Struct("<f")

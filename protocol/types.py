@@ -33,6 +33,8 @@ from typing import Any
 Vec3 = tuple[float, float, float]  # one vessel's (surge, sway, yaw) or (x, y, psi)
 Vec3Like = tuple[Any, Any, Any]  # the same, each component a float or an array (a batch)
 Mat3 = tuple[Vec3, Vec3, Vec3]  # a 3x3 matrix as three row tuples
+State = tuple[float, float, float, float, float, float]  # one vessel's (x, y, psi, u, v, r)
+StateLike = tuple[Any, ...]  # the same (x, y, psi, u, v, r), each a float or an array (a batch)
 
 POSITION_LIMIT = 1.0e6  # [m] bound on |x|, |y| and on tracking errors |err_x|, |err_y|
 SPEED_LIMIT = 100.0  # [m/s] bound on each body velocity component |u|, |v|

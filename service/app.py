@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from protocol.constants import MS_PER_S
 from protocol.signing import signature_counts
 from service.config.arguments import stop_on_signals
 from service.config.guidance import GuidanceConfig
@@ -21,7 +22,6 @@ from service.reporting import milestone
 from service.runtime import GuidanceService
 from service.session import ServiceOptions
 from service.telemetry.session import SessionSettings
-from service.timing import MS_PER_S
 
 log = logging.getLogger("guidance")
 

@@ -41,9 +41,10 @@ from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from protocol.constants import NS_PER_S
+
 __all__ = ["ClockSync", "PhaseLock", "SyncFigures"]
 
-NS_PER_S = 1e9  # [ns/s]
 REQUEST_LIFETIME = 2.0  # [s] an answer later than this after its request is ignored
 FAST_REQUESTS = 10  # [-] requests sent at `FAST_PERIOD` after a (re)start, to converge quickly
 FAST_PERIOD = 0.1  # [s]

@@ -12,8 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from protocol.constants import MS_PER_S
+
 DEFAULT_TIMING_CAPACITY = 2**17  # [ticks] timing figures kept: about 22 min at 100 Hz
-MS_PER_S = 1000.0  # [ms/s]
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
+from protocol.constants import NS_PER_S
 from protocol.types import ForceSetpoint, GuidanceMode, VesselState
 from service.config.guidance import GuidanceConfig, load_guidance
 from service.session import (
@@ -43,7 +44,6 @@ from service.session import (
     VehicleText,
     VehicleTraits,
 )
-from service.timesync import NS_PER_S
 from tests import independent as ind
 from tests.conftest import PAPER
 

@@ -18,11 +18,12 @@ import time
 import pytest
 
 from plant_sim.serve import ServeSettings, VehicleServer
+from protocol.constants import NS_PER_S
 from protocol.mavlink import GUIDANCE_COMPONENT, bound_address, dialect, open_link
 from service.config.guidance import load_guidance
 from service.link import LinkSettings
 from service.runtime import GuidanceService
-from service.timesync import NS_PER_S, ClockSync, PhaseLock
+from service.timesync import ClockSync, PhaseLock
 from tests.conftest import PAPER
 from tests.sitl_helpers import receive
 

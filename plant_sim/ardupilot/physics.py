@@ -35,14 +35,13 @@ from dataclasses import dataclass
 
 from plant_sim.ardupilot.json_backend import FrameTracker, PhysicsState, ServoPacket
 from plant_sim.disturbance import Disturbance
-from protocol.types import Vec3, wrap_angle
+from protocol.types import State, Vec3, wrap_angle
 from service.core.model import VesselParameters, body_acceleration
 from service.core.thrusters import ThrusterFrame, force_from_pwm
+from service.record.timeseries import row
 
 GRAVITY = 9.80665  # [m/s^2] standard gravity, as ArduPilot's GRAVITY_MSS
-State = tuple[float, float, float, float, float, float]  # x, y [m], psi [rad], u, v [m/s], r
 RowSink = Callable[[Sequence[float]], None]
-NAN3: Vec3 = (math.nan, math.nan, math.nan)
 
 
 @dataclass
@@ -183,7 +182,7 @@ class OmniBoatPhysics:
             return
         self._next_row += self.log_period
         b = self.disturbance(self.t)
-        self.row_sink((self.t, *self.x, *NAN3, *self.tau, *b, *NAN3))
+        self.row_sink(row(t=self.t, state=self.x, tau=self.tau, b=b))
 
     def body_acceleration(self) -> Vec3:
         """``nu_dot`` [m/s^2, m/s^2, rad/s^2] now, under the held ``tau`` and ``b(t)``."""

@@ -51,7 +51,7 @@ from protocol.types import wrap_angle
 from service.config.guidance import load_guidance
 from service.link import LinkSettings
 from service.node import TickOutput
-from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter, rms
+from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter, rms, row
 from service.runtime import GuidanceService, ServiceOptions
 from service.timing import TickTiming
 
@@ -149,11 +149,12 @@ class Recorder:
         if self.t0 is None:
             self.t0 = t
             self.on_start()
-        nan3 = (math.nan,) * 3
-        self.writer.write_row(
-            (out.reference_time, st.x, st.y, st.psi, st.u, st.v, st.r, *ref.pos,
-             sp.surge, sp.sway, sp.yaw, *nan3, *step.b_hat, t)
+        state = (st.x, st.y, st.psi, st.u, st.v, st.r)
+        record = row(
+            t=out.reference_time, state=state, reference=ref.pos,
+            tau=(sp.surge, sp.sway, sp.yaw), b_hat=step.b_hat,
         )  # fmt: skip
+        self.writer.write_row((*record, t))  # ESTIMATE_COLUMNS: the record, then t_vehicle
         self.rows += 1
         if t - self.t0 >= self.duration:
             self.stop.set()

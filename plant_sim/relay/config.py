@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import Field, dataclass, field, fields
 from typing import Any
 
+from protocol.constants import MS_PER_S
 from service.config.arguments import checked, integer, number, probability
 
 __all__ = [
@@ -34,7 +35,6 @@ __all__ = [
 DIRECTIONS = ("to_vehicle", "to_service")
 TO_VEHICLE, TO_SERVICE = 0, 1  # indices into DIRECTIONS
 OUTAGE_FROM = ("first-packet", "start")
-MS_PER_S = 1000.0  # [ms/s] the command line takes delays in milliseconds
 FLAG = "flag"  # the dataclass metadata key of a field's `Flag`
 
 

@@ -46,12 +46,11 @@ from typing import Any
 
 import numpy as np
 
-from protocol.types import Mat3, Vec3
+from protocol.types import Mat3, State, Vec3
 from service.core.model import VesselParameters, coriolis_damping_force
 from service.core.observer import DisturbanceObserver
 from service.core.vec3 import matvec
 
-State = tuple[float, float, float, float, float, float]  # (x, y, psi, u, v, r)
 Segment = tuple[float, float, Vec3]  # (start [s], end [s], force acting [N, N, N m])
 Stepper = Callable[[State, float, float, float, float], State]
 

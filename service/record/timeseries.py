@@ -29,6 +29,24 @@ COLUMNS: tuple[str, ...] = (
 )  # fmt: skip
 """CSV header, SI units: s; m, m, rad (psi not wrapped); m/s, m/s, rad/s; N, N, N m."""
 
+NAN3 = (math.nan, math.nan, math.nan)  # a triple the row's source does not know
+
+
+def row(
+    *,
+    t: float,
+    state: Sequence[float],
+    reference: Sequence[float] = NAN3,
+    tau: Sequence[float],
+    b: Sequence[float] = NAN3,
+    b_hat: Sequence[float] = NAN3,
+) -> tuple[float, ...]:
+    """One row of :data:`COLUMNS`, by name: ``t`` [s]; ``state`` (x, y, psi, u, v, r);
+    ``reference`` (x_d, y_d, psi_d); ``tau`` the applied force; ``b`` the true disturbance;
+    ``b_hat`` its estimate (NaN where the writer does not know one)."""
+    return (t, *state, *reference, *tau, *b, *b_hat)
+
+
 COLUMN_INDEX = {name: i for i, name in enumerate(COLUMNS)}
 STATE_COLUMNS = slice(COLUMN_INDEX["x"], COLUMN_INDEX["r"] + 1)  # x, y, psi, u, v, r
 TAU_COLUMNS = slice(COLUMN_INDEX["tau_surge"], COLUMN_INDEX["tau_yaw"] + 1)  # applied force

@@ -44,6 +44,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+from protocol.constants import MS_PER_S
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, VesselState, wrap_angle
 from service.core.thrusters import ThrusterFrame, rc_override_for_force
@@ -56,7 +57,6 @@ log = logging.getLogger("guidance")
 ROVER_MANUAL = 0  # [-] Rover's custom mode number of MANUAL
 PAIR_WINDOW = 5  # [ms] LOCAL_POSITION_NED and ATTITUDE this close in time_boot_ms are one state
 PAIR_HOLD = 20  # [ms] at most this far apart they still pair, the heading carried by the yaw rate
-MS_PER_S = 1000.0  # [ms/s]
 RC_IGNORE = 65535  # [-] RC_CHANNELS_OVERRIDE: leave this channel as it is
 RC_RELEASE = 0  # [-] RC_CHANNELS_OVERRIDE ch1-8: back to the RC radio
 MAV_CMD_REQUEST_MESSAGE = 512  # [-] common.xml
