@@ -1,7 +1,9 @@
 """The closed loop in one process on a delayed, lossy link: what a real-time run does, made exact.
 
 A deterministic model of the two processes and the link between them (issue 11), driving the
-very :class:`~service.node.GuidanceNode` the service runs:
+very :class:`~service.node.GuidanceNode` the service runs, by the service's own phase table
+(:mod:`service.phases`: tracking, and failsafe after ``state_timeout_ticks`` ticks without a
+fresh state; the vehicle armed and connected throughout):
 
 * the vehicle samples its state every ``1 / state_rate`` and sends it; it reaches the service
   ``up`` later (plus a seeded jitter, or never with probability ``loss``);
@@ -35,7 +37,8 @@ from plant_sim.closed_loop import plant_rhs
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from protocol.types import VesselState
-from service.node import GuidanceNode
+from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
+from service.phases import TICK_SENDS, TRANSITIONS, Effect, Phase, Sends, tick_trigger
 from service.record.timeseries import COLUMNS, Timeseries, row
 
 NS = 1_000_000_000  # [ns/s]
@@ -122,7 +125,7 @@ def run_delayed(
     g = scenario.guidance
     config = replace(g, prediction=replace(g.prediction, enabled=prediction))
     node = GuidanceNode(config)
-    node.on_vehicle_heartbeat(armed=True)
+    ticker = _Ticker(node)
     rng = random.Random(link.seed)
     truth, disturbance = scenario.truth, scenario.disturbance()
     period_ns = _ns(g.period)
@@ -151,7 +154,7 @@ def run_delayed(
     now_ns = 0
     force = (0.0, 0.0, 0.0)  # applied by the vehicle [N, N, N m]
     held_seq = 0
-    latest_sample: float | None = None
+    latest: VesselState | None = None
     rows: list[tuple[float, ...]] = []
     horizons: list[float] = []
     errors: list[float] = []
@@ -185,14 +188,14 @@ def run_delayed(
             else:
                 push(t_ns + d, _STATE, VesselState(t, *x))
         elif kind == _STATE:
-            if node.on_state(data, t):
-                latest_sample = data.time_s
+            if latest is None or data.time_s > latest.time_s:
+                latest = data
         elif kind == _TICK:
             push(t_ns + period_ns, _TICK)
             act_ns = t_ns + _ns(link.down)
-            out = node.tick(t, sampled_at=latest_sample, act_at=act_ns / NS)
-            if out is None:
+            if latest is None:
                 continue
+            out = ticker.tick(latest, t, act_ns / NS)
             sp = out.setpoint
             tau = (0.0, 0.0, 0.0) if sp.failsafe else (sp.surge, sp.sway, sp.yaw)
             d = delay_ns(link.down)
@@ -215,12 +218,46 @@ def run_delayed(
         timeseries=Timeseries(data),
         horizon=np.array(horizons),
         prediction_error=np.array(errors),
-        failsafes=node.failsafe_events,
+        failsafes=ticker.failsafes,
         timeouts=timeouts,
         horizon_clips=node.horizon_clips,
         lost_states=lost_states,
         lost_setpoints=lost_setpoints,
     )
+
+
+class _Ticker:
+    """The service's tick decision for this model: its phase table, the vehicle armed and
+    connected throughout (so the first tick with a state starts the reference)."""
+
+    def __init__(self, node: GuidanceNode) -> None:
+        self.node = node
+        self.phase = Phase.CONFIGURING
+        self.failsafes = 0
+        self._used = -math.inf  # [s] time of the latest state a tracking tick used
+        self._without = 0  # ticks in a row without a fresh state
+
+    def tick(self, state: VesselState, now: float, act_at: float) -> TickOutput:
+        fresh = state.time_s > self._used
+        self._without = 0 if fresh else self._without + 1
+        stale = self._without >= DEFAULT_STATE_TIMEOUT_TICKS
+        trigger = tick_trigger(self.phase, fresh=fresh, stale=stale, ready=True)
+        if trigger is not None:
+            transition = TRANSITIONS[(self.phase, trigger)]
+            self.phase = transition.target
+            for effect in transition.effects:
+                if effect is Effect.TRACK:
+                    self.node.start(state.time_s)
+                elif effect is Effect.RESUME:
+                    self.node.resume()
+                elif effect is Effect.FAILSAFE:
+                    self.failsafes += 1
+        if TICK_SENDS[self.phase] is Sends.LAW:
+            self._used = state.time_s
+            return self.node.track(
+                state, now, fresh=fresh, armed=True, sampled_at=state.time_s, act_at=act_at
+            )
+        return self.node.hold(state, now, act_at)
 
 
 def _integrate(

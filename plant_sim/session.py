@@ -28,7 +28,7 @@ from plant_sim.vehicle import SimulatedVessel
 from protocol.mapping import usec_from_seconds
 from protocol.types import ForceSetpoint, VesselState
 from service.reporting import Reports, milestone
-from service.session import HEARTBEAT_PERIOD
+from service.upkeep import HEARTBEAT_PERIOD
 
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
 ROUND_TRIP_WINDOW = 2**17  # round trips kept for the figures (about 22 min at 100 Hz)

@@ -94,23 +94,23 @@ def main(
         service.run(stop, duration)
     log.info(
         "stopped (failsafe setpoint sent); %s; overruns %d; rejected %d",
-        service.timing.summary(), service.node.overruns, service.node.rejected,
+        service.timing.summary(), service.counters.overruns, service.counters.rejected,
         extra=milestone("stopped"),
     )  # fmt: skip
     if stats_path is not None:
-        node = service.node
+        counters = service.counters
         figures = {
             **service.timing.figures(),
-            "overruns": node.overruns,
-            "rejected": node.rejected,
-            "rejected_signature": node.rejected_signature,
+            "overruns": counters.overruns,
+            "rejected": counters.rejected,
+            "rejected_signature": counters.rejected_signature,
             "signing": signature_counts(service.link),
             "peer": None if service.peer is None else service.peer.figures(),
             "timesync": service.clock.figures().as_json(),
-            "phase_error_ms": _finite_or_none(service.phase.error * MS_PER_S),
-            "failsafe_events": node.failsafe_events,
-            "setpoints": node.seq,
-            "resends": service.resends,
+            "phase_error_ms": _finite_or_none(service.phase_lock.error * MS_PER_S),
+            "failsafe_events": counters.failsafe_events,
+            "setpoints": service.node.seq,
+            "resends": counters.resends,
             "errors": dict(service.errors),
         }
         stats_path.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")

@@ -35,19 +35,12 @@ from typing import Any
 from protocol.mavlink import peer_binding
 from protocol.types import GuidanceStatus, MessageRejected
 from service.config.guidance import GuidanceConfig
+from service.events import Actuate, PeerReport, Status, Ticked
 from service.link import LinkSettings
 from service.node import TickOutput
-from service.session import (
-    DEFAULT_HEARTBEAT_TIMEOUT,
-    DEFAULT_STATUS_RATE,
-    EARLY_TICK_WINDOW,
-    Actuate,
-    GuidanceSession,
-    PeerReport,
-    ServiceOptions,
-    Status,
-    Ticked,
-)
+from service.options import DEFAULT_HEARTBEAT_TIMEOUT, DEFAULT_STATUS_RATE, ServiceOptions
+from service.schedule import EARLY_TICK_WINDOW
+from service.session import GuidanceSession
 from service.timing import TickTiming, TimingLog
 from service.vehicles import profile
 
@@ -121,28 +114,23 @@ class GuidanceService:
         self.settings = link
         self.on_tick: list[TickHook] = []
         self.on_status: list[StatusHook] = []
+        codec_class = profile(vehicle)
+        actuation = codec_class.actuation(config)  # before the link: it may refuse the config
         self.link: Any = link.open(options.heartbeat_timeout)
         self.peer = peer_binding(self.link)  # None on serial and tcp links
         target = (link.target_system, link.target_component)
-        codec_class = profile(vehicle)
         own = (link.own_system, link.component_id)
         self.session = GuidanceSession(
-            config, options, codec_class.traits, target=target, logger=log
+            config, options, codec_class.traits, target=target, logger=log, actuation=actuation
         )
-        self.codec = codec_class(
-            self.link.mav,
-            target,
-            own,
-            frame=config.frame,
-            origin=config.origin,
-            reports=self.session.reports,
-        )
+        self.codec = codec_class(self.link.mav, target, own, reports=self.session.reports)
         if self.peer is not None:
             self.session.peer_info = self._peer_info
         self.node = self.session.node
+        self.counters = self.session.counters
         self.timing = self.session.timing
         self.clock = self.session.clock
-        self.phase = self.session.phase
+        self.phase_lock = self.session.phase_lock
         self._reports = self.session.reports
         self._closed = False
         self._empty_wakeups = 0
@@ -155,7 +143,7 @@ class GuidanceService:
     @property
     def resends(self) -> int:
         """Lockstep answers sent again for a repeated state."""
-        return self.session.resends
+        return self.session.counters.resends
 
     def run(self, stop: threading.Event, duration: float | None = None) -> None:
         """Serve until ``stop`` is set or ``duration`` [s, wall] has passed.
@@ -241,7 +229,7 @@ class GuidanceService:
                 break
             except Exception as exc:  # a parser failure must not stop control
                 self._reports.add("receive failure", repr(exc))
-                self.node.on_rejected()
+                self.counters.rejected += 1
                 break
             if msg is None:
                 break

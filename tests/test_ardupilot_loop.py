@@ -4,8 +4,13 @@ Runs when an ``ardurover`` binary is found (``ARDUROVER``, else the build script
 place); otherwise it skips saying how to build one.
 
 - In lockstep (speedup 10, the physics holding ArduPilot's clock for each of the service's
-  ticks): the paper's gains, 120 s of the scenario, bounds for the converged part after 80 s
-  and no failsafe. The hold makes the run independent of how busy the machine is.
+  ticks): the guidance file for ArduPilot (`deploy/ardupilot/paper-ardupilot.yaml`: the paper's
+  gains but C2 yaw 40, limits inside the frame), 120 s of the scenario, bounds for the
+  converged part after 80 s, no failsafe, and the observer within 2x of the direct run's per
+  axis (it is fed the force the frame applies, `service.core.actuation`). The hold makes the run
+  independent of how busy the machine is. With the paper's own gains the yaw loop rings through
+  ArduPilot's 7-9 ms from tick to thrust, the frame scales the force down (8691 of 9500
+  setpoints) and the truth stays 0.2 m off at 80-120 s (docs/ardupilot.md).
 - On the wall clock (speedup 1, the service's delay prediction on): 15 s of the scenario, the
   loop closing through ArduPilot's estimate. What a busy 2-core machine cannot promise here:
   that ArduPilot keeps real time (held back, its clock runs slow: 0.68-0.71x measured with two
@@ -30,11 +35,13 @@ from pymavlink import mavutil
 
 from plant_sim.ardupilot.cli import SIGNAL, _start_disturbance, build_physics
 from plant_sim.ardupilot.sitl import GCS_PORT, extra_parameters, run_ardupilot_sitl
-from plant_sim.scenario import Scenario
+from plant_sim.scenario import Scenario, load_scenario
 from service.record.timeseries import Timeseries
 from tests.ardupilot_helpers import ardurover_binary, free_instance
+from tests.conftest import ROOT
 
 DURATION = 120.0  # [s] of the scenario in lockstep
+ARDUPILOT_GUIDANCE = ROOT / "deploy" / "ardupilot" / "paper-ardupilot.yaml"
 CONVERGED = 80.0  # [s] after which the bounds hold
 REALTIME_DURATION = 15.0  # [s] of the scenario on the wall clock (after 24 s to arm)
 
@@ -98,15 +105,16 @@ class GroundStation(threading.Thread):
 
 @pytest.mark.slow
 def test_the_paper_ellipse_through_ardupilot_in_lockstep_tracks_against_the_truth(
-    paper: Scenario, tmp_path: Path
+    paper_run: Timeseries, tmp_path: Path
 ) -> None:
     binary = ardurover_binary()
     instance = free_instance()
     gcs = GroundStation(GCS_PORT + 10 * instance)
     gcs.start()
+    scenario = load_scenario(ARDUPILOT_GUIDANCE)
     try:
         s, _ = run_ardupilot_sitl(
-            paper, tmp_path, binary, speedup=10.0, duration=DURATION, instance=instance,
+            scenario, tmp_path, binary, speedup=10.0, duration=DURATION, instance=instance,
         )  # fmt: skip
     finally:
         gcs.done.set()
@@ -127,6 +135,12 @@ def test_the_paper_ellipse_through_ardupilot_in_lockstep_tracks_against_the_trut
     assert np.sqrt(np.mean(estimation**2)) < 0.05, s
     assert s["ardupilot"]["failsafe_events"] == 0
     assert s["mode"] == "ardupilot-lockstep"
+    # The observer, fed the force the frame applies, tracks the disturbance as on the direct
+    # run (ideal actuators, the same window); fed the force asked for it was 5.7 N m off in yaw.
+    late = (paper_run["t"] >= scenario.observer_after) & (paper_run["t"] <= DURATION)
+    for axis, error in s["observer_rms_error"].items():
+        direct = np.sqrt(np.mean((paper_run[f"bhat_{axis}"] - paper_run[f"b_{axis}"])[late] ** 2))
+        assert error <= 2.0 * direct, (axis, error, direct)
 
 
 @pytest.mark.slow

@@ -1,28 +1,37 @@
-"""The ArduPilot Rover profile's codec without a link: state pairing, frames, RC overrides."""
+"""The ArduPilot Rover profile without a link: state pairing, the EKF origin, RC overrides.
+
+The codec only translates (pairing LOCAL_POSITION_NED with ATTITUDE, GPS_GLOBAL_ORIGIN to an
+event, the applied force's RC command to RC_CHANNELS_OVERRIDE); what the boat will apply is the
+profile's actuation, and asking for the origin and mapping the frame are the session's.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 from pymavlink import mavutil
 
+from protocol.constants import MavCmd, MsgId
 from protocol.mavlink import dialect
-from protocol.types import ForceSetpoint
+from protocol.types import ForceSetpoint, VesselState
 from service.config.frame import load_frame
 from service.config.guidance import load_guidance
+from service.core.actuation import OmniFrameActuation
+from service.core.geodesy import LOCATION_SCALING_FACTOR, ne_offset
 from service.core.thrusters import force_from_rc, rc_override_for_force
-from service.session import Actuate, Heartbeat, StateReceived
+from service.events import Actuate, Command, OriginReceived, StateReceived, VehicleHeartbeat
+from service.options import ServiceOptions
+from service.session import SCALED, GuidanceSession
 from service.vehicles import profile
 from service.vehicles.ardupilot import (
-    LOCATION_SCALING_FACTOR,
-    MAV_CMD_REQUEST_MESSAGE,
+    ARDUPILOT_TRAITS,
     PAIR_HOLD,
     PAIR_WINDOW,
     RC_IGNORE,
     RC_RELEASE,
     ArduPilotRoverCodec,
-    ne_offset,
 )
 from tests.conftest import PAPER, ROOT
 
@@ -43,9 +52,9 @@ class Link:
         return self.vehicle.parse_char(msg.pack(self.vehicle))  # type: ignore[attr-defined]
 
 
-def codec(origin: tuple[float, float] | None = ORIGIN) -> tuple[ArduPilotRoverCodec, Link]:
+def codec() -> tuple[ArduPilotRoverCodec, Link]:
     link = Link()
-    return ArduPilotRoverCodec(link.ours, TARGET, OWN, frame=FRAME, origin=origin), link
+    return ArduPilotRoverCodec(link.ours, TARGET, OWN), link
 
 
 def position(link: Link, ms: int, x: float, y: float, vx: float, vy: float) -> object:
@@ -70,16 +79,17 @@ def test_the_profile_is_registered() -> None:
 
 
 def test_without_a_frame_the_profile_refuses_naming_the_section() -> None:
+    no_frame = dataclasses.replace(load_guidance(PAPER), frame=None)
     with pytest.raises(ValueError, match="frame: section"):
-        ArduPilotRoverCodec(Link().ours, TARGET, OWN, frame=None)
+        ArduPilotRoverCodec.actuation(no_frame)
 
 
 def test_the_paper_scenario_gives_its_geodetic_origin_to_the_guidance_config() -> None:
     assert load_guidance(PAPER).origin == ORIGIN
 
 
-def test_position_and_attitude_of_one_cycle_make_one_state_in_the_reference_frame() -> None:
-    c, link = codec(origin=None)
+def test_position_and_attitude_of_one_cycle_make_one_state_in_the_ekf_frame() -> None:
+    c, link = codec()
     assert c.decode(position(link, 1000, 1.0, 2.0, 0.3, 0.4)) == ()
     (event,) = states(c.decode(attitude(link, 1000, math.pi / 2, 0.1)))
     st = event.state
@@ -92,7 +102,7 @@ def test_position_and_attitude_of_one_cycle_make_one_state_in_the_reference_fram
 
 
 def test_a_position_waits_for_the_next_attitude_and_takes_its_heading_back_to_its_time() -> None:
-    c, link = codec(origin=None)
+    c, link = codec()
     c.decode(attitude(link, 1000, 0.5, 0.0))
     assert c.decode(position(link, 1000 + PAIR_WINDOW + 1, 1.0, 2.0, 0.0, 0.0)) == ()
     (event,) = states(c.decode(attitude(link, 1016, 0.6, 2.0)))
@@ -101,25 +111,69 @@ def test_a_position_waits_for_the_next_attitude_and_takes_its_heading_back_to_it
 
 
 def test_messages_further_apart_than_the_hold_are_not_paired() -> None:
-    c, link = codec(origin=None)
+    c, link = codec()
     c.decode(position(link, 1000, 1.0, 2.0, 0.0, 0.0))
     assert states(c.decode(attitude(link, 1000 + PAIR_HOLD + 1, 0.0, 0.0))) == []
     # The newer position pairs with the latest attitude.
     assert len(states(c.decode(position(link, 1021, 1.0, 2.0, 0.0, 0.0)))) == 1
 
 
-def test_no_state_before_the_ekf_origin_then_positions_shifted_by_it() -> None:
+def test_gps_global_origin_becomes_an_event() -> None:
     c, link = codec()
-    c.decode(position(link, 1000, -1.0, -1.0, 0.0, 0.0))
-    assert states(c.decode(attitude(link, 1000, 0.0, 0.0))) == []
+    (event,) = c.decode(global_origin(link, *ORIGIN))
+    assert isinstance(event, OriginReceived)
+    assert (event.latitude, event.longitude) == pytest.approx(ORIGIN, abs=1e-7)
+
+
+def _session(origin: bool = True) -> GuidanceSession:
+    config = load_guidance(PAPER)
+    if not origin:
+        config = dataclasses.replace(config, origin=None)
+    options = ServiceOptions(arm=False, status_rate=0.0)
+    session = GuidanceSession(config, options, ARDUPILOT_TRAITS, target=TARGET,
+                              actuation=OmniFrameActuation(FRAME))  # fmt: skip
+    session.start(0.0)
+    return session
+
+
+def _state(t: float, x: float, y: float) -> StateReceived:
+    return StateReceived(VesselState(t, x, y, 0.0, 0.0, 0.0, 0.0))
+
+
+def test_the_session_asks_for_the_origin_until_it_comes_and_passes_no_state_before() -> None:
+    session = _session()
+    session.receive(VehicleHeartbeat(armed=True), 0.0)
+    requests = [o for o in session.poll(0.0) if isinstance(o, Command)]
+    origin = [o for o in requests if o.command == MavCmd.REQUEST_MESSAGE]
+    assert origin and origin[0].params[0] == MsgId.GPS_GLOBAL_ORIGIN
+    session.receive(_state(0.005, -1.0, -1.0), 0.005)
+    assert not [o for o in session.poll(0.01) if isinstance(o, Actuate)], "a state without a frame"
     # The EKF origin 1 m north and 1 m east of the reference's (the paper's start (1, 1)).
     dlat = 1.0 / (LOCATION_SCALING_FACTOR * 1e7)
     dlon = 1.0 / (LOCATION_SCALING_FACTOR * 1e7 * math.cos(math.radians(ORIGIN[0])))
-    assert c.decode(global_origin(link, ORIGIN[0] + dlat, ORIGIN[1] + dlon)) == ()
-    assert c.offset == pytest.approx((1.0, 1.0), abs=0.01)  # 1e-7 deg is 1.1 cm
-    c.decode(position(link, 1010, -1.0, -1.0, 0.0, 0.0))
-    (event,) = states(c.decode(attitude(link, 1010, 0.0, 0.0)))
-    assert (event.state.x, event.state.y) == pytest.approx((0.0, 0.0), abs=0.01)
+    session.receive(OriginReceived(ORIGIN[0] + dlat, ORIGIN[1] + dlon), 0.012)
+    assert session.offset == pytest.approx((1.0, 1.0), abs=1e-6)
+    session.receive(_state(0.015, -1.0, -1.0), 0.015)
+    ticks = [o for o in session.poll(0.02) if isinstance(o, Actuate)]
+    assert ticks, "no tick once the frame is known"
+    later = session.poll(1.5)
+    assert not [o for o in later if isinstance(o, Command) and o.command == MavCmd.REQUEST_MESSAGE]
+    assert session.node.reference_start is not None
+    # The state the law ran on is in the reference's frame.
+    assert session._state is not None
+    assert (session._state.x, session._state.y) == pytest.approx((0.0, 0.0), abs=1e-6)
+
+
+def test_without_a_geodetic_origin_the_ekf_frame_is_the_references(caplog) -> None:
+    with caplog.at_level("WARNING", logger="guidance"):
+        session = _session(origin=False)
+    assert any("no simulation.origin" in r.getMessage() for r in caplog.records)
+    session.receive(VehicleHeartbeat(armed=True), 0.0)
+    assert not [o for o in session.poll(0.0)
+                if isinstance(o, Command) and o.command == MavCmd.REQUEST_MESSAGE]  # fmt: skip
+    session.receive(_state(0.005, 2.0, 3.0), 0.005)
+    session.poll(0.01)
+    assert session._state is not None and (session._state.x, session._state.y) == (2.0, 3.0)
 
 
 def test_the_offset_is_ardupilots_flat_earth() -> None:
@@ -130,34 +184,25 @@ def test_the_offset_is_ardupilots_flat_earth() -> None:
     )  # across the antimeridian
 
 
-def test_gps_global_origin_is_requested_with_each_heartbeat_until_it_comes() -> None:
-    c, link = codec()
-    first = c.encode(Heartbeat(3))
-    assert [m.get_type() for m in first] == ["HEARTBEAT", "COMMAND_LONG"]
-    assert first[1].command == MAV_CMD_REQUEST_MESSAGE
-    assert first[1].param1 == dialect.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
-    c.decode(global_origin(link, *ORIGIN))
-    assert [m.get_type() for m in c.encode(Heartbeat(3))] == ["HEARTBEAT"]
-    no_origin, _ = codec(origin=None)
-    assert [m.get_type() for m in no_origin.encode(Heartbeat(3))] == ["HEARTBEAT"]
-
-
-def test_a_force_goes_out_as_rc_overrides_on_ch1_ch3_ch4() -> None:
+def test_the_applied_force_goes_out_as_its_rc_overrides_on_ch1_ch3_ch4() -> None:
     c, _ = codec()
-    sp = ForceSetpoint(1.0, 1.0, 7, 2.0, -1.0, 0.5, False)
-    (msg,) = c.encode(Actuate(sp))
+    applied = OmniFrameActuation(FRAME).apply((2.0, -1.0, 0.5))
+    rc = rc_override_for_force(FRAME, (2.0, -1.0, 0.5))
+    assert applied.command == rc and applied.force == rc.force and not applied.scaled
+    sp = ForceSetpoint(1.0, 1.0, 7, *applied.force, False)
+    (msg,) = c.encode(Actuate(sp, command=applied.command))
     assert msg.get_type() == "RC_CHANNELS_OVERRIDE"
     assert (msg.target_system, msg.target_component) == TARGET
-    rc = rc_override_for_force(FRAME, (2.0, -1.0, 0.5))
     assert (msg.chan1_raw, msg.chan3_raw, msg.chan4_raw) == (
         rc.steering_us, rc.throttle_us, rc.lateral_us,
     )  # fmt: skip
     others = (msg.chan2_raw, msg.chan5_raw, msg.chan6_raw, msg.chan7_raw, msg.chan8_raw)
     assert others == (RC_IGNORE,) * 5
-    # What the boat gets for them is the force asked for, to the PWM's resolution.
+    # What the boat gets for them is the applied force, and the force asked for to the PWM's
+    # resolution.
     got = force_from_rc(FRAME, msg.chan1_raw, msg.chan3_raw, msg.chan4_raw)
+    assert got == pytest.approx(applied.force, abs=1e-9)
     assert got == pytest.approx((2.0, -1.0, 0.5), abs=0.1)
-    assert c.last_override == rc
 
 
 def test_a_failsafe_setpoint_releases_the_three_channels() -> None:
@@ -167,10 +212,18 @@ def test_a_failsafe_setpoint_releases_the_three_channels() -> None:
     assert msg.chan2_raw == RC_IGNORE
 
 
-def test_a_force_beyond_the_frame_is_scaled_down_and_counted() -> None:
-    c, _ = codec()
-    c.encode(Actuate(ForceSetpoint(1.0, 1.0, 9, 1e3, 0.0, 0.0, False)))
-    assert c.saturated == 1
+def test_a_force_beyond_the_frame_is_scaled_down_applied_and_counted() -> None:
+    applied = OmniFrameActuation(FRAME).apply((1e3, 0.0, 0.0))
+    assert applied.scaled and 0.0 < applied.force[0] < 25.0  # the frame's 19.8 N
+    session = _session(origin=False)
+    session.receive(VehicleHeartbeat(armed=True), 0.0)
+    session.poll(0.0)
+    far = StateReceived(VesselState(0.005, -50.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # 51 m behind
+    session.receive(far, 0.005)
+    (sp,) = [o for o in session.poll(0.01) if isinstance(o, Actuate)]
+    assert session.errors[SCALED] == 1
+    assert sp.command is not None
+    assert (sp.setpoint.surge, sp.setpoint.sway, sp.setpoint.yaw) == sp.command.force
 
 
 def test_heartbeat_from_the_autopilot_component_is_the_vehicles() -> None:

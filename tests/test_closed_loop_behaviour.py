@@ -30,8 +30,10 @@ from plant_sim.simulate import simulate
 from protocol.mapping import decode_guidance_status, encode_guidance_status
 from protocol.mavlink import new_mav
 from protocol.types import GuidanceStatusFlags, VesselState
-from service.node import GuidanceNode
+from service.events import StateReceived, Ticked, VehicleHeartbeat
+from service.options import ServiceOptions
 from service.record.timeseries import Timeseries, summary, tracking_errors
+from service.session import GuidanceSession
 from service.telemetry.schema import status_sample, tick_sample
 from tests import independent as ind
 from tests.conftest import CYBERSHIP2_ALT
@@ -151,12 +153,14 @@ def test_actuator_limits_hold_and_the_observer_sees_the_applied_force(tmp_path):
 
 
 def test_saturated_flag_in_status_and_telemetry(tmp_path):
-    """The node, driven tick by tick against the simulated vessel: while the law asks for more
-    than the limits the status carries SATURATED (also after a MAVLink round trip) and each
-    telemetry sample says ``saturated``; once the commands are inside, both clear."""
+    """The session, driven tick by tick (lockstep, sans IO) against the simulated vessel: while
+    the law asks for more than the limits the status carries SATURATED (also after a MAVLink
+    round trip) and each telemetry sample says ``saturated``; once the commands are inside,
+    both clear."""
     scen = constant_scenario(tmp_path, "flag", guidance__actuator_limits=LIMITS)
-    node = GuidanceNode(scen.guidance)
-    node.on_vehicle_heartbeat(armed=True)
+    options = ServiceOptions(arm=False, lockstep=True, status_rate=0.0)
+    session = GuidanceSession(scen.guidance, options)
+    session.receive(VehicleHeartbeat(armed=True), 0.0)
     dist = scen.disturbance()
     x = (*scen.eta0, *scen.nu0)
     mav = new_mav(1, 191)
@@ -164,12 +168,14 @@ def test_saturated_flag_in_status_and_telemetry(tmp_path):
     lim = np.array(list(LIMITS.values()))
     for k in range(3000):  # 30 s
         t = k * T
-        node.on_state(VesselState(t, *x), t)
-        out = node.tick(t)
-        assert out is not None and out.step is not None
+        if k % 100 == 0:  # the vehicle's 1 Hz HEARTBEAT
+            session.receive(VehicleHeartbeat(armed=True), t)
+        session.receive(StateReceived(VesselState(t, *x)), t)
+        (out,) = [o.out for o in session.poll(t) if isinstance(o, Ticked)]
+        assert out.step is not None
         sp = out.setpoint
         tau = (sp.surge, sp.sway, sp.yaw)
-        status = node.status(t)
+        status = session.status(t)
         wire = decode_guidance_status(encode_guidance_status(mav, status))
         flags.append(bool(status.flags & GuidanceStatusFlags.SATURATED))
         status_flags.append(status_sample(status)["saturated"])

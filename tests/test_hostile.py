@@ -664,7 +664,7 @@ def lockstep_service(config: GuidanceConfig) -> Iterator[GuidanceService]:
     try:
         service._handle(_wire(heartbeat(), VEHICLE), time.monotonic())
         service._handle(_wire(raw_odometry(T0), VEHICLE), time.monotonic())
-        assert service.node.ticks == 1 and service.node.mode == GuidanceMode.TRACKING
+        assert service.counters.ticks == 1 and service.session.phase.mode == GuidanceMode.TRACKING
         yield service
     finally:
         service.close()
@@ -715,38 +715,57 @@ HOSTILE_STATES: list[tuple[str, bytes, str]] = [
 def test_service_drops_and_counts_each_hostile_state(lockstep_service, frame, counter):
     service = lockstep_service
     node = service.node
-    before = (node.rejected, dict(service.errors))
-    held = (node._state, node._beta, node.ticks, node.seq, node.mode, service.session.answer)
+    before = (service.counters.rejected, dict(service.errors))
+    held = (
+        service.session._state,
+        node._beta,
+        service.counters.ticks,
+        node.seq,
+        service.session.phase.mode,
+        service.session.schedule.answer,
+    )
     for msg in _parse_all(frame):
         service._handle(msg, time.monotonic())
     assert (
-        node._state,
+        service.session._state,
         node._beta,
-        node.ticks,
+        service.counters.ticks,
         node.seq,
-        node.mode,
-        service.session.answer,
+        service.session.phase.mode,
+        service.session.schedule.answer,
     ) == held
     if counter == "rejected":
-        assert node.rejected == before[0] + 1
+        assert service.counters.rejected == before[0] + 1
     elif counter == "nothing":  # the lockstep vehicle repeating its state: not used again
-        assert (node.rejected, service.errors) == before
+        assert (service.counters.rejected, service.errors) == before
     else:
-        assert node.rejected == before[0]
+        assert service.counters.rejected == before[0]
         assert service.errors.get(counter, 0) == before[1].get(counter, 0) + 1
 
 
 def test_service_ignores_messages_from_others(lockstep_service):
     service = lockstep_service
     node = service.node
-    held = (node._state, node.ticks, node.seq, node.vehicle_armed, node.rejected)
+    held = (
+        service.session._state,
+        service.counters.ticks,
+        node.seq,
+        service.session.vehicle_armed,
+        service.counters.rejected,
+    )
     for msg, ids in (
         (heartbeat(armed=False), (FORGER, 1)),  # another vehicle, disarmed
         (raw_setpoint(NEXT, 99, 5.0), (FORGER, 191)),  # setpoints are not for the service
         (_MAV.command_ack_encode(400, 4, 0, 0, 1, 191), (FORGER, 1)),
     ):
         service._handle(_wire(msg, ids), time.monotonic())
-    assert (node._state, node.ticks, node.seq, node.vehicle_armed, node.rejected) == held
+    assert (
+        service.session._state,
+        service.counters.ticks,
+        node.seq,
+        service.session.vehicle_armed,
+        service.counters.rejected,
+    ) == held
 
 
 def test_old_states_do_not_pass_for_a_vehicle_restart(lockstep_service):
@@ -758,7 +777,7 @@ def test_old_states_do_not_pass_for_a_vehicle_restart(lockstep_service):
 
     service = lockstep_service
     node = service.node
-    held = (node._state, node._beta, node.ticks)
+    held = (service.session._state, node._beta, service.counters.ticks)
     n = VEHICLE_RESTART_STATES
     now = time.monotonic()
     step = 2 * VEHICLE_RESTART_CONFIRM / n  # [s] wall between states: slow enough for a clock
@@ -766,17 +785,19 @@ def test_old_states_do_not_pass_for_a_vehicle_restart(lockstep_service):
     old[::2] = [T0 - 3 * US] * len(old[::2])  # ... and interleaved with a fixed old time
     for k, usec in enumerate([*old, *[T0 - 4 * US] * (n - 1)]):  # then one short of a clock
         service._handle(_wire(raw_odometry(usec), VEHICLE), now + k * step)
-    assert (node._state, node._beta, node.ticks) == held
-    assert node.rejected == len(old) + n - 1
+    assert (service.session._state, node._beta, service.counters.ticks) == held
+    assert service.counters.rejected == len(old) + n - 1
     now += len(old) * step + 1.0
     for k in range(2 * n):  # a burst on one clock, faster than a vehicle sends
         service._handle(_wire(raw_odometry(k * 1000), VEHICLE), now + k * 1e-4)
-    assert node._state is held[0]
+    assert service.session._state is held[0]
     now += 1.0
     service._handle(_wire(raw_odometry(T0), VEHICLE), now)  # the vehicle again: streak over
     for k in range(n):  # a restarted lockstep vehicle repeats its first state every 50 ms
         service._handle(_wire(raw_odometry(0), VEHICLE), now + (k + 1) * LOCKSTEP_RESEND)
-    assert node._state is not None and node._state.time_s == 0.0  # a new clock: followed
+    assert (
+        service.session._state is not None and service.session._state.time_s == 0.0
+    )  # a new clock: followed
 
 
 def test_a_forged_state_from_the_future_does_not_stall_lockstep(lockstep_service):
@@ -784,14 +805,15 @@ def test_a_forged_state_from_the_future_does_not_stall_lockstep(lockstep_service
     it passes for the vehicle's) made every real state "old": the lockstep vehicle, repeating
     its state every 50 ms, waited for ever. Now its repeated clock is followed within 0.25 s."""
     service = lockstep_service
-    node = service.node
     now = time.monotonic()
     service._handle(_wire(raw_odometry(T0 + 300_000), VEHICLE), now)  # the forgery
-    ticks = node.ticks
+    ticks = service.counters.ticks
     for k in range(5):  # the vehicle's next state, repeated while it waits for an answer
         service._handle(_wire(raw_odometry(T0 + 10_000), VEHICLE), now + (k + 1) * 0.05)
-    assert node._state is not None and node._state.time_s == pytest.approx(5.01)
-    assert node.ticks == ticks + 1  # answered
+    assert service.session._state is not None and service.session._state.time_s == pytest.approx(
+        5.01
+    )
+    assert service.counters.ticks == ticks + 1  # answered
 
 
 def test_realtime_service_counts_duplicated_and_backward_states(config):
@@ -800,8 +822,8 @@ def test_realtime_service_counts_duplicated_and_backward_states(config):
         service._handle(_wire(heartbeat(), VEHICLE), time.monotonic())
         for usec in (US, US, US // 2):  # new, duplicated, backwards
             service._handle(_wire(raw_odometry(usec), VEHICLE), time.monotonic())
-        assert service.node.rejected == 2
-        assert service.node._state is not None and service.node._state.time_s == 1.0
+        assert service.counters.rejected == 2
+        assert service.session._state is not None and service.session._state.time_s == 1.0
 
 
 # Processes: a lockstep SITL under a hostile blast ---------------------------------------------
@@ -1356,11 +1378,11 @@ def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config)
     thread.start()
     try:
         deadline = time.monotonic() + 5.0
-        while service.node.mode != GuidanceMode.TRACKING or service.timing.count < 50:
+        while service.session.phase.mode != GuidanceMode.TRACKING or service.timing.count < 50:
             assert time.monotonic() < deadline, "the service did not start tracking"
             time.sleep(0.02)
         port = service.link.port.getsockname()[1]
-        ticks0, rejected0 = service.timing.count, service.node.rejected
+        ticks0, rejected0 = service.timing.count, service.counters.rejected
         flood_s = 1.5
         flood = subprocess.run(
             [sys.executable, "-c", FLOODER, str(port), str(flood_s)],
@@ -1373,13 +1395,13 @@ def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config)
         recovered = time.monotonic()
         deadline = recovered + 2.0
         while not (
-            service.node.mode == GuidanceMode.TRACKING
+            service.session.phase.mode == GuidanceMode.TRACKING
             and vehicle.setpoints
             and vehicle.setpoints[-1][0] > recovered
             and not mapping.decode_force_setpoint(vehicle.setpoints[-1][1]).failsafe
         ):
             assert time.monotonic() < deadline, (
-                f"no tracking 2 s after the flood ({service.node.mode})"
+                f"no tracking 2 s after the flood ({service.session.phase.mode})"
             )
             time.sleep(0.01)
         lateness = service.timing.lateness()[ticks0 : ticks0 + ticks]
@@ -1391,7 +1413,7 @@ def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config)
     print(
         f"\nflood: {flood.stdout.strip()} datagrams in {flood_s} s; ticks {ticks}; "
         f"lateness p99 {np.percentile(lateness, 99) * 1e3:.2f} ms max {lateness.max() * 1e3:.2f}"
-        f" ms; rejected {service.node.rejected - rejected0}; backlog {backlog} B"
+        f" ms; rejected {service.counters.rejected - rejected0}; backlog {backlog} B"
     )
     assert not thread.is_alive()
     # Deadlines kept (measured: >= 155 ticks, p99 lateness 2-6 ms; without the bounded drain
@@ -1403,4 +1425,4 @@ def test_realtime_service_keeps_its_deadlines_under_a_flood_and_recovers(config)
     # so nothing of it counts as a rejected MAVLink message.
     assert service.peer is not None
     assert service.peer.dropped[DropReason.STRANGER] > 1000
-    assert service.node.rejected == rejected0
+    assert service.counters.rejected == rejected0

@@ -37,6 +37,7 @@ from protocol.signing import enable_signing, new_signed_mav
 from protocol.types import GuidanceStatus, VesselState
 from service.config.guidance import load_guidance
 from service.link import LinkSettings
+from service.phases import Phase
 from service.runtime import GuidanceService, ServiceOptions
 from service.telemetry.schema import status_sample
 from tests.conftest import PAPER
@@ -453,7 +454,7 @@ def test_a_silent_stranger_on_tcpin_is_closed_and_the_vehicle_then_gets_through(
                 assert time.monotonic() < end, "the vehicle's connection never proved itself"
                 vehicle.sendall(_heartbeat(VEHICLE))
                 time.sleep(0.05)
-            assert service.node.vehicle_connected
+            assert service.session.phase is not Phase.NO_VEHICLE
         finally:
             stranger.close()
             vehicle.close()

@@ -51,20 +51,19 @@ def _lockstep(paper: Scenario, times: str, prediction: bool = True) -> list[tupl
     g = paper.guidance
     g = dataclasses.replace(g, prediction=dataclasses.replace(g.prediction, enabled=prediction))
     node = GuidanceNode(g)
-    node.on_vehicle_heartbeat(armed=True)
+    node.start(0.0)
     x = (*paper.eta0, *paper.nu0)
     b = paper.disturbance()
     out: list[tuple[float, ...]] = []
     for k in range(TICKS):
         t = k * g.period
-        node.on_state(VesselState(t, *x), t)
+        state = VesselState(t, *x)
         if times == "none":
-            o = node.tick(t)
+            o = node.track(state, t, fresh=True, armed=True)
         elif times == "equal":
-            o = node.tick(t, sampled_at=t, act_at=t)
+            o = node.track(state, t, fresh=True, armed=True, sampled_at=t, act_at=t)
         else:
-            o = node.tick(t, sampled_at=t, act_at=t + 0.1)
-        assert o is not None
+            o = node.track(state, t, fresh=True, armed=True, sampled_at=t, act_at=t + 0.1)
         tau = (o.setpoint.surge, o.setpoint.sway, o.setpoint.yaw)
         out.append((*x, *tau))
         x = integrate(plant_rhs(paper.truth, b, tau), t, x, g.period, paper.substeps)
@@ -87,23 +86,21 @@ def test_prediction_off_ignores_the_act_time(paper):
 
 def test_tick_output_carries_prediction(paper):
     node = GuidanceNode(paper.guidance)
-    node.on_vehicle_heartbeat(armed=True)
-    node.on_state(VesselState(0.0, 1.0, 1.0, 0.5, 0.1, 0.0, 0.0), 0.02)
-    out = node.tick(0.02, sampled_at=0.0, act_at=0.07)
-    assert out is not None and out.predicted is not None
+    node.start(0.0)  # the reference starts at the first state's sample time
+    first = VesselState(0.0, 1.0, 1.0, 0.5, 0.1, 0.0, 0.0)
+    out = node.track(first, 0.02, fresh=True, armed=True, sampled_at=0.0, act_at=0.07)
+    assert out.predicted is not None
     assert out.horizon == pytest.approx(0.07) and not out.horizon_clipped
     assert out.predicted.time_s == pytest.approx(0.07)
     # Surge 0.1 m/s at heading 0.5 rad for 70 ms: x moves about 0.1 cos(0.5) 0.07 m.
     assert out.predicted.x - 1.0 == pytest.approx(0.1 * math.cos(0.5) * 0.07, rel=0.05)
     assert out.reference_time == pytest.approx(0.07)
-    plain = GuidanceNode(paper.guidance).tick(0.0)
-    assert plain is None  # no state yet
-    node.on_state(VesselState(0.01, 1.0, 1.0, 0.5, 0.1, 0.0, 0.0), 0.03)
-    clipped = node.tick(0.03, sampled_at=0.01, act_at=2.0)
-    assert clipped is not None and clipped.horizon_clipped and clipped.horizon == 0.5
-    node.on_state(VesselState(0.02, 1.0, 1.0, 0.5, 0.1, 0.0, 0.0), 0.04)
-    back = node.tick(0.04, sampled_at=0.02, act_at=0.01)
-    assert back is not None and back.horizon_clipped and back.horizon == 0.0
+    second = VesselState(0.01, 1.0, 1.0, 0.5, 0.1, 0.0, 0.0)
+    clipped = node.track(second, 0.03, fresh=True, armed=True, sampled_at=0.01, act_at=2.0)
+    assert clipped.horizon_clipped and clipped.horizon == 0.5
+    third = VesselState(0.02, 1.0, 1.0, 0.5, 0.1, 0.0, 0.0)
+    back = node.track(third, 0.04, fresh=True, armed=True, sampled_at=0.02, act_at=0.01)
+    assert back.horizon_clipped and back.horizon == 0.0
     assert node.horizon_clips == 2
 
 

@@ -317,7 +317,7 @@ def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
         time.sleep(0.4)  # states flow, but no vehicle heartbeat: nothing may happen
         assert vehicle.messages("COMMAND_LONG") == []  # no arming, no state rate request
         assert vehicle.setpoints() == []
-        assert service.node.mode == GuidanceMode.WAITING_FOR_VEHICLE
+        assert service.session.phase.mode == GuidanceMode.WAITING_FOR_VEHICLE
 
         vehicle.heartbeats = True
         commands = wait_until(lambda: len(arm_commands(vehicle)) >= 2, 2.0)
@@ -329,7 +329,7 @@ def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
             assert (r.msg.target_system, r.msg.target_component) == (1, 1)
         assert (first.msg.confirmation, second.msg.confirmation) == (0, 1)
         assert 0.35 <= second.t - first.t <= 0.8  # retried every 0.5 s
-        assert wait_until(lambda: service.node.vehicle_armed, 2.0)
+        assert wait_until(lambda: service.session.vehicle_armed, 2.0)
         assert wait_until(lambda: len(tracking_setpoints(vehicle)) > 5, 2.0)
         n_commands = len(vehicle.messages("COMMAND_LONG"))
         time.sleep(0.6)
@@ -345,7 +345,7 @@ def test_no_arm_option_sends_no_command(config, vehicles):
     with serving(config, vehicle, arm=False) as (service, _):
         assert wait_until(lambda: len(vehicle.setpoints()) > 20, 3.0)
         assert arm_commands(vehicle) == []
-        assert not service.node.vehicle_armed
+        assert not service.session.vehicle_armed
         # A disarmed vehicle applies no force, so the service commands none.
         assert all(sp.surge == sp.sway == sp.yaw == 0.0 for _, sp, _ in vehicle.setpoints())
 
@@ -422,8 +422,8 @@ def test_malformed_odometry_is_counted_and_ignored(config, vehicles):
         assert wait_until(lambda: 3 in rejected(), 2.0), rejected()
         assert max(rejected()) == 3
         assert wait_until(lambda: len(vehicle.setpoints()) >= n_before + 30, 2.0)
-        assert service.node.mode == GuidanceMode.TRACKING
-        assert service.node.rejected == 3
+        assert service.session.phase.mode == GuidanceMode.TRACKING
+        assert service.counters.rejected == 3
         assert not any(s.failsafe for _, s, _ in vehicle.setpoints())
     assert any("ODOMETRY.frame_id" in line for line in lines)
     assert any("ODOMETRY.x" in line for line in lines)
@@ -466,7 +466,7 @@ def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles)
     with serving(config, vehicle) as (service, _):
         service.on_tick.append(slow_once)
         assert wait_until(lambda: len(timings) >= 60, 3.0)
-        overruns = service.node.overruns
+        overruns = service.counters.overruns
     late = timings[20]
     assert late.lateness > 3.0 * period
     assert late.missed >= 3
@@ -494,7 +494,7 @@ def test_lockstep_one_setpoint_per_new_state(config, vehicles):
     with serving(config, vehicle, lockstep=True) as (service, _):
         assert wait_until(lambda: vehicle.k >= n_states, 5.0), f"stuck at state {vehicle.k}"
         time.sleep(0.15)  # anything late would show up now
-        ticks = service.node.ticks
+        ticks = service.counters.ticks
         resends = service.resends
         setpoints = vehicle.setpoints()
     assert ticks == n_states  # the controller ran once per state, the lost answer included

@@ -15,26 +15,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from protocol.constants import NS_PER_S
+from protocol.constants import NS_PER_S, MavCmd
 from protocol.types import ForceSetpoint, GuidanceMode, VesselState
 from service.config.guidance import GuidanceConfig, load_guidance
-from service.session import (
-    ARM_RETRY_PERIOD,
-    LOCKSTEP_RESEND_AFTER,
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_CMD_DO_SET_MODE,
-    MAV_CMD_SET_MESSAGE_INTERVAL,
-    VEHICLE_RESTART_CONFIRM,
-    VEHICLE_RESTART_STATES,
+from service.events import (
     Actuate,
     Command,
     CommandAck,
     Event,
-    GuidanceSession,
     Heartbeat,
     Output,
     Rejected,
-    ServiceOptions,
     StateReceived,
     Status,
     Ticked,
@@ -42,8 +33,11 @@ from service.session import (
     TimesyncSend,
     VehicleHeartbeat,
     VehicleText,
-    VehicleTraits,
 )
+from service.options import ServiceOptions, VehicleTraits
+from service.schedule import LOCKSTEP_RESEND_AFTER
+from service.session import VEHICLE_RESTART_CONFIRM, VEHICLE_RESTART_STATES, GuidanceSession
+from service.upkeep import ARM_RETRY_PERIOD
 from tests import independent as ind
 from tests.conftest import PAPER
 
@@ -104,7 +98,7 @@ def realtime(config: GuidanceConfig, **options: object) -> Driver:
 
 def test_failsafe_comes_exactly_at_the_timeout_tick_and_freezes_the_observer(config, caplog):
     drv = realtime(config)
-    n = drv.session.node.state_timeout_ticks
+    n = drv.session.options.state_timeout_ticks
     last_state_tick = 20
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
     events += stream(1, last_state_tick + 1)
@@ -124,17 +118,17 @@ def test_failsafe_comes_exactly_at_the_timeout_tick_and_freezes_the_observer(con
     node = drv.session.node
     beta = node._beta
     drv.run([], until=(last_state_tick + n + 15) * T)
-    assert node._beta == beta and node.mode == GuidanceMode.FAILSAFE
+    assert node._beta == beta and drv.session.phase.mode == GuidanceMode.FAILSAFE
 
 
 def test_resume_restarts_the_observer_from_the_held_estimate_without_a_jump(config):
     drv = realtime(config)
-    n = drv.session.node.state_timeout_ticks
+    n = drv.session.options.state_timeout_ticks
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=True))]
     events += stream(1, 31, u=0.1)
     drv.run(events, until=(30 + n + 3) * T + 0.5 * T)
     node = drv.session.node
-    assert node.mode == GuidanceMode.FAILSAFE
+    assert drv.session.phase.mode == GuidanceMode.FAILSAFE
     b_held = node._b_hat
     t0 = node.reference_start
     assert t0 is not None
@@ -142,7 +136,7 @@ def test_resume_restarts_the_observer_from_the_held_estimate_without_a_jump(conf
     back = state(k * T, x=0.05, y=-0.02, u=0.3)
     drv.run([(k * T - LEAD, StateReceived(back))], until=k * T + 0.5 * T)
     _, sp, _ = drv.setpoints()[-1]
-    assert node.mode == GuidanceMode.TRACKING and not sp.failsafe
+    assert drv.session.phase.mode == GuidanceMode.TRACKING and not sp.failsafe
     # Expected: eq. 26 in the independent matrix form (paper gains typed in), with the estimate
     # held through the outage (beta = b_hat - K0 M nu gives back b_hat at the new velocity) and
     # the reference at this tick: no jump of K0 M times the velocity change.
@@ -167,7 +161,7 @@ def test_older_and_repeated_states_are_rejected_and_counted(config):
     events += stream(1, 6)
     events += [(0.0555, StateReceived(state(0.03))), (0.0556, StateReceived(state(0.05)))]
     drv.run(events, until=0.07)
-    assert drv.session.node.rejected == 2
+    assert drv.session.counters.rejected == 2
     seqs = [sp.seq for _, sp, _ in drv.setpoints()]
     assert seqs == list(range(1, len(seqs) + 1)), "sequence numbers go up by one per setpoint"
 
@@ -178,14 +172,14 @@ def test_arming_is_retried_until_the_vehicle_shows_armed_and_a_denial_is_reporte
     drv = realtime(config, arm=True)
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=False))]
     events += [
-        (0.1 + 0.5 * i, CommandAck(MAV_CMD_COMPONENT_ARM_DISARM, 4, "DENIED")) for i in range(3)
+        (0.1 + 0.5 * i, CommandAck(MavCmd.COMPONENT_ARM_DISARM, 4, "DENIED")) for i in range(3)
     ]
     events += [(1.6, VehicleText(3, "PreArm: Gyros inconsistent"))]
-    events += [(1.7, CommandAck(MAV_CMD_COMPONENT_ARM_DISARM, 4, "DENIED"))]
+    events += [(1.7, CommandAck(MavCmd.COMPONENT_ARM_DISARM, 4, "DENIED"))]
     events += [(2.2, VehicleHeartbeat(armed=True))]
     with caplog.at_level("WARNING", logger="guidance"):
         drv.run(events, until=4.0)
-    arms = drv.commands(MAV_CMD_COMPONENT_ARM_DISARM)
+    arms = drv.commands(MavCmd.COMPONENT_ARM_DISARM)
     times = [t for t, _ in arms]
     assert times[0] == 0.0 and all(t <= 2.2 for t in times), times
     assert [c.confirmation for _, c in arms] == list(range(len(arms)))
@@ -205,8 +199,8 @@ def test_a_profile_mode_is_asked_for_before_arming(config):
     events += [(1.2, VehicleHeartbeat(armed=False, custom_mode=0))]
     events += [(2.5, VehicleHeartbeat(armed=True, custom_mode=0))]
     drv.run(events, until=3.0)
-    modes = [t for t, _ in drv.commands(MAV_CMD_DO_SET_MODE)]
-    arms = [t for t, _ in drv.commands(MAV_CMD_COMPONENT_ARM_DISARM)]
+    modes = [t for t, _ in drv.commands(MavCmd.DO_SET_MODE)]
+    arms = [t for t, _ in drv.commands(MavCmd.COMPONENT_ARM_DISARM)]
     assert modes == pytest.approx([0.0, 0.5, 1.0])
     assert arms and min(arms) >= 1.2 and max(arms) <= 2.5
 
@@ -217,10 +211,10 @@ def test_state_streams_are_asked_for_one_at_a_time(config):
     session.start(0.0)
     drv = Driver(session)
     events: list[tuple[float, Event]] = [(0.0, VehicleHeartbeat(armed=False))]
-    events += [(0.7, CommandAck(MAV_CMD_SET_MESSAGE_INTERVAL, 0, "ACCEPTED"))]
-    events += [(0.8, CommandAck(MAV_CMD_SET_MESSAGE_INTERVAL, 0, "ACCEPTED"))]
+    events += [(0.7, CommandAck(MavCmd.SET_MESSAGE_INTERVAL, 0, "ACCEPTED"))]
+    events += [(0.8, CommandAck(MavCmd.SET_MESSAGE_INTERVAL, 0, "ACCEPTED"))]
     drv.run(events, until=2.0)
-    asked = [(t, c.params[0], c.params[1]) for t, c in drv.commands(MAV_CMD_SET_MESSAGE_INTERVAL)]
+    asked = [(t, c.params[0], c.params[1]) for t, c in drv.commands(MavCmd.SET_MESSAGE_INTERVAL)]
     assert asked == [(0.0, 32.0, 1e4), (0.5, 32.0, 1e4), (0.7, 30.0, 1e4)]
 
 
@@ -233,7 +227,7 @@ def test_in_lockstep_streams_are_asked_for_only_of_a_vehicle_that_streams_on_its
     options = ServiceOptions(arm=False, lockstep=True, status_rate=0.0)
     drv = Driver(GuidanceSession(config, options, traits))
     drv.run([(0.0, VehicleHeartbeat(armed=False))], until=1.9)
-    asked = [(t, c.params[0]) for t, c in drv.commands(MAV_CMD_SET_MESSAGE_INTERVAL)]
+    asked = [(t, c.params[0]) for t, c in drv.commands(MavCmd.SET_MESSAGE_INTERVAL)]
     # Retried every 0.5 s while unanswered.
     assert asked == (
         [(0.0, 32.0), (0.5, 32.0), (1.0, 32.0), (1.5, 32.0)] if streams_in_lockstep else []
@@ -254,10 +248,9 @@ def test_a_vehicle_restart_is_followed_and_armed_again(config, caplog):
         drv.run(events, until=restart_at + n * step)
     restarted = [r for r in caplog.records if getattr(r, "event", None) == "vehicle_restarted"]
     assert len(restarted) == 1
-    node = drv.session.node
-    assert drv.session.node.rejected == VEHICLE_RESTART_STATES - 1  # the old clock's stragglers
-    assert node._state is not None and node._state.time_s == pytest.approx(0.01 * n)
-    rearm = [t for t, _ in drv.commands(MAV_CMD_COMPONENT_ARM_DISARM) if t > restart_at]
+    assert drv.session.counters.rejected == VEHICLE_RESTART_STATES - 1  # the old clock's stragglers
+    assert drv.session._state is not None and drv.session._state.time_s == pytest.approx(0.01 * n)
+    rearm = [t for t, _ in drv.commands(MavCmd.COMPONENT_ARM_DISARM) if t > restart_at]
     assert rearm, "not armed again"
 
 
@@ -277,7 +270,7 @@ def test_a_repeated_lockstep_state_is_answered_again_only_after_the_resend_time(
         (1, 0.01, True),
         (2, 0.02, False),
     ]
-    assert session.resends == 1 and session.node.ticks == 2
+    assert session.counters.resends == 1 and session.counters.ticks == 2
 
 
 def test_rejections_count_and_report_once(config, caplog):
@@ -286,7 +279,7 @@ def test_rejections_count_and_report_once(config, caplog):
         for _ in range(5):
             session.receive(Rejected("rejected ODOMETRY.x", "not finite"), 0.0)
         session.receive(Rejected("signing rejected unsigned", "HEARTBEAT", signature=True), 0.0)
-    assert session.node.rejected == 6 and session.node.rejected_signature == 1
+    assert session.counters.rejected == 6 and session.counters.rejected_signature == 1
     assert session.errors == {"rejected ODOMETRY.x": 5, "signing rejected unsigned": 1}
     assert len(caplog.records) == 2
 

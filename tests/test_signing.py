@@ -43,8 +43,9 @@ from protocol.types import ForceSetpoint, VesselState
 from service.__main__ import main as service_main
 from service.config.arguments import run
 from service.config.guidance import load_guidance
-from service.node import GuidanceNode
+from service.events import Rejected
 from service.record.timeseries import Timeseries, summary
+from service.session import GuidanceSession
 from service.telemetry import schema
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import Events, scenario_file, start, stop
@@ -435,11 +436,11 @@ def test_our_verifier_is_not_locked_out_by_a_forged_frame():
 
 
 def test_signature_rejections_reach_guidance_status_and_the_zenoh_sample():
-    node = GuidanceNode(load_guidance(PAPER))
-    node.on_rejected()
-    node.on_signature_rejected()
-    node.on_signature_rejected()
-    status = node.status(0.0)
+    session = GuidanceSession(load_guidance(PAPER))
+    session.receive(Rejected("rejected ODOMETRY.x", "not finite"), 0.0)
+    for _ in range(2):
+        session.receive(Rejected("signing rejected unsigned", "HEARTBEAT", signature=True), 0.0)
+    status = session.status(0.0)
     assert (status.rejected, status.rejected_signature) == (3, 2)
     sample = schema.status_sample(status)
     assert (sample["rejected"], sample["rejected_signature"]) == (3, 2)

@@ -26,9 +26,11 @@ import zenoh
 from plant_sim.scenario import Scenario
 from plant_sim.truth import SimTruthPublisher
 from protocol.types import VesselState
+from service.events import VehicleHeartbeat
 from service.node import GuidanceNode, TickOutput
 from service.record.figures import FIGURE_FILES
 from service.record.timeseries import COLUMNS, Timeseries
+from service.session import GuidanceSession
 from service.telemetry import schema
 from service.telemetry.__main__ import main
 from service.telemetry.client import (
@@ -104,16 +106,13 @@ class Collector:
 def guidance_ticks(paper: Scenario, n: int, period: float = 1.0 / RATE) -> Iterator[TickOutput]:
     """``n`` real ticks of the guidance node on a vessel that drifts off the reference."""
     node = GuidanceNode(paper.guidance)
-    node.on_vehicle_heartbeat(armed=True)
+    node.start(0.0)
     for k in range(n):
         t = k * period
         ref = paper.guidance.reference(t)
         x, y, psi = ref.pos
         state = VesselState(t, x + 0.1, y - 0.05, psi + 0.02 + 2 * math.pi, 0.2, 0.01, 0.001)
-        node.on_state(state, t)
-        out = node.tick(t)
-        assert out is not None
-        yield out
+        yield node.track(state, t, fresh=True, armed=True)
 
 
 def wait_matched(publisher: Any, key_expr: str, timeout: float) -> bool:
@@ -250,11 +249,11 @@ def test_every_field_arrives_with_its_key(paper: Scenario, endpoint: str) -> Non
                 )
                 tel.publish_tick(s)
                 published.append(s)
-            node = GuidanceNode(paper.guidance)
-            node.on_vehicle_heartbeat(armed=True)
+            session = GuidanceSession(paper.guidance)
+            session.receive(VehicleHeartbeat(armed=True), 0.0)
             # The publisher counts its peers once a poll period (it saw none at open).
             assert wait_until(lambda: tel.stats().peers >= 1, 3.0), "no zenoh peer counted"
-            st = schema.status_sample(node.status(1.0))
+            st = schema.status_sample(session.status(1.0))
             tel.publish_status(st)
             node_status.append(st)
             sim.publish(0.5, (1.0, 2.0, 0.3, 0.4, 0.05, 0.01), (1.5, -2.0, 0.25), (3.0, 4.0, 5.0))

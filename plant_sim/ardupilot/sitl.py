@@ -53,6 +53,7 @@ from service.link import LinkSettings
 from service.node import TickOutput
 from service.record.timeseries import COLUMNS, Timeseries, TimeseriesWriter, rms, row
 from service.runtime import GuidanceService, ServiceOptions
+from service.session import SCALED
 from service.timing import TickTiming
 
 log = logging.getLogger("plant_sim.ardupilot")
@@ -394,9 +395,9 @@ def _outputs(
             "armed_and_tracking_at_s": recorder.t0,
             "failsafe_ticks": recorder.failsafe_ticks,
             "tick_reports_lost": recorder.tick_reports_lost,
-            "failsafe_events": service.node.failsafe_events,
-            "rc_saturated": getattr(service.codec, "saturated", None),
-            "ekf_origin_offset_m": getattr(service.codec, "offset", None),
+            "failsafe_events": service.counters.failsafe_events,
+            "rc_saturated": service.errors.get(SCALED, 0),
+            "ekf_origin_offset_m": service.session.offset,
             # Lockstep: from a tick's state (time_boot_ms) to the first physics frame with the
             # motor PWM it changed, on ArduPilot's clock; the hold's waits (physics.json).
             "tick_to_thrust": physics.get("tick_to_thrust"),

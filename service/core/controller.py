@@ -2,8 +2,13 @@
 
 The controller is a pure function of its constants, its state ``beta`` (the observer's
 auxiliary vector) and its inputs (measured ``eta``, ``nu`` and the reference sample); it returns
-the force to hold until the next tick and the next ``beta``. The in-process simulator, the
-batch study, the lockstep SITL and the real-time service all call :meth:`GuidanceController.step`.
+the force to hold until the next tick and the next ``beta``.
+
+:meth:`GuidanceController.command` is the one home of "the law, then the saturation". Its
+callers: :meth:`GuidanceController.step` (the whole step on an ideal vehicle: the in-process
+simulator and the batch study), and the service's two tick paths in :mod:`service.node` (the
+undelayed tick and the predicted one), which put the vehicle's model of what it applies
+(:mod:`service.core.actuation`) between the saturation and the observer.
 """
 
 from __future__ import annotations
@@ -22,6 +27,14 @@ from service.core.observer import DisturbanceObserver
 from service.core.reference import ReferencePoint
 
 NO_LIMITS: tuple[float, float, float] = (math.inf, math.inf, math.inf)
+
+
+class LawOutput(NamedTuple):
+    """The law's force and its saturation (:meth:`GuidanceController.command`)."""
+
+    tau: Vec3  # after saturation [N, N, N m]
+    tau_requested: Vec3  # what the law asked for [N, N, N m]
+    eta_e: Vec3  # tracking error, yaw wrapped [m, m, rad]
 
 
 class StepOutput(NamedTuple):
@@ -68,13 +81,20 @@ class GuidanceController:
         """Observer state that starts the estimate at ``b_hat``."""
         return self.observer.initial_beta(nu, b_hat)
 
+    def command(self, eta: Vec3, nu: Vec3, ref: ReferencePoint, b_hat: Vec3) -> LawOutput:
+        """The backstepping law (eqs. 21, 26) with the estimate ``b_hat``, then the per-axis
+        saturation to `limits`."""
+        out = backstepping(self.law, eta, nu, ref, b_hat)
+        return LawOutput(saturate(out.tau, self.limits), out.tau, out.eta_e)
+
     def step(self, beta: Vec3, eta: Vec3, nu: Vec3, ref: ReferencePoint) -> StepOutput:
-        """Compute the force for this tick and advance the observer one period."""
+        """Compute the force for this tick and advance the observer one period with it (a
+        vehicle that applies what it is sent)."""
         obs = self.observer
         b_hat = obs.estimate(beta, nu)
-        out = backstepping(self.law, eta, nu, ref, b_hat)
-        tau = saturate(out.tau, self.limits)
-        return StepOutput(tau, out.tau, b_hat, out.eta_e, obs.propagate(beta, nu, tau))
+        law = self.command(eta, nu, ref, b_hat)
+        beta_next = obs.propagate(beta, nu, law.tau)
+        return StepOutput(law.tau, law.tau_requested, b_hat, law.eta_e, beta_next)
 
 
 def saturate(tau: Vec3, limits: tuple[float, float, float]) -> Vec3:

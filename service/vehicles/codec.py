@@ -1,23 +1,25 @@
 """What every MAVLink vehicle's codec shares; a profile adds its state and its actuation.
 
 The codec is the translation between pymavlink messages and the session's typed events and
-outputs (:mod:`service.session`). It has no socket and no clock: ``decode`` takes a message and
-returns events, ``encode`` takes an output and returns messages.
+outputs (:mod:`service.events`). It has no socket, no clock and no state machine: ``decode``
+takes a message and returns events, ``encode`` takes an output and returns messages; both
+dispatch by a table of message type (or output type) to a method. Decisions (when to ask for
+what, what a failed check means) are the session's.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
+from protocol.constants import ModeFlag
 from protocol.mapping import encode_guidance_status
 from protocol.mavlink import dialect
 from protocol.signing import rejection_of
 from protocol.types import MessageRejected
-from service.core.thrusters import ThrusterFrame
-from service.reporting import Reports
-from service.session import (
+from service.core.actuation import Actuation, ForceActuation
+from service.events import (
     Actuate,
     Announce,
     Command,
@@ -33,11 +35,14 @@ from service.session import (
     TimesyncSend,
     VehicleHeartbeat,
     VehicleText,
-    VehicleTraits,
 )
+from service.options import VehicleTraits
+from service.reporting import Reports
 
 NO_EVENTS: tuple[Event, ...] = ()
 NO_MESSAGES: tuple[Any, ...] = ()
+
+Decoder = Callable[[Any], Sequence[Event]]
 
 
 def result_name(result: int) -> str:
@@ -57,19 +62,19 @@ class VehicleCodec:
         The vehicle's system and component ids.
     own : (int, int)
         Our system and component ids (a COMMAND_ACK for someone else is not ours).
-    frame : ThrusterFrame, optional
-        The boat's thrusters, for profiles that command them (unused by a force profile).
-    origin : (float, float), optional
-        [deg] latitude, longitude of the reference frame's origin, for profiles whose local
-        frame starts elsewhere (unused by ours).
     reports : Reports, optional
-        Where the codec counts what it could not encode as asked (the session's `Reports`).
+        Where the codec counts what it could not decode (the session's `Reports`).
 
-    Subclasses set `traits` and implement `decode_state` (messages that carry the state) and
-    `encode_actuate` (a setpoint on the wire).
+    Subclasses set `traits`, add their state messages to `state_decoders` and implement
+    `encode_actuate`; `actuation` builds the profile's model of what the vehicle applies.
     """
 
     traits = VehicleTraits()
+
+    @classmethod
+    def actuation(cls, config: Any) -> Actuation:
+        """What this kind of vehicle applies of a force (from the guidance configuration)."""
+        return ForceActuation()
 
     def __init__(
         self,
@@ -77,15 +82,34 @@ class VehicleCodec:
         target: tuple[int, int],
         own: tuple[int, int],
         *,
-        frame: ThrusterFrame | None = None,
-        origin: tuple[float, float] | None = None,
         reports: Reports | None = None,
     ) -> None:
         self.mav = mav
         self.target = target
         self.own = own
-        # Where encoding problems are counted (the session's, so they show in its errors).
         self.reports = reports if reports is not None else Reports(logging.getLogger("guidance"))
+        self._common: dict[str, Decoder] = {
+            "HEARTBEAT": self._decode_heartbeat,
+            "COMMAND_ACK": self._decode_ack,
+            "TIMESYNC": self._decode_timesync,
+            "STATUSTEXT": self._decode_text,
+        }
+        self._decoders = {**self._common, **self.state_decoders()}
+        self._encoders: dict[type, Callable[[Any], Sequence[Any]]] = {
+            Actuate: self.encode_actuate,
+            Ticked: lambda _: NO_MESSAGES,
+            Heartbeat: self._encode_heartbeat,
+            Status: lambda out: (encode_guidance_status(self.mav, out.status),),
+            Announce: lambda out: (
+                self.mav.statustext_encode(out.severity, out.text.encode("ascii", "replace")),
+            ),
+            Command: self._encode_command,
+            TimesyncSend: lambda out: (self.mav.timesync_encode(out.tc1, out.ts1),),
+        }
+
+    def state_decoders(self) -> dict[str, Decoder]:
+        """The profile's decoders of the target's state messages, by message type."""
+        return {}
 
     # Decoding -------------------------------------------------------------------------------
 
@@ -95,26 +119,16 @@ class VehicleCodec:
         if kind == "PEER_DROPPED":  # not from the peer: counted by the link's peer rule
             return NO_EVENTS
         if kind == "BAD_DATA":
-            rejection = rejection_of(msg)
-            if rejection is not None:
-                kind = f"signing rejected {rejection.kind.value}"
-                return (Rejected(kind, rejection.detail, signature=True),)
-            return (Rejected("corrupt MAVLink data", str(getattr(msg, "reason", "bad frame"))),)
+            return (self._rejection(msg),)
         if kind.startswith("UNKNOWN_"):  # not in our dialect (e.g. an autopilot's own): counted
             return (Ignored("unknown message id ignored", kind.removeprefix("UNKNOWN_")),)
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self.target:
             return self.decode_foreign(msg, kind)
-        if kind == "HEARTBEAT":
-            armed = bool(msg.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
-            return (VehicleHeartbeat(armed, msg.custom_mode),)
-        if kind == "COMMAND_ACK":
-            return self._decode_ack(msg)
-        if kind == "TIMESYNC":
-            return (TimesyncReceived(msg.tc1, msg.ts1),)
-        if kind == "STATUSTEXT":
-            return (VehicleText(msg.severity, str(msg.text).rstrip("\x00")),)
+        decoder = self._decoders.get(kind)
+        if decoder is None:
+            return NO_EVENTS
         try:
-            return self.decode_state(msg, kind)
+            return decoder(msg)
         except MessageRejected as exc:
             return (Rejected(f"rejected {exc.field}", exc.problem),)
 
@@ -122,15 +136,28 @@ class VehicleCodec:
         """A message from another system or component: reported if it claims to be state."""
         return NO_EVENTS
 
-    def decode_state(self, msg: Any, kind: str) -> Sequence[Event]:
-        """Events for a message of the target that is none of the common kinds."""
-        return NO_EVENTS
+    def _rejection(self, msg: Any) -> Rejected:
+        rejection = rejection_of(msg)
+        if rejection is not None:
+            kind = f"signing rejected {rejection.kind.value}"
+            return Rejected(kind, rejection.detail, signature=True)
+        return Rejected("corrupt MAVLink data", str(getattr(msg, "reason", "bad frame")))
+
+    def _decode_heartbeat(self, msg: Any) -> Sequence[Event]:
+        armed = bool(msg.base_mode & ModeFlag.SAFETY_ARMED)
+        return (VehicleHeartbeat(armed, msg.custom_mode),)
 
     def _decode_ack(self, msg: Any) -> Sequence[Event]:
         target = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
         if target[0] not in (0, self.own[0]) or target[1] not in (0, self.own[1]):
             return NO_EVENTS
         return (CommandAck(msg.command, msg.result, result_name(msg.result)),)
+
+    def _decode_timesync(self, msg: Any) -> Sequence[Event]:
+        return (TimesyncReceived(msg.tc1, msg.ts1),)
+
+    def _decode_text(self, msg: Any) -> Sequence[Event]:
+        return (VehicleText(msg.severity, str(msg.text).rstrip("\x00")),)
 
     # Encoding -------------------------------------------------------------------------------
 
@@ -140,37 +167,28 @@ class VehicleCodec:
         Raises
         ------
         protocol.types.MessageRejected
-            For a status that cannot go on the wire (the loop reports it).
+            For an output that cannot go on the wire (the loop reports it).
         """
-        mav = self.mav
-        if isinstance(output, Actuate):
-            return self.encode_actuate(output)
-        if isinstance(output, Ticked):
-            return NO_MESSAGES
-        if isinstance(output, Heartbeat):
-            return (
-                mav.heartbeat_encode(
-                    dialect.MAV_TYPE_ONBOARD_CONTROLLER,
-                    dialect.MAV_AUTOPILOT_INVALID,
-                    0,
-                    0,
-                    output.system_status,
-                ),
-            )
-        if isinstance(output, Status):
-            return (encode_guidance_status(mav, output.status),)
-        if isinstance(output, Announce):
-            return (mav.statustext_encode(output.severity, output.text.encode("ascii", "replace")),)
-        if isinstance(output, Command):
-            return (
-                mav.command_long_encode(
-                    self.target[0], self.target[1], output.command, output.confirmation,
-                    *output.params,
-                ),
-            )  # fmt: skip
-        if isinstance(output, TimesyncSend):
-            return (mav.timesync_encode(output.tc1, output.ts1),)
-        raise TypeError(f"no encoding for {type(output).__name__}")
+        return self._encoders[type(output)](output)
+
+    def _encode_heartbeat(self, output: Heartbeat) -> Sequence[Any]:
+        return (
+            self.mav.heartbeat_encode(
+                dialect.MAV_TYPE_ONBOARD_CONTROLLER,
+                dialect.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                output.system_status,
+            ),
+        )
+
+    def _encode_command(self, output: Command) -> Sequence[Any]:
+        system, component = self.target
+        return (
+            self.mav.command_long_encode(
+                system, component, output.command, output.confirmation, *output.params
+            ),
+        )
 
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         """The messages that apply a setpoint."""

@@ -6,18 +6,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from protocol.constants import MsgId
 from protocol.mapping import decode_odometry, encode_force_setpoint
-from protocol.mavlink import dialect
-from protocol.types import ForceSetpoint, MessageRejected
-from service.session import Actuate, Event, Ignored, StateReceived, VehicleTraits
-from service.vehicles.codec import NO_EVENTS, VehicleCodec
+from service.events import Actuate, Event, Ignored, StateReceived
+from service.options import VehicleTraits
+from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
 
-SITL_TRAITS = VehicleTraits(
-    name="SITL vessel",
-    state_streams=((dialect.MAVLINK_MSG_ID_ODOMETRY, "ODOMETRY"),),
-)
-
-UNSENDABLE = "setpoint not sendable, sent failsafe instead"  # the report's kind
+SITL_TRAITS = VehicleTraits(name="SITL vessel", state_streams=((MsgId.ODOMETRY, "ODOMETRY"),))
 
 
 class SitlVehicleCodec(VehicleCodec):
@@ -28,10 +23,8 @@ class SitlVehicleCodec(VehicleCodec):
 
     _last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint; set on use
 
-    def decode_state(self, msg: Any, kind: str) -> Sequence[Event]:
-        if kind == "ODOMETRY":
-            return (StateReceived(decode_odometry(msg)),)
-        return NO_EVENTS
+    def state_decoders(self) -> dict[str, Decoder]:
+        return {"ODOMETRY": lambda msg: (StateReceived(decode_odometry(msg)),)}
 
     def decode_foreign(self, msg: Any, kind: str) -> Sequence[Event]:
         if kind == "ODOMETRY":  # another vehicle's state, or a forger's: never used
@@ -41,20 +34,9 @@ class SitlVehicleCodec(VehicleCodec):
 
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         sp = output.setpoint
-        assert isinstance(sp, ForceSetpoint)
         if self._last is not None and self._last[0] == sp.seq:
             return (self._last[1],)
-        target_system, target_component = self.target
-        try:
-            msg = encode_force_setpoint(
-                self.mav, sp, target_system=target_system, target_component=target_component
-            )
-        except MessageRejected as exc:
-            # A non-finite or absurd force: command zero instead, with the same seq.
-            self.reports.add(UNSENDABLE, exc)
-            safe = ForceSetpoint.zero_failsafe(sp.time_s, sp.state_time_s, sp.seq)
-            msg = encode_force_setpoint(
-                self.mav, safe, target_system=target_system, target_component=target_component
-            )
+        system, component = self.target
+        msg = encode_force_setpoint(self.mav, sp, target_system=system, target_component=component)
         self._last = (sp.seq, msg)
         return (msg,)

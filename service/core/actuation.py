@@ -1,0 +1,60 @@
+"""What the vehicle can apply of the force the law asks for: the applied force, decided before
+the observer sees it.
+
+The paper's observer (eq. 8) integrates the force that acts on the hull. Wherever the vehicle
+cannot make the force asked for (a thruster frame that scales the three axes down together,
+PWM rounding, later thrusters with their own limits), the observer must be told what the vehicle
+will apply, not what was asked, or it reads the difference as a disturbance. An `Actuation` is
+that model of the vehicle: the node calls it after the law and its saturation, and the applied
+force goes to the observer, the force history the prediction uses, the record and the wire. The
+vehicle's codec then only encodes ``Applied.command`` (or the force itself).
+
+A profile picks its actuation (`service.vehicles`): ours takes the force as it is
+(`ForceActuation`); ArduPilot Rover on an omni frame gets RC inputs through its mixer
+(`OmniFrameActuation`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+from protocol.types import Vec3
+from service.core.thrusters import RcOverride, ThrusterFrame, rc_override_for_force
+
+__all__ = ["Actuation", "Applied", "ForceActuation", "OmniFrameActuation"]
+
+
+class Applied(NamedTuple):
+    """The force the vehicle will apply for a force asked of it."""
+
+    force: Vec3  # [N, N, N m] what acts on the hull, as far as the model knows
+    scaled: bool  # the force asked for was beyond the vehicle: it applies less
+    command: RcOverride | None  # the profile's own command for it (None: the force itself)
+
+
+class Actuation(Protocol):
+    """A vehicle's model of what it applies (module notes)."""
+
+    def apply(self, tau: Vec3) -> Applied:
+        """What the vehicle applies when asked for ``tau`` [N, N, N m]."""
+        ...
+
+
+class ForceActuation:
+    """A vehicle that applies the force it is sent (our SITL vehicle, GUIDANCE_FORCE_SETPOINT)."""
+
+    def apply(self, tau: Vec3) -> Applied:
+        return Applied(tau, False, None)
+
+
+class OmniFrameActuation:
+    """ArduPilot Rover on an omni frame: the force through RC inputs, the mixer and the
+    thrusters (`service.core.thrusters.rc_override_for_force`), what the boat will get to the
+    resolution of its PWM."""
+
+    def __init__(self, frame: ThrusterFrame) -> None:
+        self.frame = frame
+
+    def apply(self, tau: Vec3) -> Applied:
+        rc = rc_override_for_force(self.frame, tau)
+        return Applied(rc.force, rc.saturated, rc)
