@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from protocol.types import GuidanceMode
 
 __all__ = [
+    "CONNECTED",
     "TICK_SENDS",
     "TRANSITIONS",
     "Effect",
@@ -99,6 +100,8 @@ class Sends(enum.Enum):
     LAW = "the law's force"
     ZERO = "zero force, flagged failsafe"
 
+
+CONNECTED = frozenset((Phase.CONFIGURING, Phase.TRACKING, Phase.FAILSAFE))  # heard, in time
 
 TICK_SENDS = {
     Phase.NO_VEHICLE: Sends.NOTHING,

@@ -27,16 +27,13 @@ the vehicle's (``VesselState.time_s``) in lockstep; heartbeats, status and armin
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
 from typing import Any
 
 from protocol.constants import MavState, Severity
-from protocol.types import GuidanceStatus, GuidanceStatusFlags, VesselState
+from protocol.types import GuidanceStatus
 from service.config.guidance import GuidanceConfig
 from service.core.actuation import Actuation
-from service.core.geodesy import ne_offset
 from service.events import (
     Actuate,
     Announce,
@@ -49,72 +46,47 @@ from service.events import (
     Rejected,
     StateReceived,
     Status,
-    Ticked,
     TimesyncReceived,
     TimesyncSend,
     VehicleHeartbeat,
     VehicleText,
 )
-from service.node import GuidanceNode, TickOutput
+from service.node import GuidanceNode
 from service.options import ServiceOptions, VehicleTraits
-from service.phases import TICK_SENDS, TRANSITIONS, Effect, Phase, Sends, Trigger, tick_trigger
+from service.phases import CONNECTED, TRANSITIONS, Effect, Phase, Trigger
 from service.reporting import Reports, milestone
 from service.schedule import LockstepSchedule, RealtimeSchedule, Resend, Schedule, TickDue
+from service.tick import SCALED, Counters, Ticker
 from service.timesync import ClockSync, PhaseLock
-from service.timing import TickTiming, TimingLog
+from service.timing import TimingLog
 from service.upkeep import Beacon, ClockWatch, Configurator
+from service.vehicle_view import (
+    VEHICLE_RESTART_CONFIRM,
+    VEHICLE_RESTART_STATES,
+    Arrival,
+    VehicleView,
+)
 
-__all__ = ["SCALED", "Counters", "GuidanceSession", "RestartDetector"]
+__all__ = [
+    "SCALED",
+    "VEHICLE_RESTART_CONFIRM",
+    "VEHICLE_RESTART_STATES",
+    "Counters",
+    "GuidanceSession",
+]
 
-# The vehicle's clock went back (it restarted, or the latest state was a forgery from the
-# future) once this many states in a row are older than the latest and keep to one clock ...
-VEHICLE_RESTART_STATES = 5  # [-]
-VEHICLE_RESTART_CONFIRM = 0.15  # [s] wall ... for this long at least (a burst is a forgery)
 STATUSTEXT_LENGTH = 50  # [chars] STATUSTEXT.text size
-SCALED = "force beyond what the vehicle applies"  # the report's kind
-CONNECTED = frozenset((Phase.CONFIGURING, Phase.TRACKING, Phase.FAILSAFE))
-
-
-@dataclass(slots=True)
-class RestartDetector:
-    """Tells a restarted vehicle from a straggler, a replay or a forged state from the future.
-
-    One old state is dropped. A restarted vehicle sends nothing but states on its new clock,
-    which never goes back, and so does one whose latest state came from a forger (which would
-    otherwise stall lockstep): `VEHICLE_RESTART_STATES` states in a row older than the latest,
-    each newer than the one before, over `VEHICLE_RESTART_CONFIRM` of wall time at least.
-    """
-
-    count: int = 0  # states in a row on the older clock
-    last: float = -math.inf  # the latest of them, vehicle clock [s]
-    since: float = math.nan  # when the first of them came, wall [s]
-
-    def observe(self, time_s: float, latest: float | None, now: float) -> bool:
-        """A state at vehicle time ``time_s`` arrived at ``now``; True once it is a restart."""
-        if latest is None or time_s >= latest:
-            self.reset()
-            return False
-        if self.count == 0 or time_s < self.last:
-            self.count, self.since = 0, now
-        self.count += 1
-        self.last = time_s
-        return self.count >= VEHICLE_RESTART_STATES and now - self.since >= VEHICLE_RESTART_CONFIRM
-
-    def reset(self) -> None:
-        """Back to no streak."""
-        self.count, self.last, self.since = 0, -math.inf, math.nan
-
-
-@dataclass(slots=True)
-class Counters:
-    """What the session counted since it started."""
-
-    ticks: int = 0  # ticks that sent a setpoint
-    overruns: int = 0  # deadlines missed (real time)
-    rejected: int = 0  # messages refused (decoding, validation, signing, older states)
-    rejected_signature: int = 0  # of those, by MAVLink 2 signing
-    failsafe_events: int = 0  # times tracking fell into failsafe
-    resends: int = 0  # lockstep answers sent again for a repeated state
+SYSTEM_STATUS = {  # our HEARTBEAT's MAV_STATE in each phase
+    Phase.NO_VEHICLE: MavState.STANDBY,
+    Phase.CONFIGURING: MavState.STANDBY,
+    Phase.TRACKING: MavState.ACTIVE,
+    Phase.FAILSAFE: MavState.CRITICAL,
+    Phase.VEHICLE_LOST: MavState.CRITICAL,
+}
+NO_ORIGIN = (
+    "no simulation.origin in the guidance file: the reference is taken in the EKF's frame (its "
+    "origin is where the boat was at its first GPS fix)"
+)
 
 
 class GuidanceSession:
@@ -146,72 +118,50 @@ class GuidanceSession:
         logger: logging.Logger | None = None,
         actuation: Actuation | None = None,
     ) -> None:
-        self.options = options if options is not None else ServiceOptions()
-        self.options.validate()
+        self.options = options = options if options is not None else ServiceOptions()
+        options.validate()
         self.config, self.target = config, target
-        self.traits = traits if traits is not None else VehicleTraits()
-        self.log = logger if logger is not None else logging.getLogger("guidance")
-        self.reports = Reports(self.log)
-        self.phase = Phase.NO_VEHICLE
-        self.counters = Counters()
+        self.traits = traits = traits if traits is not None else VehicleTraits()
+        self.log = log = logger if logger is not None else logging.getLogger("guidance")
+        self.reports = Reports(log)
+        self.phase, self.counters = Phase.NO_VEHICLE, Counters()
         self.node = GuidanceNode(config, actuation=actuation)
-        self.timing = TimingLog(self.options.timing_capacity)
-        self.clock, self.phase_lock, self.restart = ClockSync(), PhaseLock(), RestartDetector()
+        self.timing = TimingLog(options.timing_capacity)
+        self.clock, self.phase_lock = ClockSync(), PhaseLock()
         self.schedule: Schedule = (
             LockstepSchedule(config.period)
-            if self.options.lockstep
+            if options.lockstep
             else RealtimeSchedule(config.period, self.phase_lock)
         )
-        self.beacon = Beacon(self.options.status_rate)
-        origin = self.traits.needs_origin and config.origin is not None
+        self.vehicle = VehicleView(origin=config.origin, needs_origin=traits.needs_origin)
+        self.beacon = Beacon(options.status_rate)
         self.configurator = Configurator(
-            self.options,
-            self.traits,
-            config.period,
-            origin_wanted=origin,
-            log=self.log,
+            options, traits, config.period, origin_wanted=self.vehicle.offset is None, log=log,
             reports=self.reports,
-        )
-        self.clock_watch = ClockWatch(self.clock, self.log, self.reports)
+        )  # fmt: skip
+        self.clock_watch = ClockWatch(self.clock, log, self.reports)
+        self.ticker = Ticker(
+            self.node, self.vehicle, self.schedule, self.clock, options, self.counters,
+            self.timing, self.reports,
+        )  # fmt: skip
         # The link's peer rule, for status: () -> (peer address or None, changes, drops); set
         # by the loop where the link has one (udp and tcpin links).
         self.peer_info: Callable[[], tuple[str | None, int, int]] | None = None
-        self.vehicle_armed = False
-        self.offset: tuple[float, float] | None = None if origin else (0.0, 0.0)  # [m] N, E
-        if self.traits.needs_origin and config.origin is None:
-            self.log.warning(
-                "no simulation.origin in the guidance file: the reference is taken "
-                "in the EKF's frame (its origin is where the boat was at its first "
-                "GPS fix)"
-            )
-        self._last_heartbeat = -math.inf  # [s, wall]
-        self._state: VesselState | None = None  # the latest accepted state
-        self._received = math.nan  # [s, wall] when it came
-        self._used_time = -math.inf  # [s, vehicle] the latest state a tracking tick used
-        self._without_state = 0  # ticks in a row without a fresh state
-        self._restarted_from = (math.nan, math.nan)  # [s] vehicle clock before, after
-        self._start_at = math.nan  # [s, node clock] where a starting reference starts
+        if traits.needs_origin and config.origin is None:
+            log.warning(NO_ORIGIN)
         self._outbox: list[Output] = []
-        self._handlers: dict[type, Callable[[Any, float], None]] = {
-            VehicleHeartbeat: self._on_heartbeat,
-            StateReceived: self._on_state,
-            OriginReceived: self._on_origin,
-            CommandAck: self._on_ack,
-            TimesyncReceived: self._on_timesync,
-            Rejected: self._on_rejected,
-            Ignored: self._on_ignored,
-            VehicleText: self._on_text,
+        self._handlers: dict[type, Callable[[Any, float], list[Output] | None]] = {
+            VehicleHeartbeat: self._on_heartbeat, StateReceived: self._on_state,
+            OriginReceived: self._on_origin, CommandAck: self.configurator.on_ack,
+            TimesyncReceived: self.clock_watch.on_timesync, Rejected: self._on_rejected,
+            Ignored: self.configurator.on_ignored, VehicleText: self.configurator.on_text,
             PeerReport: self._on_peer,
-        }
+        }  # fmt: skip
         self._effects: dict[Effect, Callable[[], None]] = {
-            Effect.CONNECTED: self._connected,
-            Effect.CONFIGURE: self._configure,
-            Effect.TRACK: self._track,
-            Effect.FAILSAFE: self._failsafe,
-            Effect.RESUME: self._resume,
-            Effect.LOST: self._lost,
-            Effect.RESTART: self._restart,
-        }
+            Effect.CONNECTED: self._connected, Effect.CONFIGURE: self.configurator.begin,
+            Effect.TRACK: self._track, Effect.FAILSAFE: self._failsafe,
+            Effect.RESUME: self._resume, Effect.LOST: self._lost, Effect.RESTART: self._restart,
+        }  # fmt: skip
 
     # Public API -----------------------------------------------------------------------------
 
@@ -226,14 +176,17 @@ class GuidanceSession:
 
     def receive(self, event: Event, now: float) -> None:
         """Handle one event that arrived at ``now`` [s, wall]."""
-        self._handlers[type(event)](event, now)
+        outputs = self._handlers[type(event)](event, now)
+        if outputs:
+            self._outbox += outputs
 
     def poll(self, now: float) -> list[Output]:
         """Run what is due at ``now`` [s, wall]; return what to send, in order."""
-        if self.phase in CONNECTED and now - self._last_heartbeat >= self.options.heartbeat_timeout:
+        connected = self.phase in CONNECTED
+        if connected and self.vehicle.silent(now, self.options.heartbeat_timeout):
             self._fire(Trigger.SILENT)
         status = Status(self.status(now)) if self.beacon.status_due(now) else None
-        self._outbox += self.beacon.poll(now, self._system_status(), status)
+        self._outbox += self.beacon.poll(now, SYSTEM_STATUS[self.phase], status)
         if self.phase in CONNECTED:
             self._outbox += self.configurator.poll(now)
             ts1 = self.clock.poll(now) if self.schedule.realtime else None
@@ -249,11 +202,8 @@ class GuidanceSession:
         """When :meth:`poll` next has something to do [s, wall] (sooner if an event comes)."""
         t = min(self.beacon.next_wakeup(), self.schedule.next_wakeup())
         if self.phase in CONNECTED:
-            t = min(
-                t,
-                self._last_heartbeat + self.options.heartbeat_timeout,
-                self.configurator.next_wakeup(),
-            )
+            lost_at = self.vehicle.heard_at + self.options.heartbeat_timeout
+            t = min(t, lost_at, self.configurator.next_wakeup())
             if self.schedule.realtime:
                 t = min(t, self.clock.next_wakeup())
         return t
@@ -264,76 +214,36 @@ class GuidanceSession:
 
     def stop(self, now: float) -> list[Output]:
         """The last outputs: one failsafe (zero-force) setpoint."""
-        state_time = self._state.time_s if self._state is not None else 0.0
+        state = self.vehicle.state
+        state_time = state.time_s if state is not None else 0.0
         setpoint = self.node.failsafe_setpoint(self.schedule.node_now(now), state_time)
         return [*self._outbox, Actuate(setpoint, failsafe_stop=True)]
 
     def status(self, now: float) -> GuidanceStatus:
         """The GUIDANCE_STATUS as of ``now`` [s, wall]."""
-        flags = GuidanceStatusFlags(0)
-        for on, flag in (
-            (self.vehicle_armed, GuidanceStatusFlags.ARMED),
-            (self.phase in CONNECTED, GuidanceStatusFlags.VEHICLE_CONNECTED),
-            (self.phase is Phase.TRACKING, GuidanceStatusFlags.STATE_VALID),
-            (self.node.saturated, GuidanceStatusFlags.SATURATED),
-        ):
-            if on:
-                flags |= flag
-        age, to_act = self._age_and_time_to_act(now)
-        peer, changes, dropped = self.peer_info() if self.peer_info is not None else (None, 0, 0)
-        (ex, ey, epsi), (bx, by, bz), c = self.node.eta_e, self.node.b_hat, self.counters
-        offset = self.clock.offset if self.schedule.realtime else math.nan
-        return GuidanceStatus(
-            time_s=self.schedule.node_now(now),
-            mode=self.phase.mode,
-            flags=flags,
-            err_x=ex,
-            err_y=ey,
-            err_psi=epsi,
-            bhat_surge=bx,
-            bhat_sway=by,
-            bhat_yaw=bz,
-            overruns=c.overruns,
-            state_age=age,
-            ticks=c.ticks,
-            rejected=c.rejected,
-            rejected_signature=c.rejected_signature,
-            time_to_act=to_act,
-            clock_offset=offset,
-            peer=peer,
-            peer_changes=changes,
-            peer_dropped=dropped,
-        )
+        peer = self.peer_info() if self.peer_info is not None else (None, 0, 0)
+        return self.ticker.status(now, self.phase, peer)
 
     # Transitions ----------------------------------------------------------------------------
 
     def _fire(self, trigger: Trigger) -> None:
         """Move by the table's row for (phase, trigger), carrying out its effects; none: stay."""
         transition = TRANSITIONS.get((self.phase, trigger))
-        if transition is None:
-            return
-        self.phase = transition.target
-        for effect in transition.effects:
-            self._effects[effect]()
+        if transition is not None:
+            self.phase = transition.target
+            for effect in transition.effects:
+                self._effects[effect]()
 
     def _connected(self) -> None:
-        armed = self.vehicle_armed
-        self.log.info(
-            "vehicle %d/%d connected (%s)",
-            *self.target,
-            "armed" if armed else "disarmed",
-            extra=milestone("vehicle_connected", armed=armed),
-        )
-
-    def _configure(self) -> None:
-        self.configurator.begin(streams=True)
+        armed, extra = self.vehicle.armed, milestone("vehicle_connected", armed=self.vehicle.armed)
+        self.log.info("vehicle %d/%d connected (%sarmed)", *self.target, "" if armed else "dis",
+                      extra=extra)  # fmt: skip
 
     def _track(self) -> None:
         if self.node.started:
-            self.node.resume()
-            self._announce(Severity.INFO, "tracking resumed", "tracking_resumed")
+            self._resume()
         else:
-            self.node.start(self._start_at)
+            self.node.start(self.ticker.start_at)
             self.log.info("tracking: the reference starts", extra=milestone("tracking"))
 
     def _failsafe(self) -> None:
@@ -346,68 +256,51 @@ class GuidanceSession:
         self._announce(Severity.INFO, "tracking resumed", "tracking_resumed")
 
     def _lost(self) -> None:
-        self.log.warning(
-            "vehicle %d/%d lost: no HEARTBEAT for %g s",
-            *self.target,
-            self.options.heartbeat_timeout,
-            extra=milestone("vehicle_lost"),
-        )
+        timeout = self.options.heartbeat_timeout
+        self.log.warning("vehicle %d/%d lost: no HEARTBEAT for %g s", *self.target, timeout,
+                         extra=milestone("vehicle_lost"))  # fmt: skip
 
     def _restart(self) -> None:
         """The vehicle's clock went back: a new vehicle process. Follow its clock and, if we
         arm, arm it again (it starts disarmed); the reference and the estimate carry on."""
-        latest, time_s = self._restarted_from
+        again = "; arming it again" if self.options.arm else ""
         self.log.warning(
-            "vehicle restarted (its clock went back from %.2f s to %.2f s); "
-            "following its new clock%s",
-            latest,
-            time_s,
-            "; arming it again" if self.options.arm else "",
-            extra=milestone("vehicle_restarted"),
-        )
+            "vehicle restarted (its clock went back from %.2f s to %.2f s); following its new "
+            "clock%s", *self.vehicle.restarted_from, again, extra=milestone("vehicle_restarted"),
+        )  # fmt: skip
         self.node.forget_vehicle()
+        self.vehicle.forget()
         self.clock.reset()
-        self.restart.reset()
         self.schedule.restart()
-        self._state, self._used_time = None, -math.inf
-        self.configurator.begin(streams=True)
+        self.configurator.begin()
 
     # Incoming -------------------------------------------------------------------------------
 
     def _on_heartbeat(self, hb: VehicleHeartbeat, now: float) -> None:
         self.configurator.on_heartbeat(hb.armed, hb.custom_mode)
-        self._last_heartbeat = now
-        was = self.vehicle_armed
-        self.vehicle_armed = hb.armed
-        if self.phase in CONNECTED:
-            if hb.armed != was:
-                state = "armed" if hb.armed else "disarmed"
-                self.log.info("vehicle %s", state, extra=milestone(f"vehicle_{state}"))
-        else:
+        changed = self.vehicle.heard(hb.armed, now)
+        if self.phase not in CONNECTED:
             self._fire(Trigger.HEARTBEAT)
+        elif changed:
+            state = "armed" if hb.armed else "disarmed"
+            self.log.info("vehicle %s", state, extra=milestone(f"vehicle_{state}"))
 
     def _on_state(self, event: StateReceived, now: float) -> None:
-        state = event.state
-        if self.offset is None:
+        vehicle, realtime = self.vehicle, self.schedule.realtime
+        state = vehicle.framed(event.state)
+        if state is None:
             return  # no reference frame yet: the vehicle's frame origin is not known
-        if self.offset != (0.0, 0.0):
-            state = replace(state, x=state.x + self.offset[0], y=state.y + self.offset[1])
-        latest = self._state.time_s if self._state is not None else None
-        if self.restart.observe(state.time_s, latest, now):
-            self._restarted_from = (latest if latest is not None else math.nan, state.time_s)
+        if vehicle.restarts_with(state, now):
             self._fire(Trigger.RESTARTED)
-            latest = self._state.time_s if self._state is not None else None
-        repeated = latest is not None and state.time_s == latest
-        if (latest is not None and state.time_s < latest) or (repeated and self.schedule.realtime):
-            self.counters.rejected += 1  # out of order or duplicated on the link
+        arrival = vehicle.accept(state, now, realtime=realtime)
+        if arrival is Arrival.REJECTED:
+            self.counters.rejected += 1
             return
-        if not repeated:
-            self._state, self._received = state, now
-            if self.schedule.realtime:
-                jumps = self.clock.jumps
-                self.clock.check_state(state.time_s, now)
-                self.clock_watch.after(jumps)
-        due = self.schedule.on_state(state, repeated, now)
+        if arrival is Arrival.NEW and realtime:
+            jumps = self.clock.jumps
+            self.clock.check_state(state.time_s, now)
+            self.clock_watch.after(jumps)
+        due = self.schedule.on_state(state, arrival is Arrival.REPEATED, now)
         if isinstance(due, Resend):
             self.counters.resends += 1
             self._outbox.append(due.actuate)
@@ -415,42 +308,13 @@ class GuidanceSession:
             self._tick(due)
 
     def _on_origin(self, event: OriginReceived, now: float) -> None:
-        if self.config.origin is None or not self.traits.needs_origin:
-            return
-        offset = ne_offset(self.config.origin, (event.latitude, event.longitude))
-        if offset != self.offset:
-            self.offset = offset
-            self.log.info(
-                "EKF origin %.7f, %.7f deg: %.3f m north, %.3f m east of the reference's origin",
-                event.latitude,
-                event.longitude,
-                *offset,
-            )
+        self.vehicle.set_origin(event.latitude, event.longitude, self.log)
         self.configurator.origin_known()
-
-    def _on_ack(self, ack: CommandAck, now: float) -> None:
-        self.configurator.on_ack(ack)
-
-    def _on_timesync(self, event: TimesyncReceived, now: float) -> None:
-        if event.tc1 == 0:  # the vehicle's own request: answer with our clock, as asked
-            self._outbox.append(TimesyncSend(round(now * 1e9), event.ts1))
-            return
-        jumps = self.clock.jumps
-        self.clock.receive(event.tc1, event.ts1, now)
-        self.clock_watch.after(jumps)
 
     def _on_rejected(self, event: Rejected, now: float) -> None:
         self.counters.rejected += 1
         self.counters.rejected_signature += event.signature
         self.reports.add(event.kind, event.detail)
-
-    def _on_ignored(self, event: Ignored, now: float) -> None:
-        self.reports.add(event.kind, event.detail)
-
-    def _on_text(self, event: VehicleText, now: float) -> None:
-        self.configurator.last_text = event.text
-        if event.severity <= Severity.WARNING:
-            self.reports.add(f"vehicle says {event.text}", f"severity {event.severity}")
 
     def _on_peer(self, event: PeerReport, now: float) -> None:
         if event.changed:
@@ -462,99 +326,15 @@ class GuidanceSession:
 
     def _tick(self, due: TickDue) -> None:
         """Move the phase by what this tick sees, then send what the phase sends."""
-        self.counters.overruns += due.missed
-        state = self._state
-        if state is None or self.phase is Phase.NO_VEHICLE:
-            self.schedule.answered(None, due.wake)
-            return
-        fresh = state.time_s > self._used_time
-        self._without_state = 0 if fresh else self._without_state + 1
-        sampled_at, act_at = self._sample_and_act_times(due.wake) if due.realtime else (None, None)
-        stale = self._without_state >= self.options.state_timeout_ticks
-        ready = self.vehicle_armed or not self.options.arm
-        trigger = tick_trigger(self.phase, fresh=fresh, stale=stale, ready=ready)
+        trigger = self.ticker.trigger(due, self.phase)
         if trigger is not None:
-            self._start_at = due.node_now if sampled_at is None else sampled_at
             self._fire(trigger)
-        sends = TICK_SENDS[self.phase]
-        if sends is Sends.LAW:
-            self._used_time = state.time_s
-            out = self.node.track(
-                state,
-                due.node_now,
-                fresh=fresh,
-                armed=self.vehicle_armed,
-                sampled_at=sampled_at,
-                act_at=act_at,
-            )
-        elif sends is Sends.ZERO or (sends is Sends.ZERO_ONCE_STARTED and self.node.started):
-            out = self.node.hold(state, due.node_now, act_at)
-        else:
-            self.schedule.answered(None, due.wake)
-            return
-        self._emit(out, due)
-
-    def _emit(self, out: TickOutput, due: TickDue) -> None:
-        """Queue a tick's setpoint, say once when the vehicle applies less, record timing."""
-        actuate = Actuate(out.setpoint, command=out.command)
-        self._outbox.append(actuate)
-        self.schedule.answered(actuate, due.wake)
-        self.counters.ticks += 1
-        if out.scaled and out.step is not None:
-            self.reports.add(
-                SCALED,
-                "({:.2f} N, {:.2f} N, {:.2f} N m) scaled down to ({:.2f} N, "
-                "{:.2f} N, {:.2f} N m)".format(*out.step.tau_requested, *out.step.tau),
-            )
-        age, to_act = self._age_and_time_to_act(due.wake)
-        timing = TickTiming(
-            wake=due.wake,
-            deadline=due.deadline,
-            lateness=due.lateness,
-            jitter=due.jitter,
-            state_age=age,
-            missed=due.missed,
-            overruns=self.counters.overruns,
-            time_to_act=to_act,
-        )
-        self.timing.record(timing)
-        self._outbox.append(Ticked(out, due.node_now, timing))
+        self._outbox += self.ticker.send(due, self.phase)
 
     # Helpers --------------------------------------------------------------------------------
-
-    def _sample_and_act_times(self, now: float) -> tuple[float | None, float | None]:
-        """On our clock [s]: when the latest state was sampled, and when a setpoint sent now
-        will act (it acts on arrival); None until the clocks are synced (TIMESYNC), while the
-        vehicle's clock does not keep ours, and in lockstep."""
-        clock, state = self.clock, self._state
-        if not self.schedule.realtime or state is None or not clock.synced:
-            return None, None
-        if not clock.keeps_time:
-            return None, None
-        return clock.to_local(state.time_s), now + clock.one_way
-
-    def _age_and_time_to_act(self, now: float) -> tuple[float, float]:
-        """[s] the latest state's age at ``now`` (since it was sampled once the clocks are
-        synced, since it came before; 0 in lockstep, where the node clock is its time) and from
-        ``now`` to the moment a setpoint acts (NaN unsynced, 0 in lockstep)."""
-        if self._state is None:
-            return math.nan, math.nan
-        if not self.schedule.realtime:
-            return 0.0, 0.0
-        sampled_at, act_at = self._sample_and_act_times(now)
-        if sampled_at is None or act_at is None:
-            return max(0.0, now - self._received), math.nan
-        return max(0.0, now - sampled_at), act_at - now
 
     def _announce(self, severity: Severity, text: str, event: str) -> None:
         """Log a line (milestone ``event``) and say it to the vehicle in a STATUSTEXT."""
         level = logging.WARNING if severity <= Severity.WARNING else logging.INFO
         self.log.log(level, "%s", text, extra=milestone(event))
         self._outbox.append(Announce(severity, f"guidance: {text}"[:STATUSTEXT_LENGTH]))
-
-    def _system_status(self) -> MavState:
-        if self.phase is Phase.TRACKING:
-            return MavState.ACTIVE
-        if self.phase in (Phase.FAILSAFE, Phase.VEHICLE_LOST):
-            return MavState.CRITICAL
-        return MavState.STANDBY

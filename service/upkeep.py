@@ -20,8 +20,18 @@ import logging
 import math
 from dataclasses import dataclass, field
 
-from protocol.constants import MavCmd, MavResult, ModeFlag, MsgId
-from service.events import Command, CommandAck, Heartbeat, Output, Status
+from protocol.constants import NS_PER_S, MavCmd, MavResult, ModeFlag, MsgId, Severity
+from service.events import (
+    Command,
+    CommandAck,
+    Heartbeat,
+    Ignored,
+    Output,
+    Status,
+    TimesyncReceived,
+    TimesyncSend,
+    VehicleText,
+)
 from service.options import ServiceOptions, VehicleTraits
 from service.reporting import Reports, milestone
 from service.timesync import ClockSync
@@ -127,13 +137,13 @@ class Configurator:
         self.vehicle_mode: int | None = None
         self.last_text = ""  # the vehicle's latest STATUSTEXT (a refusal's reason)
 
-    def begin(self, *, streams: bool) -> None:
-        """A vehicle to configure: its mode and arming (as the options say), its origin, and
-        with ``streams`` its state streams."""
+    def begin(self) -> None:
+        """A vehicle to configure: its mode and arming (as the options say), its origin and
+        its state streams."""
         self.mode.restart(self.traits.mode is not None and self.vehicle_mode != self.traits.mode)
         self.arm.restart(self.options.arm)
         self.origin.restart(self._origin_wanted)
-        if streams and self._streams_wanted:
+        if self._streams_wanted:
             self.streams = _StreamRequests(list(self.traits.state_streams))
 
     def origin_known(self) -> None:
@@ -185,7 +195,17 @@ class Configurator:
             t = min(t, self.streams.next_at)
         return t
 
-    def on_ack(self, ack: CommandAck) -> None:
+    def on_text(self, event: VehicleText, now: float) -> None:
+        """A STATUSTEXT: kept as the reason of the next refusal; a warning is reported."""
+        self.last_text = event.text
+        if event.severity <= Severity.WARNING:
+            self.reports.add(f"vehicle says {event.text}", f"severity {event.severity}")
+
+    def on_ignored(self, event: Ignored, now: float) -> None:
+        """A message not for us: reported once per kind."""
+        self.reports.add(event.kind, event.detail)
+
+    def on_ack(self, ack: CommandAck, now: float) -> None:
         """A COMMAND_ACK of one of our requests: done, or refused (reported once per kind)."""
         name = ack.result_name or str(ack.result)
         if ack.command == MavCmd.SET_MESSAGE_INTERVAL and self.streams.queue:
@@ -248,6 +268,16 @@ class ClockWatch:
     def __init__(self, clock: ClockSync, log: logging.Logger, reports: Reports) -> None:
         self.clock, self.log, self.reports = clock, log, reports
         self.keeps_time = True  # as last announced
+
+    def on_timesync(self, event: TimesyncReceived, now: float) -> list[Output]:
+        """A TIMESYNC from the vehicle: its answer to ours, or its own request (answered with
+        our clock, as the protocol asks)."""
+        if event.tc1 == 0:
+            return [TimesyncSend(round(now * NS_PER_S), event.ts1)]
+        jumps = self.clock.jumps
+        self.clock.receive(event.tc1, event.ts1, now)
+        self.after(jumps)
+        return []
 
     def after(self, jumps: int) -> None:
         """Report a jump (``jumps`` were counted before), and say once when the clock stops or

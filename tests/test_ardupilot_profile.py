@@ -152,7 +152,7 @@ def test_the_session_asks_for_the_origin_until_it_comes_and_passes_no_state_befo
     dlat = 1.0 / (LOCATION_SCALING_FACTOR * 1e7)
     dlon = 1.0 / (LOCATION_SCALING_FACTOR * 1e7 * math.cos(math.radians(ORIGIN[0])))
     session.receive(OriginReceived(ORIGIN[0] + dlat, ORIGIN[1] + dlon), 0.012)
-    assert session.offset == pytest.approx((1.0, 1.0), abs=1e-6)
+    assert session.vehicle.offset == pytest.approx((1.0, 1.0), abs=1e-6)
     session.receive(_state(0.015, -1.0, -1.0), 0.015)
     ticks = [o for o in session.poll(0.02) if isinstance(o, Actuate)]
     assert ticks, "no tick once the frame is known"
@@ -160,8 +160,8 @@ def test_the_session_asks_for_the_origin_until_it_comes_and_passes_no_state_befo
     assert not [o for o in later if isinstance(o, Command) and o.command == MavCmd.REQUEST_MESSAGE]
     assert session.node.reference_start is not None
     # The state the law ran on is in the reference's frame.
-    assert session._state is not None
-    assert (session._state.x, session._state.y) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert session.vehicle.state is not None
+    assert (session.vehicle.state.x, session.vehicle.state.y) == pytest.approx((0.0, 0.0), abs=1e-6)
 
 
 def test_without_a_geodetic_origin_the_ekf_frame_is_the_references(caplog) -> None:
@@ -173,7 +173,10 @@ def test_without_a_geodetic_origin_the_ekf_frame_is_the_references(caplog) -> No
                 if isinstance(o, Command) and o.command == MavCmd.REQUEST_MESSAGE]  # fmt: skip
     session.receive(_state(0.005, 2.0, 3.0), 0.005)
     session.poll(0.01)
-    assert session._state is not None and (session._state.x, session._state.y) == (2.0, 3.0)
+    assert session.vehicle.state is not None and (
+        session.vehicle.state.x,
+        session.vehicle.state.y,
+    ) == (2.0, 3.0)
 
 
 def test_the_offset_is_ardupilots_flat_earth() -> None:

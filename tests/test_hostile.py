@@ -717,7 +717,7 @@ def test_service_drops_and_counts_each_hostile_state(lockstep_service, frame, co
     node = service.node
     before = (service.counters.rejected, dict(service.errors))
     held = (
-        service.session._state,
+        service.session.vehicle.state,
         node._beta,
         service.counters.ticks,
         node.seq,
@@ -727,7 +727,7 @@ def test_service_drops_and_counts_each_hostile_state(lockstep_service, frame, co
     for msg in _parse_all(frame):
         service._handle(msg, time.monotonic())
     assert (
-        service.session._state,
+        service.session.vehicle.state,
         node._beta,
         service.counters.ticks,
         node.seq,
@@ -747,10 +747,10 @@ def test_service_ignores_messages_from_others(lockstep_service):
     service = lockstep_service
     node = service.node
     held = (
-        service.session._state,
+        service.session.vehicle.state,
         service.counters.ticks,
         node.seq,
-        service.session.vehicle_armed,
+        service.session.vehicle.armed,
         service.counters.rejected,
     )
     for msg, ids in (
@@ -760,10 +760,10 @@ def test_service_ignores_messages_from_others(lockstep_service):
     ):
         service._handle(_wire(msg, ids), time.monotonic())
     assert (
-        service.session._state,
+        service.session.vehicle.state,
         service.counters.ticks,
         node.seq,
-        service.session.vehicle_armed,
+        service.session.vehicle.armed,
         service.counters.rejected,
     ) == held
 
@@ -777,7 +777,7 @@ def test_old_states_do_not_pass_for_a_vehicle_restart(lockstep_service):
 
     service = lockstep_service
     node = service.node
-    held = (service.session._state, node._beta, service.counters.ticks)
+    held = (service.session.vehicle.state, node._beta, service.counters.ticks)
     n = VEHICLE_RESTART_STATES
     now = time.monotonic()
     step = 2 * VEHICLE_RESTART_CONFIRM / n  # [s] wall between states: slow enough for a clock
@@ -785,18 +785,18 @@ def test_old_states_do_not_pass_for_a_vehicle_restart(lockstep_service):
     old[::2] = [T0 - 3 * US] * len(old[::2])  # ... and interleaved with a fixed old time
     for k, usec in enumerate([*old, *[T0 - 4 * US] * (n - 1)]):  # then one short of a clock
         service._handle(_wire(raw_odometry(usec), VEHICLE), now + k * step)
-    assert (service.session._state, node._beta, service.counters.ticks) == held
+    assert (service.session.vehicle.state, node._beta, service.counters.ticks) == held
     assert service.counters.rejected == len(old) + n - 1
     now += len(old) * step + 1.0
     for k in range(2 * n):  # a burst on one clock, faster than a vehicle sends
         service._handle(_wire(raw_odometry(k * 1000), VEHICLE), now + k * 1e-4)
-    assert service.session._state is held[0]
+    assert service.session.vehicle.state is held[0]
     now += 1.0
     service._handle(_wire(raw_odometry(T0), VEHICLE), now)  # the vehicle again: streak over
     for k in range(n):  # a restarted lockstep vehicle repeats its first state every 50 ms
         service._handle(_wire(raw_odometry(0), VEHICLE), now + (k + 1) * LOCKSTEP_RESEND)
     assert (
-        service.session._state is not None and service.session._state.time_s == 0.0
+        service.session.vehicle.state is not None and service.session.vehicle.state.time_s == 0.0
     )  # a new clock: followed
 
 
@@ -810,8 +810,9 @@ def test_a_forged_state_from_the_future_does_not_stall_lockstep(lockstep_service
     ticks = service.counters.ticks
     for k in range(5):  # the vehicle's next state, repeated while it waits for an answer
         service._handle(_wire(raw_odometry(T0 + 10_000), VEHICLE), now + (k + 1) * 0.05)
-    assert service.session._state is not None and service.session._state.time_s == pytest.approx(
-        5.01
+    assert (
+        service.session.vehicle.state is not None
+        and service.session.vehicle.state.time_s == pytest.approx(5.01)
     )
     assert service.counters.ticks == ticks + 1  # answered
 
@@ -823,7 +824,10 @@ def test_realtime_service_counts_duplicated_and_backward_states(config):
         for usec in (US, US, US // 2):  # new, duplicated, backwards
             service._handle(_wire(raw_odometry(usec), VEHICLE), time.monotonic())
         assert service.counters.rejected == 2
-        assert service.session._state is not None and service.session._state.time_s == 1.0
+        assert (
+            service.session.vehicle.state is not None
+            and service.session.vehicle.state.time_s == 1.0
+        )
 
 
 # Processes: a lockstep SITL under a hostile blast ---------------------------------------------

@@ -329,7 +329,7 @@ def test_waits_for_vehicle_heartbeat_then_arms(config, vehicles):
             assert (r.msg.target_system, r.msg.target_component) == (1, 1)
         assert (first.msg.confirmation, second.msg.confirmation) == (0, 1)
         assert 0.35 <= second.t - first.t <= 0.8  # retried every 0.5 s
-        assert wait_until(lambda: service.session.vehicle_armed, 2.0)
+        assert wait_until(lambda: service.session.vehicle.armed, 2.0)
         assert wait_until(lambda: len(tracking_setpoints(vehicle)) > 5, 2.0)
         n_commands = len(vehicle.messages("COMMAND_LONG"))
         time.sleep(0.6)
@@ -345,7 +345,7 @@ def test_no_arm_option_sends_no_command(config, vehicles):
     with serving(config, vehicle, arm=False) as (service, _):
         assert wait_until(lambda: len(vehicle.setpoints()) > 20, 3.0)
         assert arm_commands(vehicle) == []
-        assert not service.session.vehicle_armed
+        assert not service.session.vehicle.armed
         # A disarmed vehicle applies no force, so the service commands none.
         assert all(sp.surge == sp.sway == sp.yaw == 0.0 for _, sp, _ in vehicle.setpoints())
 
@@ -479,7 +479,7 @@ def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles)
     # No drift: deadlines stay on the grid start + k T, which only the phase lock moves, by at
     # most its step per state arrival (two arrivals per tick at the vehicle's 200 Hz): a late
     # tick does not push the schedule back.
-    nudge = 2 * service.phase.max_step  # [s] per tick, at most
+    nudge = 2 * service.phase_lock.max_step  # [s] per tick, at most
     for a, b in itertools.pairwise(timings):
         k = (b.deadline - a.deadline) / period
         assert abs(k - round(k)) * period <= nudge * max(1, round(k)) + 1e-9

@@ -249,7 +249,10 @@ def test_a_vehicle_restart_is_followed_and_armed_again(config, caplog):
     restarted = [r for r in caplog.records if getattr(r, "event", None) == "vehicle_restarted"]
     assert len(restarted) == 1
     assert drv.session.counters.rejected == VEHICLE_RESTART_STATES - 1  # the old clock's stragglers
-    assert drv.session._state is not None and drv.session._state.time_s == pytest.approx(0.01 * n)
+    assert (
+        drv.session.vehicle.state is not None
+        and drv.session.vehicle.state.time_s == pytest.approx(0.01 * n)
+    )
     rearm = [t for t, _ in drv.commands(MavCmd.COMPONENT_ARM_DISARM) if t > restart_at]
     assert rearm, "not armed again"
 

@@ -397,7 +397,7 @@ def _outputs(
             "tick_reports_lost": recorder.tick_reports_lost,
             "failsafe_events": service.counters.failsafe_events,
             "rc_saturated": service.errors.get(SCALED, 0),
-            "ekf_origin_offset_m": service.session.offset,
+            "ekf_origin_offset_m": service.session.vehicle.offset,
             # Lockstep: from a tick's state (time_boot_ms) to the first physics frame with the
             # motor PWM it changed, on ArduPilot's clock; the hold's waits (physics.json).
             "tick_to_thrust": physics.get("tick_to_thrust"),
