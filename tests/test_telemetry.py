@@ -5,6 +5,7 @@ Every session listens or connects on a free 127.0.0.1 port; nothing leaves the h
 
 from __future__ import annotations
 
+import gc
 import io
 import json
 import math
@@ -412,14 +413,21 @@ def test_status_on_change_and_at_1hz(endpoint: str) -> None:
 
 
 def hammer(tel: TelemetryPublisher, n: int = 5000) -> float:
-    """Call publish_tick ``n`` times; return the longest call [s]."""
+    """Call publish_tick ``n`` times; return the longest call [s]. The garbage collector is
+    off meanwhile: late in a suite, one of its full passes over the test process's objects
+    took up to 172 ms (measured with gc.callbacks over the fast lane), which says nothing of
+    the publisher."""
     worst = 0.0
     sample = {"t": 0.0, "x": 1.0}
-    for _ in range(n):
-        t0 = time.perf_counter()
-        tel.publish_tick(sample)
-        tel.publish_status({"mode": "TRACKING"})
-        worst = max(worst, time.perf_counter() - t0)
+    gc.disable()
+    try:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            tel.publish_tick(sample)
+            tel.publish_status({"mode": "TRACKING"})
+            worst = max(worst, time.perf_counter() - t0)
+    finally:
+        gc.enable()
     return worst
 
 
