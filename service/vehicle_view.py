@@ -101,7 +101,9 @@ class VehicleView:
         return changed
 
     def silent(self, now: float, timeout: float) -> bool:
-        return now - self.heard_at >= timeout
+        """Whether its HEARTBEAT is ``timeout`` [s] old at ``now``: the very sum the session
+        wakes at (``heard_at + timeout``), so that a wake-up at it always finds it lost."""
+        return now >= self.heard_at + timeout
 
     def set_origin(self, latitude: float, longitude: float, log: logging.Logger) -> None:
         """Its frame origin [deg] (GPS_GLOBAL_ORIGIN): the offset onto the reference's frame,

@@ -14,6 +14,7 @@ thousand strangers) are in ``tests/test_hostile.py``.
 from __future__ import annotations
 
 import contextlib
+import math
 import select
 import socket
 import threading
@@ -22,6 +23,8 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from protocol.mapping import encode_odometry
 from protocol.mavlink import (
@@ -462,3 +465,64 @@ def test_a_silent_stranger_on_tcpin_is_closed_and_the_vehicle_then_gets_through(
         stop.set()
         thread.join(5.0)
         service.close()
+
+
+# The rule under random traffic ----------------------------------------------------------------
+
+
+class _Msg:
+    """A parsed message, as much of one as the rule reads."""
+
+    def __init__(self, proof: bool, system: int) -> None:
+        self.proof, self.system = proof, system
+
+    def get_msgId(self) -> int:
+        return 0 if self.proof else 331
+
+    def get_type(self) -> str:
+        return "HEARTBEAT" if self.proof else "ODOMETRY"
+
+    def get_srcSystem(self) -> int:
+        return self.system
+
+    def get_srcComponent(self) -> int:
+        return 1
+
+
+DATAGRAM = st.tuples(
+    st.floats(min_value=0.0, max_value=2.0),  # [s] after the previous one
+    st.integers(min_value=0, max_value=3),  # which of four addresses sent it
+    st.booleans(),  # a HEARTBEAT (else some other message)
+    st.sampled_from([1, 1, 1, 9]),  # its system id: mostly the expected one
+)
+
+
+@given(traffic=st.lists(DATAGRAM, max_size=60))
+def test_nothing_goes_to_an_address_that_has_not_proven_itself(traffic) -> None:
+    """Random datagrams from four addresses into a listening link's rule: it sends only to an
+    address whose proof it delivered, delivers nothing else of an address that is not the
+    peer, and changes the peer only after the current one has been silent for the timeout."""
+    rule = PeerRule(system=1, component=1, timeout=1.0)
+    binding = PeerBinding(rule)
+    proven: set[tuple[str, int]] = set()
+    last_proof = -math.inf
+    now = 0.0
+    for gap, who, heartbeat, system in traffic:
+        now += gap
+        source = (f"127.0.0.{who + 1}", 14550 + who)
+        msg = _Msg(heartbeat, system)
+        peer_before = binding.peer
+        admission = binding.admit(source, now)
+        # A dropped datagram is never parsed (protocol.mavlink): no message to judge.
+        delivered = admission is not Admission.DROP and binding.on_message(
+            msg, source, admission, now
+        )
+        proof = heartbeat and system == 1
+        if source != peer_before and delivered:
+            assert proof, "a stranger's message was delivered"
+            assert peer_before is None or now - last_proof > rule.timeout, "peer taken over"
+        if delivered and proof:
+            proven.add(source)
+            last_proof = now if binding.peer == source else last_proof
+        destination = binding.destination()
+        assert destination is None or destination in proven, f"sent to {destination}"
