@@ -9,10 +9,11 @@ and the status come from here too. Sans IO: times are passed in.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
-from protocol.types import GuidanceStatus, GuidanceStatusFlags
+from protocol.types import ForceSetpoint, GuidanceStatus, GuidanceStatusFlags, MessageRejected
 from service.events import Actuate, Output, Ticked
 from service.node import GuidanceNode, TickOutput
 from service.options import ServiceOptions
@@ -23,9 +24,10 @@ from service.timesync import ClockSync
 from service.timing import TickTiming, TimingLog
 from service.vehicle_view import VehicleView
 
-__all__ = ["SCALED", "Counters", "Ticker"]
+__all__ = ["SCALED", "UNSENDABLE", "Counters", "Ticker"]
 
-SCALED = "force beyond what the vehicle applies"  # the report's kind
+SCALED = "force beyond what the vehicle applies"  # the reports' kinds
+UNSENDABLE = "setpoint not sendable, sent zero force instead"
 
 
 @dataclass(slots=True)
@@ -98,7 +100,15 @@ class Ticker:
         return self._emit(out, due)
 
     def _emit(self, out: TickOutput, due: TickDue) -> list[Output]:
-        """A tick's setpoint, said once when the vehicle applies less, its timing recorded."""
+        """A tick's setpoint, said once when the vehicle applies less, its timing recorded. A
+        force no vehicle can be sent (not finite, absurd) is replaced by zero, said once."""
+        try:
+            out.setpoint.validate()
+        except MessageRejected as exc:
+            self.reports.add(UNSENDABLE, exc)
+            sp = out.setpoint
+            zero = ForceSetpoint.zero_failsafe(sp.time_s, sp.state_time_s, sp.seq)
+            out = dataclasses.replace(out, setpoint=zero, command=None, scaled=False)
         actuate = Actuate(out.setpoint, command=out.command)
         self.schedule.answered(actuate, due.wake)
         self.counters.ticks += 1

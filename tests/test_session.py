@@ -37,6 +37,7 @@ from service.events import (
 from service.options import ServiceOptions, VehicleTraits
 from service.schedule import LOCKSTEP_RESEND_AFTER
 from service.session import VEHICLE_RESTART_CONFIRM, VEHICLE_RESTART_STATES, GuidanceSession
+from service.tick import UNSENDABLE
 from service.upkeep import ARM_RETRY_PERIOD
 from tests import independent as ind
 from tests.conftest import PAPER
@@ -372,3 +373,18 @@ def test_a_vehicle_clock_that_jumps_ahead_is_resynced_within_a_second_without_a_
     jumped, steady = forces(ticks), forces(twin)
     assert jumped.shape == steady.shape
     assert np.abs(jumped - steady).max() < 0.01, "the jump moved the force [N, N m]"
+
+
+def test_a_force_no_vehicle_can_be_sent_goes_out_as_zero_said_once(config, caplog):
+    """A diverging loop's force past the wire's limit (or a NaN) is the session's to catch:
+    zero force with the same sequence number, reported once; the codec only encodes."""
+    drv = realtime(config)
+    far = state(0.01, x=5e5)  # 500 km off: the law asks for more than the wire takes
+    with caplog.at_level("WARNING", logger="guidance"):
+        drv.run([(0.0, VehicleHeartbeat(armed=True)), (0.01 - LEAD, StateReceived(far)),
+                 (0.02 - LEAD, StateReceived(state(0.02, x=5e5)))], until=0.025)  # fmt: skip
+    sps = [sp for _, sp, _ in drv.setpoints()]
+    assert sps and all(sp.failsafe and (sp.surge, sp.sway, sp.yaw) == (0.0, 0.0, 0.0) for sp in sps)
+    assert [sp.seq for sp in sps] == list(range(1, len(sps) + 1))
+    assert drv.session.errors[UNSENDABLE] == len(sps)
+    assert sum("not sendable" in r.getMessage() for r in caplog.records) == 1
