@@ -24,7 +24,6 @@ import itertools
 import json
 import os
 import select
-import signal
 import subprocess
 import sys
 import tempfile
@@ -35,8 +34,9 @@ from typing import Any
 import numpy as np
 from study_faults import cell_scenario  # bench/ is on sys.path when run as a script
 
+from plant_sim.processes import free_udp_port, start_ready, stop
 from plant_sim.relay import Impairments, RelayConfig
-from plant_sim.sitl import commands, free_udp_port, relay_command, start_ready
+from plant_sim.sitl import commands, relay_command
 from service.record.timeseries import Timeseries, tracking_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,18 +57,6 @@ def rss_bytes(pid: int) -> float | None:
     except OSError:
         return None
     return None
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is not None:
-        return
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        proc.send_signal(sig)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(STOP_GRACE)
-            return
-    proc.kill()
-    proc.wait()
 
 
 def _popen(
@@ -145,12 +133,12 @@ def soak(a: argparse.Namespace, out: Path) -> dict[str, Any]:
                 next_report += a.report
             time.sleep(0.2)
         wall = time.monotonic() - start
-        _stop(procs["service"])
+        stop(procs["service"])
         with contextlib.suppress(subprocess.TimeoutExpired):
             procs["vehicle"].wait(STOP_GRACE)
     finally:
         for proc in procs.values():
-            _stop(proc)
+            stop(proc)
         for fh in logs.values():
             fh.close()
         for fd in (done_r, done_w):

@@ -54,9 +54,10 @@ import numpy as np
 import yaml
 
 from plant_sim.delayed import DelayedRun, Link, run_delayed
+from plant_sim.processes import SitlError
 from plant_sim.relay import Impairments, RelayConfig
 from plant_sim.scenario import Scenario, load_scenario
-from plant_sim.sitl import SitlError, run_sitl
+from plant_sim.sitl import run_sitl
 from plant_sim.twin import ideal_twin
 from service.core.model import rotation
 from service.core.sample_rate import delayed_spectral_radius, spectral_radius

@@ -226,7 +226,8 @@ def main_sitl(
     """Run the two-process SITL and print its summary; ``telemetry`` is the zenoh endpoint the
     service listens on and the vehicle connects to (None: no telemetry); with ``signing_key``
     (a key file) both sign their MAVLink."""
-    from plant_sim.sitl import SitlError, run_sitl
+    from plant_sim.processes import SitlError
+    from plant_sim.sitl import run_sitl
 
     if signing_key is not None:
         try:

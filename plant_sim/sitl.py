@@ -13,39 +13,29 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import select
-import signal
-import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from plant_sim.outputs import write_outputs
+from plant_sim.processes import (
+    POLL,
+    STOP_GRACE,
+    SitlError,
+    ended,
+    free_udp_port,
+    start_ready,
+    stop,
+)
 from plant_sim.progress import ProgressBar
 from plant_sim.relay import RelayConfig
 from plant_sim.scenario import Scenario
 from plant_sim.simulate import tick_count
-from service.config.arguments import READY
 from service.record.timeseries import Timeseries
-
-POLL = 0.01  # [s] how often the vehicle's exit is checked
-STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL
-READY_TIMEOUT = 20.0  # [s] for a child to open its link (imports, config, bind)
-
-
-class SitlError(RuntimeError):
-    """A SITL process failed (the message says which and how)."""
-
-
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port that is free on ``host`` now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
 
 LOCKSTEP_DECIMATION = 25  # telemetry of every 25th tick in a lockstep SITL (4 Hz of sim time)
 
@@ -79,6 +69,9 @@ def share_one_cpu(pids: list[int]) -> None:
         pass  # not permitted here: run unpinned
 
 
+PROCESS_NAMES = {"vehicle": "vehicle", "service": "guidance service", "relay": "relay"}
+
+
 @dataclass
 class SitlRun:
     """Commands and processes of one SITL run."""
@@ -87,6 +80,10 @@ class SitlRun:
     service_cmd: list[str]
     processes: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     relay_cmd: list[str] | None = None
+
+    def names(self) -> tuple[str, ...]:
+        """Its processes, as their logs are named."""
+        return ("vehicle", "service") if self.relay_cmd is None else ("vehicle", "service", "relay")
 
 
 def commands(
@@ -124,64 +121,6 @@ def relay_command(
         sys.executable, "-m", "plant_sim", "relay", "--listen", f"127.0.0.1:{listen_port}",
         "--forward", f"127.0.0.1:{vehicle_port}", *config.cli_args(), "--stats", str(stats),
     ]  # fmt: skip
-
-
-def start_ready(
-    cmd: list[str],
-    log: Any,
-    env: dict[str, str],
-    what: str,
-    timeout: float = READY_TIMEOUT,
-    pass_fds: tuple[int, ...] = (),
-) -> subprocess.Popen[bytes]:
-    """Start ``cmd`` with ``--ready-fd`` on a pipe and wait until it writes ``ready`` (it is
-    listening), or raise `SitlError` if it exits or stays silent for ``timeout`` [s].
-    ``pass_fds``: further descriptors the child inherits."""
-    r, w = os.pipe()
-    try:
-        proc = subprocess.Popen(
-            [*cmd, "--ready-fd", str(w)], stdout=log, stderr=subprocess.STDOUT, env=env,
-            pass_fds=(w, *pass_fds),
-        )  # fmt: skip
-    finally:
-        os.close(w)
-    try:
-        deadline = time.perf_counter() + timeout
-        got = b""
-        while READY not in got:
-            left = deadline - time.perf_counter()
-            if left <= 0.0:
-                proc.kill()
-                raise SitlError(f"the {what} did not start within {timeout:g} s")
-            readable, _, _ = select.select([r], [], [], min(left, POLL))
-            if readable:
-                chunk = os.read(r, 64)
-                if not chunk:  # closed without a word: it exited
-                    proc.wait(timeout)
-                    raise SitlError(f"the {what} exited with status {proc.returncode}")
-                got += chunk
-    finally:
-        os.close(r)
-    return proc
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> int:
-    if proc.poll() is not None:
-        return proc.returncode
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        proc.send_signal(sig)
-        try:
-            return proc.wait(STOP_GRACE)
-        except subprocess.TimeoutExpired:
-            continue
-    proc.kill()
-    return proc.wait()
-
-
-def _ended(done: int) -> bool:
-    """The vehicle wrote ``done`` on its end-of-run pipe (or closed it: it exited)."""
-    readable, _, _ = select.select([done], [], [], 0.0)
-    return bool(readable)
 
 
 def _count_rows(path: Path, state: dict[str, Any]) -> int:
@@ -229,19 +168,43 @@ def run_sitl(
     if relay is not None:
         run.relay_cmd = relay_command(relay, service_port, port, relay_stats)
     ticks = tick_count(scenario.duration, scenario.guidance.period)
-    limit = (
-        timeout
-        if timeout is not None
-        else (scenario.duration + 60.0 if realtime else 60.0 + ticks * 2e-3)
-    )
+    if timeout is None:
+        timeout = scenario.duration + 60.0 if realtime else 60.0 + ticks * 2e-3
     bar = ProgressBar(ticks, f"sitl {scenario.name}" + (" (real time)" if realtime else ""))
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     start = time.perf_counter()
-    names = ("vehicle", "service") if relay is None else ("vehicle", "service", "relay")
-    logs = {name: open(out_dir / f"{name}.log", "wb") for name in names}  # noqa: SIM115
-    done_r = -1  # the vehicle's end-of-run pipe (--done-fd), read end
+    logs = {name: open(out_dir / f"{name}.log", "wb") for name in run.names()}  # noqa: SIM115
     try:
-        if run.relay_cmd is not None:  # first: the vehicle's clock starts when it does
+        with _started(run, logs, realtime) as done:
+            _supervise(run, done, out_dir, (start, timeout), bar)
+    finally:
+        bar.close()
+        for fh in logs.values():
+            fh.close()
+    extra = {
+        "mode": "sitl-realtime" if realtime else "sitl-lockstep",
+        "wall_time_s": time.perf_counter() - start,
+        "mavlink": f"udp 127.0.0.1:{port}",
+    }
+    if relay is not None:
+        extra["mavlink"] = f"udp 127.0.0.1:{service_port} -> relay -> 127.0.0.1:{port}"
+        with contextlib.suppress(OSError, ValueError):
+            extra["relay"] = json.loads(relay_stats.read_text())
+    ts = Timeseries.read_csv(out_dir / "timeseries.csv")
+    s, notes = write_outputs(ts, out_dir, scenario, extra, write_csv=False)
+    notes.insert(0, f"logs: {out_dir / 'vehicle.log'}, {out_dir / 'service.log'}, "
+                    f"tlog: {out_dir / 'vehicle.tlog'}")  # fmt: skip
+    return s, notes
+
+
+@contextlib.contextmanager
+def _started(run: SitlRun, logs: dict[str, Any], realtime: bool) -> Iterator[int]:
+    """The run's processes, started in order (the relay first: the vehicle's clock starts
+    when it does; the vehicle once it listens), and the read end of the vehicle's end-of-run
+    pipe; all stopped and reaped on the way out."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    done_r = -1
+    try:
+        if run.relay_cmd is not None:
             run.processes["relay"] = start_ready(run.relay_cmd, logs["relay"], env, "relay")
         done_r, done_w = os.pipe()
         try:
@@ -254,60 +217,42 @@ def run_sitl(
         run.processes["service"] = subprocess.Popen(
             run.service_cmd, stdout=logs["service"], stderr=subprocess.STDOUT, env=env
         )
-        vehicle, service = run.processes["vehicle"], run.processes["service"]
         if not realtime:
             share_one_cpu([p.pid for p in run.processes.values()])
-        rows: dict[str, Any] = {}
-        last_count = 0.0
-        while vehicle.poll() is None and not _ended(done_r):
-            if time.perf_counter() - start > limit:
-                raise SitlError(f"the run did not finish within {limit:.0f} s")
-            if service.poll() is not None:
-                raise SitlError(
-                    f"the guidance service exited early with status {service.returncode} "
-                    f"(see {out_dir / 'service.log'})"
-                )
-            if "relay" in run.processes and run.processes["relay"].poll() is not None:
-                raise SitlError(
-                    f"the relay exited early with status {run.processes['relay'].returncode} "
-                    f"(see {out_dir / 'relay.log'})"
-                )
-            if time.perf_counter() - last_count > 0.1:
-                bar.update(_count_rows(out_dir / "timeseries.csv", rows))
-                last_count = time.perf_counter()
-            time.sleep(POLL)  # short: the service is stopped soon after the vehicle ends
-        # Stop the service as soon as the run has ended, not after the vehicle's interpreter
-        # has torn down (which leaves the service without state long enough to fail safe).
-        _stop(service)
-        try:
-            vehicle.wait(STOP_GRACE)
-        except subprocess.TimeoutExpired:
-            _stop(vehicle)
-        if vehicle.returncode != 0:
-            raise SitlError(
-                f"the vehicle exited with status {vehicle.returncode} "
-                f"(see {out_dir / 'vehicle.log'})"
-            )
+        yield done_r
     finally:
-        bar.close()
         for proc in run.processes.values():
-            _stop(proc)
-        for fh in logs.values():
-            fh.close()
+            stop(proc)
         if done_r >= 0:
             os.close(done_r)
-    wall = time.perf_counter() - start
-    ts = Timeseries.read_csv(out_dir / "timeseries.csv")
-    extra = {
-        "mode": "sitl-realtime" if realtime else "sitl-lockstep",
-        "wall_time_s": wall,
-        "mavlink": f"udp 127.0.0.1:{port}",
-    }
-    if relay is not None:
-        extra["mavlink"] = f"udp 127.0.0.1:{service_port} -> relay -> 127.0.0.1:{port}"
-        with contextlib.suppress(OSError, ValueError):
-            extra["relay"] = json.loads(relay_stats.read_text())
-    s, notes = write_outputs(ts, out_dir, scenario, extra, write_csv=False)
-    notes.insert(0, f"logs: {out_dir / 'vehicle.log'}, {out_dir / 'service.log'}, "
-                    f"tlog: {out_dir / 'vehicle.tlog'}")  # fmt: skip
-    return s, notes
+
+
+def _supervise(
+    run: SitlRun, done: int, out_dir: Path, limit: tuple[float, float], bar: ProgressBar
+) -> None:
+    """Watch the run until the vehicle says it is done; then stop the service at once (not
+    after the vehicle's interpreter has torn down, which leaves the service without state long
+    enough to fail safe) and check the vehicle's exit. ``limit``: the run's start [s,
+    perf_counter] and how long it may take [s]."""
+    vehicle, service = run.processes["vehicle"], run.processes["service"]
+    rows: dict[str, Any] = {}
+    last_count = 0.0
+    while vehicle.poll() is None and not ended(done):
+        if time.perf_counter() - limit[0] > limit[1]:
+            raise SitlError(f"the run did not finish within {limit[1]:.0f} s")
+        for name, proc in run.processes.items():
+            if name != "vehicle" and proc.poll() is not None:
+                raise SitlError(f"the {PROCESS_NAMES[name]} exited early with status "
+                                f"{proc.returncode} (see {out_dir / f'{name}.log'})")  # fmt: skip
+        if time.perf_counter() - last_count > 0.1:
+            bar.update(_count_rows(out_dir / "timeseries.csv", rows))
+            last_count = time.perf_counter()
+        time.sleep(POLL)  # short: the service is stopped soon after the vehicle ends
+    stop(service)
+    try:
+        vehicle.wait(STOP_GRACE)
+    except subprocess.TimeoutExpired:
+        stop(vehicle)
+    if vehicle.returncode != 0:
+        raise SitlError(f"the vehicle exited with status {vehicle.returncode} (see "
+                        f"{out_dir / 'vehicle.log'})")  # fmt: skip

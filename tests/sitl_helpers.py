@@ -7,6 +7,7 @@ import json
 import logging
 import os
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -17,8 +18,9 @@ from typing import Any
 import numpy as np
 import yaml
 
+from plant_sim import processes
+from plant_sim.processes import start_ready
 from plant_sim.scenario import load_scenario
-from plant_sim.sitl import start_ready
 from protocol.mavlink import open_link
 from service.core.model import rotation
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
@@ -161,14 +163,7 @@ def start_when_ready(args: list[str], log: Path, what: str) -> subprocess.Popen[
 
 def stop(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> int:
     """SIGTERM then SIGKILL; return the exit status."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
+    return processes.stop(proc, signal.SIGTERM, timeout)
 
 
 class Peer:

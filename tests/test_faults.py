@@ -25,6 +25,7 @@ from pymavlink import mavutil
 
 from plant_sim.__main__ import _parser
 from plant_sim.__main__ import main as plant_sim_main
+from plant_sim.processes import free_udp_port
 from plant_sim.relay import (
     DirectionCounts,
     Impairments,
@@ -34,7 +35,7 @@ from plant_sim.relay import (
     config_from_args,
 )
 from plant_sim.scenario import load_scenario
-from plant_sim.sitl import free_udp_port, run_sitl
+from plant_sim.sitl import run_sitl
 from plant_sim.twin import ideal_twin
 from protocol.mavlink import dialect, open_link
 from service.record.timeseries import Timeseries, tracking_errors

@@ -53,10 +53,12 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
 
+from plant_sim import processes
+from plant_sim.processes import free_udp_port
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.serve import AUTOPILOT_COMPONENT, LOCKSTEP_RESEND, ServeSettings, VehicleServer
 from plant_sim.simulate import simulate
-from plant_sim.sitl import free_udp_port, share_one_cpu
+from plant_sim.sitl import share_one_cpu
 from protocol import mapping
 from protocol.mavlink import bound_address, dialect, new_mav, open_link, peer_binding
 from protocol.peer import DropReason, PeerRule
@@ -1032,14 +1034,7 @@ def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
 
 
 def _stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGINT) -> int:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
+    return processes.stop(proc, sig, 10.0)
 
 
 DURATION = 100.0  # [s] simulated: 10^4 lockstep ticks, 3-30 s of wall time

@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 
+from plant_sim.processes import free_udp_port
 from plant_sim.simulate import simulate
-from plant_sim.sitl import free_udp_port
 from protocol import mapping
 from protocol.types import ForceSetpoint, GuidanceMode, GuidanceStatus, GuidanceStatusFlags
 from service.record.timeseries import Timeseries

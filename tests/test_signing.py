@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 
 from plant_sim.__main__ import main as plant_main
-from plant_sim.sitl import free_udp_port
+from plant_sim.processes import free_udp_port
 from protocol import mapping
 from protocol.mavlink import bound_address, dialect, new_mav, open_link
 from protocol.signing import (

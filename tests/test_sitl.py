@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from plant_sim.sitl import free_udp_port
+from plant_sim.processes import free_udp_port
 from service.record.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import near_reference, scenario_file

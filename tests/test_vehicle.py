@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from plant_sim.sitl import free_udp_port
+from plant_sim.processes import free_udp_port
 from protocol import mapping
 from protocol.mavlink import dialect
 from protocol.types import ForceSetpoint, GuidanceContext

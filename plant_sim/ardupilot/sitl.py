@@ -41,11 +41,12 @@ from typing import Any
 
 import numpy as np
 
+from plant_sim import processes
 from plant_sim.ardupilot.gate import pack_tick
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.outputs import write_outputs
+from plant_sim.processes import SitlError, start_ready
 from plant_sim.scenario import Scenario
-from plant_sim.sitl import SitlError, start_ready
 from protocol.mavlink import LinkError
 from protocol.types import wrap_angle
 from service.config.guidance import load_guidance
@@ -161,20 +162,6 @@ class Recorder:
             self.stop.set()
 
 
-def _stop(proc: subprocess.Popen[bytes], first: int = signal.SIGINT) -> None:
-    if proc.poll() is not None:
-        return
-    for sig in (first, signal.SIGTERM):
-        proc.send_signal(sig)
-        try:
-            proc.wait(STOP_GRACE)
-            return
-        except subprocess.TimeoutExpired:
-            continue
-    proc.kill()
-    proc.wait()
-
-
 def run_ardupilot_sitl(
     scenario: Scenario,
     out_dir: Path,
@@ -284,7 +271,8 @@ def run_ardupilot_sitl(
     finally:
         for name in ("ardurover", "physics"):
             if name in procs:
-                _stop(procs[name], signal.SIGTERM if name == "ardurover" else signal.SIGINT)
+                first = signal.SIGTERM if name == "ardurover" else signal.SIGINT
+                processes.stop(procs[name], first, STOP_GRACE)
         for fh in logs.values():
             fh.close()
         for fd in (tick_r, tick_w):
