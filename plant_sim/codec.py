@@ -38,79 +38,86 @@ class SitlVehicleLink:
         self.reports = reports
         # Frames rejected by signing so far (for SYS_STATUS); set by the loop that owns the link.
         self.signature_rejections: Callable[[], int] = lambda: 0
+        self._decoders: dict[str, Callable[[Any], vs.Event | None]] = {
+            "GUIDANCE_FORCE_SETPOINT": self._setpoint,
+            "HEARTBEAT": lambda msg: vs.PeerHeartbeat(msg.get_srcSystem()),
+            "COMMAND_LONG": self._command,
+            "TIMESYNC": lambda msg: vs.TimesyncRequest(msg.ts1) if msg.tc1 == 0 else None,
+        }
+        self._encoders: dict[type, Callable[[Any], Sequence[Any]]] = {
+            vs.SendState: lambda out: (mapping.encode_odometry(self.mav, out.state),),
+            vs.SendGcs: self._gcs,
+            vs.SendHeartbeat: self._heartbeat,
+            vs.SendAck: lambda out: (
+                self.mav.command_ack_encode(out.command, out.result, 0, 0, *out.reply_to),
+            ),
+            vs.SendTimesync: lambda out: (self.mav.timesync_encode(out.tc1, out.ts1),),
+            vs.SendText: lambda out: (
+                self.mav.statustext_encode(out.severity, out.text.encode("ascii", "replace")),
+            ),
+        }
 
     def decode(self, msg: Any) -> vs.Event | None:
         """The session's event for one received message (None: nothing for it)."""
         kind = msg.get_type()
-        if kind == "GUIDANCE_FORCE_SETPOINT":
-            if msg.get_srcSystem() != self.sysid:
-                # Guidance runs on board, as a component of this system (without signing a
-                # forger cannot be told apart, but another system is refused outright).
-                return vs.Rejected(
-                    "setpoint rejected: source",
-                    f"from system {msg.get_srcSystem()}, expected this vehicle's own system "
-                    f"{self.sysid}",
-                    setpoint=True,
-                )
-            try:
-                sp = mapping.decode_force_setpoint(
-                    msg, own_system=self.sysid, own_component=AUTOPILOT_COMPONENT
-                )
-            except MessageRejected as exc:
-                return vs.Rejected(f"setpoint rejected: {exc.field}", str(exc), setpoint=True)
-            return vs.SetpointReceived(sp)
-        if kind == "HEARTBEAT":
-            return vs.PeerHeartbeat(msg.get_srcSystem())
-        if kind == "COMMAND_LONG":
-            if msg.target_system != self.sysid or msg.target_component not in (
-                0,
-                AUTOPILOT_COMPONENT,
-            ):
-                return None
-            reply_to = (msg.get_srcSystem(), msg.get_srcComponent())
-            return vs.CommandReceived(msg.command, msg.param1, msg.param2, reply_to)
-        if kind == "TIMESYNC":
-            return vs.TimesyncRequest(msg.ts1) if msg.tc1 == 0 else None
         if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # corrupt, or not our dialect
-            rejected = rejection_of(msg)
-            if rejected is None:
-                return vs.Rejected("message rejected", kind)
-            sysid, compid = rejected.source
+            return self._rejected(msg, kind)
+        decoder = self._decoders.get(kind)
+        return None if decoder is None else decoder(msg)
+
+    def _setpoint(self, msg: Any) -> vs.Event:
+        if msg.get_srcSystem() != self.sysid:
+            # Guidance runs on board, as a component of this system (without signing a forger
+            # cannot be told apart, but another system is refused outright).
             return vs.Rejected(
-                f"signing rejected {rejected.kind.value}",
-                rejected.detail,
-                announce=f"signing rejected {rejected.kind.value} from {sysid}/{compid}",
+                "setpoint rejected: source",
+                f"from system {msg.get_srcSystem()}, expected this vehicle's own system "
+                f"{self.sysid}",
+                setpoint=True,
             )
-        return None
+        try:
+            sp = mapping.decode_force_setpoint(
+                msg, own_system=self.sysid, own_component=AUTOPILOT_COMPONENT
+            )
+        except MessageRejected as exc:
+            return vs.Rejected(f"setpoint rejected: {exc.field}", str(exc), setpoint=True)
+        return vs.SetpointReceived(sp)
+
+    def _command(self, msg: Any) -> vs.Event | None:
+        if msg.target_system != self.sysid or msg.target_component not in (0, AUTOPILOT_COMPONENT):
+            return None
+        reply_to = (msg.get_srcSystem(), msg.get_srcComponent())
+        return vs.CommandReceived(msg.command, msg.param1, msg.param2, reply_to)
+
+    def _rejected(self, msg: Any, kind: str) -> vs.Event:
+        rejected = rejection_of(msg)
+        if rejected is None:
+            return vs.Rejected("message rejected", kind)
+        sysid, compid = rejected.source
+        return vs.Rejected(
+            f"signing rejected {rejected.kind.value}",
+            rejected.detail,
+            announce=f"signing rejected {rejected.kind.value} from {sysid}/{compid}",
+        )
 
     def encode(self, out: vs.Output) -> Sequence[Any]:
         """The messages for one of the session's outputs."""
-        mav = self.mav
         try:
-            if isinstance(out, vs.SendState):
-                return (mapping.encode_odometry(mav, out.state),)
-            if isinstance(out, vs.SendGcs):
-                return self._gcs(out)
+            return self._encoders[type(out)](out)
         except MessageRejected as exc:  # e.g. a diverging loop: keep running, the peer fails safe
             self.reports.add(f"state not sent ({exc.field})", exc)
             return ()
-        if isinstance(out, vs.SendHeartbeat):
-            base = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
-            if out.armed:
-                base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
-            status = dialect.MAV_STATE_ACTIVE if out.armed else dialect.MAV_STATE_STANDBY
-            return (
-                mav.heartbeat_encode(
-                    dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, base, 0, status
-                ),
-            )
-        if isinstance(out, vs.SendAck):
-            return (mav.command_ack_encode(out.command, out.result, 0, 0, *out.reply_to),)
-        if isinstance(out, vs.SendTimesync):
-            return (mav.timesync_encode(out.tc1, out.ts1),)
-        if isinstance(out, vs.SendText):
-            return (mav.statustext_encode(out.severity, out.text.encode("ascii", "replace")),)
-        raise TypeError(f"no encoding for {type(out).__name__}")
+
+    def _heartbeat(self, out: vs.SendHeartbeat) -> Sequence[Any]:
+        base = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
+        if out.armed:
+            base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
+        status = dialect.MAV_STATE_ACTIVE if out.armed else dialect.MAV_STATE_STANDBY
+        return (
+            self.mav.heartbeat_encode(
+                dialect.MAV_TYPE_SURFACE_BOAT, dialect.MAV_AUTOPILOT_GENERIC, base, 0, status
+            ),
+        )
 
     def _gcs(self, out: vs.SendGcs) -> Sequence[Any]:
         mav, st = self.mav, out.state

@@ -10,7 +10,7 @@ Two clocks:
 
 * real time: simulated time is ``now - start``; the plant is integrated up to the arrival of
   each setpoint, so a setpoint acts from the moment it arrives; the state goes out every
-  ``state_period`` (MAV_CMD_SET_MESSAGE_INTERVAL may change it);
+  ``state_period`` (MavCmd.SET_MESSAGE_INTERVAL may change it);
 * lockstep: simulated time advances one control period per setpoint computed from the current
   state, so a run goes as fast as the loop turns and is deterministic; the current state is
   sent again every `LOCKSTEP_RESEND` of wall time while no such setpoint comes.
@@ -21,10 +21,13 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
+from protocol.constants import NS_PER_S, MavCmd, MavResult, MsgId, Severity
 from protocol.mapping import usec_from_seconds
 from protocol.types import ForceSetpoint, VesselState
 from service.reporting import Reports, milestone
@@ -32,14 +35,10 @@ from service.upkeep import HEARTBEAT_PERIOD
 
 LOCKSTEP_RESEND = 0.05  # [s] wall time before the current state is sent again
 ROUND_TRIP_WINDOW = 2**17  # round trips kept for the figures (about 22 min at 100 Hz)
-MAX_STATE_RATE = 1000.0  # [Hz] fastest state stream a MAV_CMD_SET_MESSAGE_INTERVAL may ask
+MAX_STATE_RATE = 1000.0  # [Hz] fastest state stream a MavCmd.SET_MESSAGE_INTERVAL may ask
 SENT_AT_KEPT = 256  # [-] state send times remembered for the round-trip figures
 STATUSTEXT_LENGTH = 50  # [chars]
 
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = 0, 2, 3
-SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 4, 5, 6
 
 log = logging.getLogger("plant_sim")
 
@@ -188,6 +187,13 @@ class VehicleSession:
         self._next_gcs = 0.0  # simulated [s] (real time)
         self.first_setpoint_wall = math.nan  # wall [s]
         self.loop_wall = 0.0  # [s] wall from the first setpoint to the latest
+        self._handlers: dict[type, Callable[[Any, float, float], None]] = {
+            SetpointReceived: self._on_setpoint,
+            PeerHeartbeat: self._on_peer,
+            CommandReceived: self._command,
+            TimesyncRequest: self._on_timesync,
+            Rejected: self._on_rejected,
+        }
 
     # Public API -----------------------------------------------------------------------------
 
@@ -206,27 +212,27 @@ class VehicleSession:
         t = self.sim_time(now)
         if not self.lockstep:
             self.vessel.advance(t)  # the plant reaches the message's arrival first
-        if isinstance(event, SetpointReceived):
-            self._on_setpoint(event.setpoint, t, now)
-        elif isinstance(event, PeerHeartbeat):
-            if event.system not in self._peers:
-                # A new peer: answer at once rather than at the next 1 Hz beat (a udpin link
-                # can send only after it has heard from someone).
-                self._peers.add(event.system)
-                self._outbox.append(SendHeartbeat(self.vessel.armed))
-        elif isinstance(event, CommandReceived):
-            self._command(event)
-        elif isinstance(event, TimesyncRequest):
-            # This vehicle's clock is the one its states are stamped with (simulated time).
-            self._outbox.append(SendTimesync(max(1, round(t * 1e9)), event.ts1))
-        elif isinstance(event, Rejected):
-            counters = self.vessel.counters
-            if event.setpoint:
-                counters.setpoints_rejected += 1
-            else:
-                counters.messages_rejected += 1
-            if self.reports.add(event.kind, event.detail) and event.announce:
-                self._outbox.append(SendText(SEVERITY_WARNING, event.announce))
+        self._handlers[type(event)](event, t, now)
+
+    def _on_peer(self, event: PeerHeartbeat, t: float, now: float) -> None:
+        if event.system not in self._peers:
+            # A new peer: answer at once rather than at the next 1 Hz beat (a udpin link can
+            # send only after it has heard from someone).
+            self._peers.add(event.system)
+            self._outbox.append(SendHeartbeat(self.vessel.armed))
+
+    def _on_timesync(self, event: TimesyncRequest, t: float, now: float) -> None:
+        # This vehicle's clock is the one its states are stamped with (simulated time).
+        self._outbox.append(SendTimesync(max(1, round(t * NS_PER_S)), event.ts1))
+
+    def _on_rejected(self, event: Rejected, t: float, now: float) -> None:
+        counters = self.vessel.counters
+        if event.setpoint:
+            counters.setpoints_rejected += 1
+        else:
+            counters.messages_rejected += 1
+        if self.reports.add(event.kind, event.detail) and event.announce:
+            self._outbox.append(SendText(Severity.WARNING, event.announce))
 
     def poll(self, now: float) -> list[Output]:
         """Run what is due at ``now`` [s, wall]; return what to send, in order."""
@@ -256,7 +262,8 @@ class VehicleSession:
 
     # Setpoints ------------------------------------------------------------------------------
 
-    def _on_setpoint(self, sp: ForceSetpoint, t: float, now: float) -> None:
+    def _on_setpoint(self, event: SetpointReceived, t: float, now: float) -> None:
+        sp = event.setpoint
         vessel = self.vessel
         usec = usec_from_seconds(sp.state_time_s)
         sent = self._sent_at.pop(usec, None)
@@ -333,34 +340,34 @@ class VehicleSession:
             level = logging.WARNING if timeout else logging.INFO
             log.log(level, "t=%.2f s: %s", self.vessel.t, text, extra=milestone(name))
             self._outbox.append(
-                SendText(SEVERITY_WARNING if timeout else SEVERITY_INFO, text[:STATUSTEXT_LENGTH])
+                SendText(Severity.WARNING if timeout else Severity.INFO, text[:STATUSTEXT_LENGTH])
             )
 
-    def _command(self, cmd: CommandReceived) -> None:
-        result = MAV_RESULT_UNSUPPORTED
-        if cmd.command == MAV_CMD_COMPONENT_ARM_DISARM:
+    def _command(self, cmd: CommandReceived, t: float, now: float) -> None:
+        result = MavResult.UNSUPPORTED
+        if cmd.command == MavCmd.COMPONENT_ARM_DISARM:
             if cmd.param1 in (0.0, 1.0):
                 self.vessel.set_armed(cmd.param1 == 1.0)
-                result = MAV_RESULT_ACCEPTED
+                result = MavResult.ACCEPTED
             else:
-                result = MAV_RESULT_DENIED
-        elif cmd.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+                result = MavResult.DENIED
+        elif cmd.command == MavCmd.SET_MESSAGE_INTERVAL:
             result = self._set_message_interval(cmd.param1, cmd.param2)
         self._outbox.append(SendAck(cmd.command, result, cmd.reply_to))
         self._outbox.append(SendHeartbeat(self.vessel.armed))
 
-    def _set_message_interval(self, message_id: float, interval_us: float) -> int:
-        """MAV_CMD_SET_MESSAGE_INTERVAL for ODOMETRY (331), the stream the service paces:
+    def _set_message_interval(self, message_id: float, interval_us: float) -> MavResult:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ODOMETRY, the stream the service paces:
         ``interval_us`` > 0 sets it (at most `MAX_STATE_RATE`), 0 restores the scenario's rate,
         -1 (off) is denied (the vehicle's state is not optional). In lockstep the state goes
         out once per step whatever the interval."""
-        if message_id != 331:
-            return MAV_RESULT_UNSUPPORTED
+        if message_id != MsgId.ODOMETRY:
+            return MavResult.UNSUPPORTED
         if interval_us == 0.0:
             self.state_period = 1.0 / self.scenario.state_rate
         elif math.isfinite(interval_us) and interval_us >= 1e6 / MAX_STATE_RATE:
             self.state_period = interval_us * 1e-6
         else:
-            return MAV_RESULT_DENIED
+            return MavResult.DENIED
         log.info("ODOMETRY every %g ms, as the service asked", self.state_period * 1e3)
-        return MAV_RESULT_ACCEPTED
+        return MavResult.ACCEPTED

@@ -20,10 +20,15 @@ autopilot would:
 at every event that changes the applied force (a timeout expiring) and at every control tick
 ``t_k = k T`` of the scenario, where it emits one record row: the same rows as the in-process
 simulator, so the SITL writes the same ``timeseries.csv``.
+
+The autopilot's rules are a phase table (`VehiclePhase`, `TRANSITIONS`): disarmed, armed
+(holding the latest setpoint), and timed out (armed, the setpoint held too old); the vessel's
+events for the log and STATUSTEXT are the effects of its rows.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -37,6 +42,50 @@ from service.record.timeseries import NAN3, row
 
 ZERO: Vec3 = (0.0, 0.0, 0.0)
 RowSink = Callable[[Sequence[float]], None]
+
+
+class VehiclePhase(enum.Enum):
+    """The SITL autopilot's mode."""
+
+    DISARMED = "disarmed"  # no force
+    ARMED = "armed"  # the latest setpoint held (zero for a failsafe one)
+    TIMED_OUT = "timed out"  # armed, the setpoint held older than the timeout: zero force
+
+
+class VehicleTrigger(enum.Enum):
+    """What moves the autopilot from one mode to another."""
+
+    ARM = "MAV_CMD_COMPONENT_ARM_DISARM 1"
+    DISARM = "MAV_CMD_COMPONENT_ARM_DISARM 0"
+    SETPOINT = "an accepted setpoint"
+    TIMEOUT = "the setpoint held is older than setpoint_timeout"
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleTransition:
+    """One row: in ``source``, ``trigger`` leads to ``target``; ``event`` (milestone name,
+    text) is what the vehicle says of it, None: nothing."""
+
+    source: VehiclePhase
+    trigger: VehicleTrigger
+    target: VehiclePhase
+    event: tuple[str, str] | None
+
+
+_V, _VT = VehiclePhase, VehicleTrigger
+
+TRANSITIONS: dict[tuple[VehiclePhase, VehicleTrigger], VehicleTransition] = {
+    (t.source, t.trigger): t
+    for t in (
+        VehicleTransition(_V.DISARMED, _VT.ARM, _V.ARMED, ("armed", "armed")),
+        VehicleTransition(_V.ARMED, _VT.DISARM, _V.DISARMED, ("disarmed", "disarmed")),
+        VehicleTransition(_V.ARMED, _VT.TIMEOUT, _V.TIMED_OUT, ("setpoint_timeout", "")),
+        VehicleTransition(
+            _V.TIMED_OUT, _VT.SETPOINT, _V.ARMED, ("setpoints_resumed", "setpoints resumed")
+        ),
+        VehicleTransition(_V.TIMED_OUT, _VT.DISARM, _V.DISARMED, ("disarmed", "disarmed")),
+    )
+}
 
 
 @dataclass
@@ -81,27 +130,42 @@ class SimulatedVessel:
         self._rows: list[tuple[float, ...]] = []  # recorded, not yet handed to the sink
         self.t = 0.0  # simulated time [s]
         self.x: tuple[float, ...] = (*scenario.eta0, *scenario.nu0)
-        self.armed = False
+        self.phase = VehiclePhase.DISARMED
         self.counters = VehicleCounters()
         self._tau_cmd: Vec3 = ZERO
         self._failsafe_cmd = True
         self._sp_time = -math.inf  # simulated time the held setpoint was accepted [s]
         self._last_seq = -1
         self._last_state_time = -math.inf  # state_time_s of the last accepted setpoint [s]
-        self._timed_out = False
         self._context: GuidanceContext | None = None
         self._next_row = 0  # index k of the next control tick to record
         self._released = False  # guidance has taken over: from then on the plant moves
 
     # Commands ---------------------------------------------------------------------------
 
+    @property
+    def armed(self) -> bool:
+        """Armed (holding a setpoint, or timed out)."""
+        return self.phase is not VehiclePhase.DISARMED
+
     def set_armed(self, armed: bool) -> None:
         """Arm or disarm (MAV_CMD_COMPONENT_ARM_DISARM)."""
-        if armed != self.armed:
-            self.counters.arm_changes += 1
-            state = "armed" if armed else "disarmed"
-            self.counters.events.append((state, state))
-        self.armed = armed
+        was = self.armed
+        self._fire(VehicleTrigger.ARM if armed else VehicleTrigger.DISARM)
+        self.counters.arm_changes += self.armed != was
+
+    def _fire(self, trigger: VehicleTrigger) -> None:
+        """Move by the table's row for (phase, trigger), saying its event; none: stay."""
+        transition = TRANSITIONS.get((self.phase, trigger))
+        if transition is None:
+            return
+        self.phase = transition.target
+        if transition.event is not None:
+            name, text = transition.event
+            if trigger is VehicleTrigger.TIMEOUT:
+                self.counters.timeouts += 1
+                text = f"setpoint timeout: no setpoint for {self.timeout:g} s, applying zero force"
+            self.counters.events.append((name, text))
 
     def on_setpoint(self, sp: ForceSetpoint, now: float) -> bool:
         """Accept a decoded setpoint at simulated time ``now``; False if rejected as stale."""
@@ -118,9 +182,7 @@ class SimulatedVessel:
         self._released = self._released or (self.armed and not sp.failsafe)
         if sp.context is not None:
             self._context = sp.context
-        if self._timed_out:
-            self._timed_out = False
-            self.counters.events.append(("setpoints_resumed", "setpoints resumed"))
+        self._fire(VehicleTrigger.SETPOINT)
         self.counters.setpoints_accepted += 1
         return True
 
@@ -128,7 +190,9 @@ class SimulatedVessel:
 
     def applied_force(self, now: float) -> Vec3:
         """The force the actuators produce at simulated time ``now``."""
-        if not self.armed or self._failsafe_cmd or now - self._sp_time > self.timeout:
+        if self.phase is not VehiclePhase.ARMED or self._failsafe_cmd:
+            return ZERO
+        if now - self._sp_time > self.timeout:
             return ZERO
         return self._tau_cmd
 
@@ -165,20 +229,8 @@ class SimulatedVessel:
             self._next_row += 1
 
     def _check_timeout(self, now: float) -> None:
-        if (
-            self.armed
-            and not self._timed_out
-            and self._sp_time > -math.inf
-            and now - self._sp_time > self.timeout
-        ):
-            self._timed_out = True
-            self.counters.timeouts += 1
-            self.counters.events.append(
-                (
-                    "setpoint_timeout",
-                    f"setpoint timeout: no setpoint for {self.timeout:g} s, applying zero force",
-                )
-            )
+        if self._sp_time > -math.inf and now - self._sp_time > self.timeout:
+            self._fire(VehicleTrigger.TIMEOUT)
 
     def _record(self, t: float) -> None:
         if self.row_sink is None:

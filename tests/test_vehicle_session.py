@@ -7,9 +7,6 @@ import pytest
 from plant_sim.scenario import Scenario
 from plant_sim.session import (
     LOCKSTEP_RESEND,
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_RESULT_ACCEPTED,
-    MAV_RESULT_DENIED,
     CommandReceived,
     Output,
     PeerHeartbeat,
@@ -22,6 +19,7 @@ from plant_sim.session import (
     VehicleSession,
 )
 from plant_sim.vehicle import SimulatedVessel
+from protocol.constants import MavCmd, MavResult
 from protocol.types import ForceSetpoint
 
 GUIDANCE = (1, 191)
@@ -38,16 +36,16 @@ def states(outs: list[Output]) -> list[float]:
 
 
 def arm(s: VehicleSession, now: float) -> list[Output]:
-    s.receive(CommandReceived(MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, GUIDANCE), now)
+    s.receive(CommandReceived(MavCmd.COMPONENT_ARM_DISARM, 1.0, 0.0, GUIDANCE), now)
     return s.poll(now)
 
 
 def test_arming_is_acknowledged_and_a_bad_parameter_denied(paper):
     s = session(paper, lockstep=True)
-    s.receive(CommandReceived(MAV_CMD_COMPONENT_ARM_DISARM, 0.5, 0.0, GUIDANCE), 0.0)
+    s.receive(CommandReceived(MavCmd.COMPONENT_ARM_DISARM, 0.5, 0.0, GUIDANCE), 0.0)
     outs = arm(s, 0.01)
     acks = [(o.result, o.reply_to) for o in s.poll(0.0) + outs if isinstance(o, SendAck)]
-    assert acks == [(MAV_RESULT_DENIED, GUIDANCE), (MAV_RESULT_ACCEPTED, GUIDANCE)]
+    assert acks == [(MavResult.DENIED, GUIDANCE), (MavResult.ACCEPTED, GUIDANCE)]
     assert s.vessel.armed
     assert any(isinstance(o, SendHeartbeat) and o.armed for o in outs)
 
