@@ -77,7 +77,9 @@ def codec_per_tick(rounds: int = 3000) -> dict[str, float]:
     """Median cost [us] of each step one lockstep tick puts its two messages through."""
     vehicle, service = new_mav(1, 1), new_mav(1, GUIDANCE_COMPONENT)
     state = VesselState(12.34, 1.0, 2.0, 0.5, 0.1, 0.02, 0.01)
-    setpoint = ForceSetpoint(12.34, 12.34, 7, 1.0, 2.0, 0.5, False)
+    setpoint = ForceSetpoint(
+        time_s=12.34, state_time_s=12.34, seq=7, surge=1.0, sway=2.0, yaw=0.5, failsafe=False
+    )
     odometry = mapping.encode_odometry(vehicle, state)
     odometry_bytes = odometry.pack(vehicle)
     command = mapping.encode_force_setpoint(service, setpoint, target_system=1, target_component=1)

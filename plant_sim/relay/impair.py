@@ -17,6 +17,7 @@ import heapq
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,6 +32,14 @@ Log = Callable[[str], None]
 
 
 @dataclass
+class _Held(NamedTuple):
+    """A datagram held back to be reordered."""
+
+    data: bytes
+    copies: int  # 2: it was duplicated
+    release_at: float  # [s] when it goes out alone if nothing comes after it
+
+
 class DirectionCounts:
     """What one direction did with its datagrams.
 
@@ -88,7 +97,7 @@ class Impairer:
         self._heap: list[tuple[float, int, int, bytes]] = []
         self._order = 0
         # Per direction, a datagram held back for reordering: (datagram, copies, expiry [s]).
-        self._held: list[tuple[bytes, int, float] | None] = [None, None]
+        self._held: list[_Held | None] = [None, None]  # per direction, held for reordering
         self._origin: float | None = None  # relay clock origin [s, caller's clock]
         self._outage_open: Outage | None = None
 
@@ -127,12 +136,12 @@ class Impairer:
             counts.duplicated += 1
         held = self._held[direction]
         if held is None and u[5] < imp.reorder:
-            self._held[direction] = (data, copies, now + REORDER_HOLD)
+            self._held[direction] = _Held(data=data, copies=copies, release_at=now + REORDER_HOLD)
             return
         self._schedule(direction, data, copies, due)
         if held is not None:  # the held one goes right after this later datagram
             self._held[direction] = None
-            self._schedule(direction, held[0], held[1], due)
+            self._schedule(direction, held.data, held.copies, due)
             counts.reordered += 1
 
     def poll(self, now: float) -> list[tuple[int, bytes]]:
@@ -142,9 +151,9 @@ class Impairer:
         alone). The caller sends them and counts the outcome in `counts`.
         """
         for direction, held in enumerate(self._held):
-            if held is not None and now >= held[2]:
+            if held is not None and now >= held.release_at:
                 self._held[direction] = None
-                self._schedule(direction, held[0], held[1], now)
+                self._schedule(direction, held.data, held.copies, now)
         due: list[tuple[int, bytes]] = []
         while self._heap and self._heap[0][0] <= now:
             _, _, direction, data = heapq.heappop(self._heap)
@@ -156,7 +165,7 @@ class Impairer:
         due = self._heap[0][0] if self._heap else math.inf
         for held in self._held:
             if held is not None:
-                due = min(due, held[2])
+                due = min(due, held.release_at)
         return due
 
     def discard(self) -> None:
@@ -166,7 +175,7 @@ class Impairer:
         self._heap.clear()
         for direction, held in enumerate(self._held):
             if held is not None:
-                self.counts[direction].discarded_at_stop += held[1]
+                self.counts[direction].discarded_at_stop += held.copies
         self._held = [None, None]
 
     def _clock(self, now: float) -> float:

@@ -192,8 +192,9 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
             f"more than {lim.zoh:.1f} Hz ({lim.one_sample_delay:.1f} Hz with one sample of delay)",
         )
     return GuidanceConfig(
-        nominal, C1, C2, K0, rate, reference, limits, lim, dict(data), b_hat0, prediction
-    )
+        nominal=nominal, C1=C1, C2=C2, K0=K0, rate=rate, reference=reference, limits=limits,
+        rate_limits=lim, raw=dict(data), b_hat0=b_hat0, prediction=prediction,
+    )  # fmt: skip
 
 
 def _prediction(data: Any) -> PredictionSettings:
