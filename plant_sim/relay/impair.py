@@ -31,7 +31,6 @@ DRAWS = 6  # [-] random numbers taken per received datagram (fixed, see the modu
 Log = Callable[[str], None]
 
 
-@dataclass
 class _Held(NamedTuple):
     """A datagram held back to be reordered."""
 
@@ -40,6 +39,7 @@ class _Held(NamedTuple):
     release_at: float  # [s] when it goes out alone if nothing comes after it
 
 
+@dataclass
 class DirectionCounts:
     """What one direction did with its datagrams.
 
