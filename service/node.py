@@ -131,11 +131,14 @@ class GuidanceNode:
         self._beta = None
         self._obs_time = None
 
-    def forget_vehicle(self) -> None:
-        """A new vehicle process (its clock went back): its forces and samples are gone; the
-        reference and the estimate carry on."""
+    def forget_vehicle(self, *, node_clock_went_back: bool) -> None:
+        """The vehicle's clock went back (a new process, or its clock reset): the observer
+        restarts from the estimate held; the forces sent are forgotten only where the node
+        clock is the vehicle's (lockstep), whose times went back with it. The reference and
+        the estimate carry on."""
         self.resume()
-        self.history.clear()
+        if node_clock_went_back:
+            self.history.clear()
 
     # The tick -------------------------------------------------------------------------------
 

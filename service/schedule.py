@@ -21,6 +21,7 @@ again if no answer went out (the tick sent nothing, e.g. while waiting for armin
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -106,9 +107,10 @@ class RealtimeSchedule:
 
     realtime = True
 
-    def __init__(self, period: float, phase: PhaseLock) -> None:
+    def __init__(self, period: float, phase: PhaseLock, log: logging.Logger | None = None) -> None:
         self.period = period
         self.phase = phase
+        self.log = log if log is not None else logging.getLogger("guidance")
         self._start = math.nan  # [s] tick k is due at start + k T
         self._k = 0
         self._last_wake = math.nan
@@ -124,7 +126,11 @@ class RealtimeSchedule:
             return None
         self._fresh = True
         if not math.isnan(self._start):
+            follows = self.phase.follows_us
             self._start += self.phase.on_arrival(now, self._start, self.period)
+            if self.phase.follows_us and not follows:
+                self.log.info("the vehicle's states answer our ticks (a simulator stepping on our "
+                              "setpoints): the tick keeps its own phase")  # fmt: skip
         return None
 
     def poll(self, now: float) -> TickDue | None:

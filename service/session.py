@@ -131,7 +131,7 @@ class GuidanceSession:
         self.schedule: Schedule = (
             LockstepSchedule(config.period)
             if options.lockstep
-            else RealtimeSchedule(config.period, self.phase_lock)
+            else RealtimeSchedule(config.period, self.phase_lock, log)
         )
         self.vehicle = VehicleView(origin=config.origin, needs_origin=traits.needs_origin)
         self.beacon = Beacon(options.status_rate)
@@ -140,6 +140,7 @@ class GuidanceSession:
             reports=self.reports,
         )  # fmt: skip
         self.clock_watch = ClockWatch(self.clock, log, self.reports)
+        self.clock_watch.on_went_back = self._clock_went_back
         self.ticker = Ticker(
             self.node, self.vehicle, self.schedule, self.clock, options, self.counters,
             self.timing, self.reports,
@@ -265,16 +266,24 @@ class GuidanceSession:
         arm, arm it again (it starts disarmed); the reference and the estimate carry on."""
         again = "; arming it again" if self.options.arm else ""
         self.log.warning(
-            "vehicle restarted (its clock went back from %.2f s to %.2f s); following its new "
-            "clock%s", *self.vehicle.restarted_from, again, extra=milestone("vehicle_restarted"),
+            "vehicle restarted (its clock went back from %.2f s to %.2f s: a new process, or its "
+            "clock reset); following its new clock%s", *self.vehicle.restarted_from, again,
+            extra=milestone("vehicle_restarted"),
         )  # fmt: skip
-        self.node.forget_vehicle()
+        self.node.forget_vehicle(node_clock_went_back=not self.schedule.realtime)
         self.vehicle.forget()
         self.clock.reset()
         self.schedule.restart()
         self.configurator.begin()
 
     # Incoming -------------------------------------------------------------------------------
+
+    def _clock_went_back(self, vehicle_time: float) -> None:
+        """TIMESYNC shows the vehicle's clock went back: follow its new clock now, as on a
+        restart, rather than drop its states until the restart detector is sure."""
+        if self.vehicle.state is not None:
+            self.vehicle.restarted_from = (self.vehicle.state.time_s, vehicle_time)
+            self._fire(Trigger.RESTARTED)
 
     def _on_heartbeat(self, hb: VehicleHeartbeat, now: float) -> None:
         self.configurator.on_heartbeat(hb.armed, hb.custom_mode)
@@ -295,6 +304,8 @@ class GuidanceSession:
         arrival = vehicle.accept(state, now, realtime=realtime)
         if arrival is Arrival.REJECTED:
             self.counters.rejected += 1
+            if realtime and vehicle.state is not None and state.time_s < vehicle.state.time_s:
+                self.clock.ask_now(now)  # has its clock gone back? TIMESYNC will say
             return
         if arrival is Arrival.NEW and realtime:
             jumps = self.clock.jumps

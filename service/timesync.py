@@ -23,14 +23,18 @@ back runs slow, an autopilot's clock can jump (a reboot, a GPS time fix, a SITL 
 samples once they span `MIN_SPAN`; the offset is carried along it from the least-delayed sample.
 The clock *keeps time* while the skew stays within `MAX_SKEW` (and again once back within
 `RESUME_SKEW`). A sample whose offset no rate from 0 to twice ours explains, or a state stamped
-later than our now (`check_state`), means the clock jumped: the estimate is dropped and rebuilt
-from fast requests, and the jump counted.
+later than our now (`check_state`), each beyond `JUMP_TOLERANCE`, means the clock jumped: the
+estimate is dropped and rebuilt from fast requests, the jump counted, and the clock keeps time
+again only once its new rate has been judged.
 A clock that does not keep time gives no sample times: the state's age on it is not its age.
 
 `PhaseLock` places the fixed-rate tick just after a state is due: it tracks the phase of the
 state arrivals modulo their period and nudges the tick schedule, a little each time, so that the
 tick comes `PhaseLock.lead` after the arrival. The rate stays the configured one; only the phase
-moves, by at most `PhaseLock.max_step` per arrival.
+moves, by at most `PhaseLock.max_step` per arrival. A stream that answers our ticks (a simulator
+stepping once per setpoint, on its own clock) moves with every nudge, so chasing it would only
+stretch our period (by 2 %, measured): once its arrivals have moved by our own shifts for
+`FOLLOW_ARRIVALS` in a row, the lock lets its phase be.
 """
 
 from __future__ import annotations
@@ -51,10 +55,13 @@ FAST_PERIOD = 0.1  # [s]
 SLOW_PERIOD = 1.0  # [s] then one a second
 WINDOW = 16  # [-] round-trip samples kept
 PENDING = 32  # [-] outstanding requests remembered
+FOLLOW_ARRIVALS = 16  # [-] arrivals over which a stream that follows our ticks is told
 MIN_SPAN = 4.0  # [s] of samples before the skew is judged (the fast start spans 1 s)
 MAX_SKEW = 0.01  # [-] rate off ours beyond this: not keeping time (a crystal is off 1e-4)
 RESUME_SKEW = 0.005  # [-] and within this to keep time again (hysteresis)
-FUTURE_TOLERANCE = 0.005  # [s] a state stamped this far past our now: the clock jumped ahead
+# [s] a clock step smaller than this is left to the estimate: a simulator stepping on its own
+# clock (lockstep, 10 ms a step) jitters that much against ours without jumping
+JUMP_TOLERANCE = 0.05
 
 
 class _Sample(NamedTuple):
@@ -107,6 +114,7 @@ class ClockSync:
         self.samples = 0
         self.ignored = 0
         self.jumps = 0
+        self.went_back = False  # a jump took the vehicle's clock back (see `take_went_back`)
         self.skew = math.nan  # [-] see the module notes; NaN until judged
         self._rate_ok = True
 
@@ -152,6 +160,7 @@ class ClockSync:
         sample = _Sample(rtt, tc1 / NS_PER_S - at, at)
         if self._samples and self._stepped(sample):
             self.jumps += 1
+            self.went_back = self.went_back or sample.offset < self.offset
             self._restart(now)
         self._samples.append(sample)
         self.samples += 1
@@ -160,18 +169,32 @@ class ClockSync:
 
     def _stepped(self, sample: _Sample) -> bool:
         """Whether ``sample``'s offset is further from the estimate than its round trip and any
-        rate from 0 to twice ours could take it since the latest sample: the clock jumped."""
-        best, last = min(self._samples), self._samples[-1]
-        allowed = (sample.rtt + best.rtt) / 2.0 + FUTURE_TOLERANCE + (sample.at - last.at)
+        rate from 0 to twice ours could take it since the sample the estimate rests on (the
+        least delayed): the clock jumped."""
+        best = min(self._samples)
+        allowed = (sample.rtt + best.rtt) / 2.0 + JUMP_TOLERANCE + abs(sample.at - best.at)
         return abs(sample.offset - self._offset_at(sample.at)) > allowed
 
+    def ask_now(self, now: float) -> None:
+        """Ask at the next poll rather than at the next due time (a state that went back in
+        time: has the vehicle's clock?); at most once per `FAST_PERIOD`."""
+        if self._next > now + FAST_PERIOD:
+            self._next = now
+
+    def take_went_back(self) -> bool:
+        """Whether a jump since the last call took the vehicle's clock back (and forget it)."""
+        went_back, self.went_back = self.went_back, False
+        return went_back
+
     def _restart(self, now: float) -> None:
-        """Drop the estimate and ask again at once, fast (the answers in flight still count)."""
+        """Drop the estimate and ask again at once, fast (the answers in flight still count).
+        After a jump the clock keeps time again only once its new rate is judged and good: a
+        clock that jumps once may jump again."""
         self._samples.clear()
         self._fast_left = FAST_REQUESTS
         self._next = now
         self.skew = math.nan
-        self._rate_ok = True
+        self._rate_ok = False
 
     def _judge_rate(self) -> None:
         """Fit the skew to the less-delayed half of the samples; update `keeps_time`."""
@@ -194,10 +217,15 @@ class ClockSync:
 
     def check_state(self, vehicle_time: float, now: float) -> bool:
         """Whether a fresh state stamped ``vehicle_time`` [s] (its clock) and received at
-        ``now`` [s] (ours) fits the estimate. One stamped in our future means the vehicle's
-        clock jumped ahead: the estimate is dropped and rebuilt, the jump counted, and False
-        returned."""
-        if not self._samples or self.to_local(vehicle_time) <= now + FUTURE_TOLERANCE:
+        ``now`` [s] (ours) fits the estimate: its age is the measured one-way delay, within
+        `JUMP_TOLERANCE`. One from our future, or older than the link explains, means the
+        vehicle's clock is not where the estimate has it (it jumped, or stood still, as a
+        simulator waiting for its first setpoint does): the estimate is dropped and rebuilt, the
+        jump counted, and False returned."""
+        if not self._samples:
+            return True
+        age = now - self.to_local(vehicle_time)
+        if -JUMP_TOLERANCE <= age <= self.one_way + JUMP_TOLERANCE:
             return True
         self.jumps += 1
         self._restart(now)
@@ -301,6 +329,10 @@ class PhaseLock:
         self._last_arrival = math.nan  # [s]
         self._intervals: deque[float] = deque(maxlen=32)  # [s] between fresh arrivals
         self.error = math.nan  # [s] latest phase error, tick minus (arrival + lead)
+        # Arrivals that moved with our own last shift: (shift [s], interval - period [s]).
+        self._moves: deque[tuple[float, float]] = deque(maxlen=FOLLOW_ARRIVALS)
+        self._shift = 0.0  # [s] the latest shift returned
+        self.follows_us = False  # the stream answers our ticks: its phase is ours to keep
 
     def stream_period(self) -> float:
         """The state stream's period [s]: the median of recent intervals (NaN before two)."""
@@ -317,8 +349,13 @@ class PhaseLock:
         one state in an irregular stream would only chase it).
         """
         if math.isfinite(self._last_arrival) and arrival > self._last_arrival:
-            self._intervals.append(arrival - self._last_arrival)
+            interval = arrival - self._last_arrival
+            self._intervals.append(interval)
+            self._moves.append((self._shift, interval - period))
         self._last_arrival = arrival
+        if self.follows_us or self._follows(period):
+            self._shift = 0.0
+            return 0.0
         stream = self.stream_period()
         if not math.isfinite(stream) or stream <= 0.0:
             return 0.0
@@ -330,4 +367,18 @@ class PhaseLock:
         tick = schedule_origin + round((arrival - schedule_origin) / period) * period
         error = (tick - arrival - self.lead + stream / 2.0) % stream - stream / 2.0
         self.error = error
-        return max(-self.max_step, min(self.max_step, -self.gain * error))
+        self._shift = max(-self.max_step, min(self.max_step, -self.gain * error))
+        return self._shift
+
+    def _follows(self, period: float) -> bool:
+        """Whether the arrivals moved by our own shifts: a stream that answers our ticks (a
+        simulator stepping on our setpoints), whose phase would follow every nudge. Latched."""
+        if len(self._moves) < FOLLOW_ARRIVALS:
+            return False
+        shift = sum(s for s, _ in self._moves) / len(self._moves)
+        if abs(shift) < 0.5 * self.max_step:
+            return False  # too little shifting to tell
+        # Averaged, the arrivals' jitter cancels: an independent stream does not move at all.
+        move = sum(m for _, m in self._moves) / len(self._moves)
+        self.follows_us = abs(move - shift) < 0.25 * abs(shift)
+        return self.follows_us

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from protocol.constants import NS_PER_S, MavCmd, MavResult, ModeFlag, MsgId, Severity
@@ -268,6 +269,9 @@ class ClockWatch:
     def __init__(self, clock: ClockSync, log: logging.Logger, reports: Reports) -> None:
         self.clock, self.log, self.reports = clock, log, reports
         self.keeps_time = True  # as last announced
+        # Called with the vehicle's time [s] when TIMESYNC shows its clock went back (set by
+        # the session).
+        self.on_went_back: Callable[[float], None] | None = None
 
     def on_timesync(self, event: TimesyncReceived, now: float) -> list[Output]:
         """A TIMESYNC from the vehicle: its answer to ours, or its own request (answered with
@@ -277,6 +281,8 @@ class ClockWatch:
         jumps = self.clock.jumps
         self.clock.receive(event.tc1, event.ts1, now)
         self.after(jumps)
+        if self.clock.take_went_back() and self.on_went_back is not None:
+            self.on_went_back(event.tc1 / NS_PER_S)
         return []
 
     def after(self, jumps: int) -> None:
@@ -294,10 +300,10 @@ class ClockWatch:
         self.keeps_time = keeps
         skew = 100.0 * self.clock.skew
         if keeps:
+            rate = "" if math.isnan(skew) else f" (rate {skew:+.2f} %)"
             self.log.info(
-                "the vehicle's clock keeps ours again (rate %+.2f %%): predicting from "
-                "its sample times",
-                skew,
+                "the vehicle's clock keeps ours again%s: predicting from its sample times",
+                rate,
                 extra=milestone("clock_keeps_time"),
             )
         else:

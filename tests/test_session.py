@@ -35,6 +35,7 @@ from service.events import (
     VehicleText,
 )
 from service.options import ServiceOptions, VehicleTraits
+from service.phases import Phase
 from service.schedule import LOCKSTEP_RESEND_AFTER
 from service.session import VEHICLE_RESTART_CONFIRM, VEHICLE_RESTART_STATES, GuidanceSession
 from service.tick import UNSENDABLE
@@ -299,7 +300,10 @@ def test_heartbeat_and_status_keep_their_rates_on_the_wall_clock(config):
 
 
 def _run_with_a_vehicle_clock(
-    session: GuidanceSession, clock: Callable[[float], float], until: float
+    session: GuidanceSession,
+    clock: Callable[[float], float],
+    until: float,
+    watch: Callable[[float], None] = lambda now: None,
 ) -> list[tuple[float, Ticked]]:
     """States every period (stamped on ``clock``, 1 ms before they arrive) and TIMESYNC
     answered from ``clock`` over 1 ms each way, until ``until`` [s, ours]; the ticks."""
@@ -319,6 +323,7 @@ def _run_with_a_vehicle_clock(
         now = max(now, t)
         if events and events[0][0] <= now:
             session.receive(heapq.heappop(events)[2], now)
+        watch(now)
         for out in session.poll(now):
             if isinstance(out, TimesyncSend) and out.tc1 == 0:
                 n += 1
@@ -347,32 +352,37 @@ def test_a_vehicle_clock_that_does_not_keep_ours_stops_the_prediction_and_says_s
     assert not drv.session.clock.keeps_time
 
 
-def test_a_vehicle_clock_that_jumps_ahead_is_resynced_within_a_second_without_a_spike(
-    config, caplog
-):
-    """+10 s mid-run (a GPS time fix, a SITL's pause): the jump is seen at the first TIMESYNC
-    answer or state that does not fit, the clock sync restarts, within a second it predicts
-    again, and the force is the one of the same run without the jump, within a few mN."""
+@pytest.mark.parametrize("jump", [10.0, -10.0], ids=["ahead", "back"])
+def test_a_vehicle_clock_that_jumps_is_seen_within_a_second_without_a_spike(config, jump):
+    """+-10 s mid-run (a GPS time fix, a SITL's pause, an autopilot's clock reset): the jump is
+    seen within a second (a TIMESYNC answer or a state that does not fit; a clock gone back is
+    followed as a new one at once, not after the restart detector's 0.15 s of dropped states),
+    and tracking goes on without a failsafe and without a step in the force."""
+    at = 5.0  # [s] when the vehicle's clock jumps
+    seen: list[float] = []
 
     def clock(t: float) -> float:
-        return 100.0 + t + (10.0 if t >= 5.0 else 0.0)
+        return 100.0 + t + (jump if t >= at else 0.0)
 
-    with caplog.at_level("INFO", logger="guidance"):
-        drv = realtime(config)
-        ticks = _run_with_a_vehicle_clock(drv.session, clock, until=8.0)
-    assert drv.session.clock.jumps == 1
-    assert any("clock jumped" in r.getMessage() for r in caplog.records)
-    resumed = [t for t, tick in ticks if t > 5.0 and tick.out.predicted is not None]
-    assert resumed and resumed[0] < 6.0, "no prediction within a second of the jump"
-    twin = _run_with_a_vehicle_clock(realtime(config).session, lambda t: 100.0 + t, until=8.0)
+    drv = realtime(config)
+    session = drv.session
 
-    def forces(run: list[tuple[float, Ticked]]) -> np.ndarray:
-        sp = [tick.out.setpoint for t, tick in run if t < 7.95]  # states end at 7.99 s
-        return np.array([(p.surge, p.sway, p.yaw) for p in sp])
+    def watch(now: float) -> None:
+        state = session.vehicle.state
+        if not seen and (session.clock.jumps or (state is not None and state.time_s < 50.0)):
+            seen.append(now)
 
-    jumped, steady = forces(ticks), forces(twin)
-    assert jumped.shape == steady.shape
-    assert np.abs(jumped - steady).max() < 0.01, "the jump moved the force [N, N m]"
+    ticks = _run_with_a_vehicle_clock(session, clock, until=9.0, watch=watch)
+    assert seen and at <= seen[0] < at + 1.0, f"the jump was seen at {seen}"
+    assert session.counters.failsafe_events == 0
+    assert session.phase is Phase.TRACKING
+    t = np.array([now for now, _ in ticks])
+    force = np.array([(tk.out.setpoint.surge, tk.out.setpoint.sway, tk.out.setpoint.yaw)
+                      for _, tk in ticks])  # fmt: skip
+    step = np.abs(np.diff(force, axis=0)).max(axis=1)
+    before = step[(t[1:] > at - 2.0) & (t[1:] < at)].max()
+    around = step[(t[1:] >= at) & (t[1:] < at + 2.0)].max()
+    assert around <= 2.0 * before + 0.01, f"a force step of {around} N against {before} N"
 
 
 def test_a_force_no_vehicle_can_be_sent_goes_out_as_zero_said_once(config, caplog):

@@ -10,22 +10,31 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import random
 import select
+import subprocess
+import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
+from plant_sim import processes
+from plant_sim.processes import free_udp_port, start_ready
+from plant_sim.scenario import load_scenario
 from plant_sim.serve import ServeSettings, VehicleServer
+from plant_sim.twin import ideal_twin
 from protocol.constants import NS_PER_S
 from protocol.mavlink import GUIDANCE_COMPONENT, bound_address, dialect, open_link
 from service.config.guidance import load_guidance
 from service.link import LinkSettings
+from service.record.timeseries import Timeseries
 from service.runtime import GuidanceService
-from service.timesync import ClockSync, PhaseLock
+from service.timesync import FOLLOW_ARRIVALS, ClockSync, PhaseLock
 from tests.conftest import PAPER
-from tests.sitl_helpers import receive
+from tests.sitl_helpers import receive, scenario_file
 
 OFFSET = 1234.5678  # [s] the vehicle's clock minus ours in the fake-clock tests
 
@@ -255,3 +264,60 @@ def test_a_state_from_our_future_means_the_clock_jumped_and_the_sync_restarts() 
     assert not sync.check_state(OFFSET + now + 10.0, now), "10 s ahead: a jump"
     assert sync.jumps == 1 and not sync.synced
     assert sync.next_wakeup() <= now, "the resync asks at once, fast"
+
+
+def test_a_stream_that_answers_our_ticks_is_not_chased() -> None:
+    """A simulator stepping once per setpoint sends its state a fixed delay after each tick:
+    every nudge moves its next arrival by as much, so chasing it would stretch our period by
+    the largest nudge (2 % at 100 Hz). The lock notices within `FOLLOW_ARRIVALS` arrivals and
+    lets the phase be; an independent stream is still pulled in (the tests above)."""
+    lock, period, origin = PhaseLock(), 0.01, 0.0
+    tick, shifts = 0.0, []
+    for _ in range(3 * FOLLOW_ARRIVALS):
+        arrival = tick + 0.0007  # the answer to this tick's setpoint
+        shift = lock.on_arrival(arrival, origin, period)
+        shifts.append(shift)
+        origin += shift
+        tick = origin + round((tick + period - origin) / period) * period
+    assert lock.follows_us
+    assert max(abs(s) for s in shifts[:5]) > 0.0, "it did try to lock first"
+    assert all(s == 0.0 for s in shifts[FOLLOW_ARRIVALS + 2 :])
+
+
+@pytest.mark.slow  # both processes on the wall clock
+def test_a_lockstep_vehicle_with_the_service_on_its_timer_is_its_in_process_twin(tmp_path):
+    """The vehicle steps once per setpoint computed from its current state (``--lockstep``),
+    the service ticks on its own 100 Hz timer, as a paused or stalled simulator would meet it.
+    The pair used to drift off its in-process twin (12 mm in 20 s): the phase lock chased the
+    answers to its own ticks and stretched the period by 2 %, and the clock sync aged the
+    states by the lag. Now it tracks within 3 mm of the twin (the in-process loop from the
+    record's first guided state)."""
+    duration = 15.0
+    scen = scenario_file(tmp_path, simulation__duration=duration,
+                         simulation__steady_window=[0.0, duration])  # fmt: skip
+    port = free_udp_port()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    done_r, done_w = os.pipe()
+    vehicle = start_ready(
+        [sys.executable, "-m", "plant_sim", "serve", "--scenario", str(scen), "--mavlink",
+         f"udpin:127.0.0.1:{port}", "--lockstep", "--out", str(tmp_path), "--no-telemetry",
+         "--done-fd", str(done_w)],
+        (tmp_path / "vehicle.log").open("wb"), env, "vehicle", pass_fds=(done_w,),
+    )  # fmt: skip
+    os.close(done_w)
+    service = subprocess.Popen(
+        [sys.executable, "-m", "service", "--config", str(scen), "--mavlink",
+         f"udpout:127.0.0.1:{port}", "--no-telemetry"],
+        stdout=(tmp_path / "service.log").open("wb"), stderr=subprocess.STDOUT, env=env,
+    )  # fmt: skip
+    try:
+        assert select.select([done_r], [], [], duration + 60.0)[0], "the run did not end"
+    finally:
+        processes.stop(service)
+        processes.stop(vehicle)
+        os.close(done_r)
+    ts = Timeseries.read_csv(tmp_path / "timeseries.csv")
+    twin = ideal_twin(ts, load_scenario(scen))
+    deviation = float(np.nanmax(twin.deviation))
+    print(f"\nlockstep vehicle, service on its timer: {deviation * 1e3:.2f} mm from the twin")
+    assert deviation < 0.003, (tmp_path / "service.log").read_text()[-2000:]
