@@ -32,9 +32,9 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
 from plant_sim.batch import batch_run  # noqa: E402
-from plant_sim.closed_loop import run_closed_loop  # noqa: E402
+from plant_sim.closed_loop import TickRecord, run_scenario, tick_count  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
-from plant_sim.simulate import simulate, tick_count  # noqa: E402
+from plant_sim.simulate import simulate  # noqa: E402
 from protocol.types import wrap_angle  # noqa: E402
 from service.core.controller import GuidanceController, StepOutput  # noqa: E402
 from service.core.model import (  # noqa: E402
@@ -140,25 +140,14 @@ class MatrixController:
 def realistic_inputs(scenario: Scenario, seconds: float = 150.0) -> StepInputs:
     """The controller's inputs after ``seconds`` of the scenario's closed loop."""
     g = scenario.guidance
-    controller = g.controller()
     ticks = tick_count(seconds, g.period)
     last: list[StepOutput] = []
 
-    def keep(k: int, t: float, x: Any, ref: ReferencePoint, out: StepOutput, b: Any) -> None:
-        if k == ticks - 1:
-            last.append(out)
+    def keep(tick: TickRecord) -> None:
+        if tick.k == ticks - 1:
+            last.append(tick.out)
 
-    x = run_closed_loop(
-        controller,
-        g.reference,
-        scenario.truth,
-        scenario.disturbance(),
-        (*scenario.eta0, *scenario.nu0),
-        scenario.b_hat0,
-        ticks,
-        keep,
-        substeps=scenario.substeps,
-    )
+    x = run_scenario(scenario, keep, seconds=seconds)
     beta = last[0].beta
     return StepInputs(
         (beta[0], beta[1], beta[2]),

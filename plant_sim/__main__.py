@@ -18,15 +18,15 @@ from pathlib import Path
 from plant_sim.ardupilot.cli import add_parser as add_ardupilot_physics
 from plant_sim.ardupilot.cli import run as run_ardupilot_physics
 from plant_sim.ardupilot.sitl import add_autopilot_arguments, main_ardupilot_sitl
+from plant_sim.closed_loop import tick_count
 from plant_sim.outputs import write_outputs
 from plant_sim.progress import ProgressBar
 from plant_sim.relay import add_arguments as add_relay_arguments
 from plant_sim.relay import main_relay
 from plant_sim.scenario import load_scenario
-from plant_sim.simulate import simulate, tick_count
+from plant_sim.simulate import simulate
 from plant_sim.sitl import telemetry_args
 from protocol.mavlink import GUIDANCE_COMPONENT, LinkError
-from protocol.signing import SigningKeyError, load_key
 from service import reporting
 from service.config.arguments import (
     ArgumentParser,
@@ -34,9 +34,12 @@ from service.config.arguments import (
     add_done_fd,
     add_events_fd,
     add_ready_fd,
+    add_signing_key,
+    add_telemetry_options,
     done_signal,
     output_dir,
     output_file,
+    read_signing_key,
     ready_signal,
     run,
     stop_on_signals,
@@ -50,10 +53,6 @@ from service.telemetry.session import (
 )
 
 SITL_TELEMETRY = "tcp/127.0.0.1:7447"  # zenoh endpoint of the SITL's guidance service
-SIGNING_KEY_HELP = (
-    "MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
-    "python -m protocol.signing keygen FILE)"
-)
 
 
 def _parser() -> ArgumentParser:
@@ -65,8 +64,17 @@ def _parser() -> ArgumentParser:
     s = sub.add_parser("simulate", help="run a scenario in one process")
     s.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     s.add_argument("--out", required=True, type=Path, help="output directory")
+    _add_serve_parser(sub.add_parser("serve", help="be a MAVLink vehicle on a link"))
+    _add_sitl_parser(
+        sub.add_parser("sitl", help="vehicle + guidance service over MAVLink on 127.0.0.1")
+    )
+    add_ardupilot_physics(sub)
+    r = sub.add_parser("relay", help="fault-injecting UDP relay between service and vehicle")
+    add_relay_arguments(r)
+    return p
 
-    v = sub.add_parser("serve", help="be a MAVLink vehicle on a link")
+
+def _add_serve_parser(v: ArgumentParser) -> None:
     v.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     v.add_argument(
         "--mavlink", required=True, metavar="CONN",
@@ -88,23 +96,12 @@ def _parser() -> ArgumentParser:
     add_ready_fd(v)
     add_done_fd(v)
     add_events_fd(v)
-    v.add_argument(
-        "--signing-key",
-        type=Path,
-        metavar="FILE",
-        help=f"{SIGNING_KEY_HELP}: sign everything, accept only frames signed with it",
-    )
-    v.add_argument("--no-telemetry", action="store_true", help="do not publish the truth on zenoh")
-    v.add_argument(
-        "--telemetry-decimation",
-        type=int,
-        default=1,
-        metavar="N",
-        help="publish every N-th control tick's truth (default 1)",
-    )
+    add_signing_key(v, "sign everything, accept only frames signed with it")
+    add_telemetry_options(v, "the truth")
     add_session_arguments(v)
 
-    t = sub.add_parser("sitl", help="vehicle + guidance service over MAVLink on 127.0.0.1")
+
+def _add_sitl_parser(t: ArgumentParser) -> None:
     t.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     t.add_argument("--out", required=True, type=Path, help="output directory")
     t.add_argument("--realtime", action="store_true", help="run on the wall clock")
@@ -116,19 +113,8 @@ def _parser() -> ArgumentParser:
         "watch with: python -m service.telemetry watch --connect ENDPOINT",
     )
     t.add_argument("--no-telemetry", action="store_true", help="no zenoh telemetry")
-    t.add_argument(
-        "--signing-key",
-        type=Path,
-        metavar="FILE",
-        help=f"{SIGNING_KEY_HELP}: both processes sign with it",
-    )
+    add_signing_key(t, "both processes sign with it")
     add_autopilot_arguments(t)
-
-    add_ardupilot_physics(sub)
-
-    r = sub.add_parser("relay", help="fault-injecting UDP relay between service and vehicle")
-    add_relay_arguments(r)
-    return p
 
 
 def main_simulate(scenario_path: Path, out_dir: Path) -> int:
@@ -170,10 +156,6 @@ def main_serve(a: argparse.Namespace) -> int:
     duration = a.duration
     if duration is not None and not (duration > 0 or math.isinf(duration)):
         raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
-    try:
-        signing_key = None if a.signing_key is None else load_key(a.signing_key)
-    except SigningKeyError as exc:
-        raise UsageError(f"--signing-key: {exc}") from None
     settings = ServeSettings(
         connection=a.mavlink,
         sysid=sysid,
@@ -183,11 +165,9 @@ def main_serve(a: argparse.Namespace) -> int:
         stats_path=a.stats,
         telemetry=None if a.no_telemetry else SessionSettings.from_args(a),
         telemetry_decimation=a.telemetry_decimation,
-        signing_key=signing_key,
+        signing_key=read_signing_key(a.signing_key),
         guidance_component=a.guidance_component,
     )
-    if a.telemetry_decimation < 1:
-        raise UsageError(f"--telemetry-decimation: expected >= 1, got {a.telemetry_decimation}")
     if settings.telemetry is not None:
         build_config(settings.telemetry)  # a bad --zenoh-config fails here, in one line
     if a.out is not None:
@@ -229,11 +209,7 @@ def main_sitl(
     from plant_sim.processes import SitlError
     from plant_sim.sitl import run_sitl
 
-    if signing_key is not None:
-        try:
-            load_key(signing_key)  # a bad key file fails here, in one line, not in a child
-        except SigningKeyError as exc:
-            raise UsageError(f"--signing-key: {exc}") from None
+    read_signing_key(signing_key)  # a bad key file fails here, in one line, not in a child
     scenario = load_scenario(scenario_path)
     if telemetry is not None:
         try:  # a bad endpoint fails here, in one line, not in a child

@@ -21,14 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.closed_loop import run_closed_loop
+from plant_sim.closed_loop import TickRecord, run_scenario
 from plant_sim.disturbance import Disturbance, disturbance_from_list
 from plant_sim.scenario import Scenario
-from plant_sim.simulate import tick_count
-from protocol.types import StateLike, wrap_angle
+from protocol.types import wrap_angle
 from service.config.fields import ConfigError
-from service.core.controller import StepOutput
-from service.core.reference import ReferencePoint
 from service.record.timeseries import POSITION_TOLERANCE
 
 AXES = ("surge", "sway", "yaw")
@@ -157,16 +154,9 @@ class StreamingRecorder:
         self.max_tau = np.zeros((3, n))  # [N, N, N m]
         self.ticks = 0
 
-    def __call__(
-        self,
-        k: int,
-        t: float,
-        x: StateLike,
-        ref: ReferencePoint,
-        out: StepOutput,
-        b: tuple[Any, Any, Any],
-    ) -> None:
-        xd, yd, psid = ref.pos
+    def __call__(self, tick: TickRecord) -> None:
+        k, t, x, out = tick.k, tick.t, tick.x, tick.out
+        xd, yd, psid = tick.ref.pos
         ex = x[0] - xd  # [m]
         ey = x[1] - yd  # [m]
         pos = np.hypot(ex, ey)  # [m]
@@ -232,6 +222,16 @@ def batch_disturbance(
         raise
 
 
+def _seed_array(seeds: Sequence[int]) -> np.ndarray:
+    """``seeds`` as an int64 array, checked: one non-negative seed per vessel."""
+    seeds_arr = np.asarray(seeds, dtype=np.int64)
+    if seeds_arr.ndim != 1 or seeds_arr.size == 0:
+        raise ValueError("seeds must be a non-empty sequence of integers")
+    if np.any(seeds_arr < 0):
+        raise ValueError("seeds must not be negative")
+    return seeds_arr
+
+
 def batch_run(
     scenario: Scenario,
     seeds: Sequence[int],
@@ -256,35 +256,19 @@ def batch_run(
     BatchResult
         Settling time, steady-window sums and peak force per vessel.
     """
-    seeds_arr = np.asarray(seeds, dtype=np.int64)
-    if seeds_arr.ndim != 1 or seeds_arr.size == 0:
-        raise ValueError("seeds must be a non-empty sequence of integers")
-    if np.any(seeds_arr < 0):
-        raise ValueError("seeds must not be negative")
+    seeds_arr = _seed_array(seeds)
     n = int(seeds_arr.size)
-    seed_list = [int(s) for s in seeds_arr]
-    g = scenario.guidance
-    ticks = tick_count(scenario.duration, g.period)
-    disturbance = batch_disturbance(scenario, seed_list, extra_gauss_markov)
+    disturbance = batch_disturbance(scenario, [int(s) for s in seeds_arr], extra_gauss_markov)
     x0 = tuple(np.full(n, float(c)) for c in (*scenario.eta0, *scenario.nu0))
     recorder = StreamingRecorder(n, scenario.steady_window)
-    run_closed_loop(
-        g.controller(),
-        g.reference,
-        scenario.truth,
-        disturbance,
-        x0,
-        scenario.b_hat0,
-        ticks,
-        recorder,
-        substeps=scenario.substeps,
-    )
+    run_scenario(scenario, recorder, disturbance=disturbance, x0=x0)
+    period, ticks = scenario.guidance.period, recorder.ticks
     last = recorder.last_above.copy()
-    settle = np.where(last + 1 >= ticks, np.nan, (last + 1) * g.period)
+    settle = np.where(last + 1 >= ticks, np.nan, (last + 1) * period)
     return BatchResult(
         seeds=seeds_arr,
         ticks=ticks,
-        period=g.period,
+        period=period,
         steady_window=scenario.steady_window,
         settling_time=settle,
         last_above=last,

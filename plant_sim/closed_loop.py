@@ -12,18 +12,29 @@ with the same controller code.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import integrate
+from plant_sim.scenario import Scenario
 from protocol.types import StateLike
 from service.core.controller import GuidanceController, StepOutput
 from service.core.model import VesselParameters, vessel_derivative
 from service.core.reference import Reference, ReferencePoint
 
-Recorder = Callable[[int, float, StateLike, ReferencePoint, StepOutput, tuple[Any, Any, Any]], None]
-"""``recorder(k, t, x, ref, step, b)``: called once per tick with the state at the tick, the
-reference sample, the controller's output and the true disturbance at the tick."""
+
+class TickRecord(NamedTuple):
+    """What a recorder is given once per tick."""
+
+    k: int  # tick index
+    t: float  # [s] its time
+    x: StateLike  # the true state at the tick
+    ref: ReferencePoint  # the reference sample
+    out: StepOutput  # the controller's output
+    b: tuple[Any, Any, Any]  # [N, N, N m] the true disturbance at the tick
+
+
+Recorder = Callable[[TickRecord], None]
 Measurement = Callable[[StateLike], StateLike]
 
 
@@ -71,9 +82,42 @@ def run_closed_loop(
         y = measure(x) if measure else x
         ref = reference(t)
         out = controller.step(beta, y[0:3], y[3:6], ref)
-        recorder(k, t, x, ref, out, disturbance(t))
+        recorder(TickRecord(k=k, t=t, x=x, ref=ref, out=out, b=disturbance(t)))
         beta = out.beta
         x = integrate(plant_rhs(truth, disturbance, out.tau), t, x, period, substeps)
         if progress is not None and k % 1000 == 0:
             progress(k)
     return x
+
+
+def tick_count(duration: float, period: float) -> int:
+    """Ticks at ``t = 0, T, ..., duration`` (both ends included)."""
+    return round(duration / period) + 1
+
+
+def run_scenario(
+    scenario: Scenario,
+    recorder: Recorder,
+    *,
+    seconds: float | None = None,
+    disturbance: Disturbance | None = None,
+    x0: StateLike | None = None,
+    measure: Measurement | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> StateLike:
+    """Run ``scenario``'s closed loop for ``seconds`` (default its duration) and return the
+    state after; ``disturbance`` and ``x0`` replace the scenario's (a batch's arrays)."""
+    g = scenario.guidance
+    return run_closed_loop(
+        g.controller(),
+        g.reference,
+        scenario.truth,
+        disturbance if disturbance is not None else scenario.disturbance(),
+        x0 if x0 is not None else (*scenario.eta0, *scenario.nu0),
+        scenario.b_hat0,
+        tick_count(scenario.duration if seconds is None else seconds, g.period),
+        recorder,
+        substeps=scenario.substeps,
+        measure=measure,
+        progress=progress,
+    )

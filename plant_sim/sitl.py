@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from plant_sim.closed_loop import tick_count
 from plant_sim.outputs import write_outputs
 from plant_sim.processes import (
     POLL,
@@ -34,7 +35,6 @@ from plant_sim.processes import (
 from plant_sim.progress import ProgressBar
 from plant_sim.relay import RelayConfig
 from plant_sim.scenario import Scenario
-from plant_sim.simulate import tick_count
 from service.record.timeseries import Timeseries
 
 LOCKSTEP_DECIMATION = 25  # telemetry of every 25th tick in a lockstep SITL (4 Hz of sim time)

@@ -17,10 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.closed_loop import run_closed_loop
+from plant_sim.closed_loop import TickRecord, run_closed_loop
 from plant_sim.scenario import Scenario
-from protocol.types import StateLike
-from service.core.controller import StepOutput
 from service.core.reference import ReferencePoint
 from service.record.timeseries import Timeseries
 
@@ -114,15 +112,8 @@ def ideal_twin(ts: Timeseries, scenario: Scenario) -> TwinComparison:
     def shifted(t: float) -> tuple[Any, Any, Any]:
         return disturbance(t + start)
 
-    def record(
-        k: int,
-        t: float,
-        x: StateLike,
-        ref: ReferencePoint,
-        out: StepOutput,
-        b: tuple[Any, Any, Any],
-    ) -> None:
-        xy[k] = x[0], x[1]
+    def record(tick: TickRecord) -> None:
+        xy[tick.k] = tick.x[0], tick.x[1]
 
     x0 = tuple(float(ts[c][i0]) for c in ("x", "y", "psi", "u", "v", "r"))
     run_closed_loop(

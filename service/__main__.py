@@ -13,16 +13,19 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.mavlink import LinkError
-from protocol.signing import SigningKeyError, load_key
 from service import app, reporting, runtime
 from service.config.arguments import (
+    ArgumentContainer,
     ArgumentParser,
     UsageError,
     add_events_fd,
     add_ready_fd,
+    add_signing_key,
+    add_telemetry_options,
     integer,
     number,
     output_file,
+    read_signing_key,
     ready_signal,
     run,
 )
@@ -44,92 +47,10 @@ MAX_STATE_TIMEOUT_TICKS = 10**6  # [ticks] a sanity bound for --state-timeout-ti
 def _parser() -> ArgumentParser:
     p = ArgumentParser(prog="python -m service", description=__doc__)
     p.add_argument("--config", required=True, type=Path, help="scenario or guidance YAML file")
-    p.add_argument(
-        "--vehicle",
-        choices=sorted(PROFILES),
-        default="sitl",
-        help="vehicle profile: sitl (our SITL vehicle: ODOMETRY, GUIDANCE_FORCE_SETPOINT) or "
-        "ardupilot (Rover omni boat: LOCAL_POSITION_NED + ATTITUDE, RC overrides in MANUAL); "
-        "default %(default)s",
-    )
-    p.add_argument(
-        "--mavlink",
-        required=True,
-        metavar="CONN",
-        help="pymavlink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-        "tcpin:HOST:PORT or a serial device",
-    )
-    p.add_argument(
-        "--target-system",
-        type=integer(1, 255),
-        default=DEFAULT_TARGET_SYSTEM,
-        metavar="N",
-        help="vehicle system id (default %(default)s)",
-    )
-    p.add_argument(
-        "--target-component",
-        type=integer(0, 255),
-        default=DEFAULT_TARGET_COMPONENT,
-        metavar="N",
-        help="vehicle component id (default %(default)s, the autopilot)",
-    )
-    p.add_argument(
-        "--system-id",
-        type=integer(1, 255),
-        default=None,
-        metavar="N",
-        help="our system id (default: the target system's)",
-    )
-    p.add_argument(
-        "--component-id",
-        type=integer(0, 255),
-        default=DEFAULT_COMPONENT_ID,
-        metavar="N",
-        help="our component id (default %(default)s, MAV_COMP_ID_ONBOARD_COMPUTER)",
-    )
-    p.add_argument(
-        "--signing-key",
-        type=Path,
-        metavar="FILE",
-        help="MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
-        "python -m protocol.signing keygen FILE): sign everything, accept only signed frames",
-    )
-    p.add_argument("--no-arm", action="store_true", help="do not arm the vehicle")
-    p.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="tick once per new ODOMETRY on the vehicle's clock (SITL), not on a timer",
-    )
-    p.add_argument(
-        "--state-timeout-ticks",
-        type=integer(1, MAX_STATE_TIMEOUT_TICKS),
-        default=DEFAULT_STATE_TIMEOUT_TICKS,
-        metavar="N",
-        help="ticks without a new state before failsafe (default %(default)s)",
-    )
-    p.add_argument(
-        "--status-rate",
-        type=number(),
-        default=runtime.DEFAULT_STATUS_RATE,
-        metavar="HZ",
-        help="GUIDANCE_STATUS rate [Hz], 0 for none (default %(default)s)",
-    )
-    p.add_argument(
-        "--heartbeat-timeout",
-        type=number(strict=True),
-        default=runtime.DEFAULT_HEARTBEAT_TIMEOUT,
-        metavar="S",
-        help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
-    )
+    _add_link_arguments(p.add_argument_group("link"))
+    _add_loop_arguments(p.add_argument_group("loop"))
     t = p.add_argument_group("telemetry")
-    t.add_argument("--no-telemetry", action="store_true", help="do not publish on zenoh")
-    t.add_argument(
-        "--telemetry-decimation",
-        type=integer(1, 10**6),
-        default=1,
-        metavar="N",
-        help="publish every N-th tick's telemetry sample (default 1: every tick)",
-    )
+    add_telemetry_options(t, "telemetry")
     add_session_arguments(p)
     p.add_argument(
         "--stats",
@@ -142,6 +63,67 @@ def _parser() -> ArgumentParser:
     return p
 
 
+def _add_link_arguments(g: ArgumentContainer) -> None:
+    """The vehicle, how to reach it, and who we are on the link."""
+    g.add_argument(
+        "--vehicle",
+        choices=sorted(PROFILES),
+        default="sitl",
+        help="vehicle profile: sitl (our SITL vehicle: ODOMETRY, GUIDANCE_FORCE_SETPOINT) or "
+        "ardupilot (Rover omni boat: LOCAL_POSITION_NED + ATTITUDE, RC overrides in MANUAL); "
+        "default %(default)s",
+    )
+    g.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="CONN",
+        help="pymavlink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+        "tcpin:HOST:PORT or a serial device",
+    )
+    ids = (  # flag, lowest, default, help
+        ("--target-system", 1, DEFAULT_TARGET_SYSTEM, "vehicle system id (default %(default)s)"),
+        ("--target-component", 0, DEFAULT_TARGET_COMPONENT,
+         "vehicle component id (default %(default)s, the autopilot)"),
+        ("--system-id", 1, None, "our system id (default: the target system's)"),
+        ("--component-id", 0, DEFAULT_COMPONENT_ID,
+         "our component id (default %(default)s, MAV_COMP_ID_ONBOARD_COMPUTER)"),
+    )  # fmt: skip
+    for flag, low, default, text in ids:
+        g.add_argument(flag, type=integer(low, 255), default=default, metavar="N", help=text)
+    add_signing_key(g, "sign everything, accept only signed frames")
+
+
+def _add_loop_arguments(g: ArgumentContainer) -> None:
+    """Arming, the tick's clock, and when the vehicle counts as silent."""
+    g.add_argument("--no-arm", action="store_true", help="do not arm the vehicle")
+    g.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="tick once per new ODOMETRY on the vehicle's clock (SITL), not on a timer",
+    )
+    g.add_argument(
+        "--state-timeout-ticks",
+        type=integer(1, MAX_STATE_TIMEOUT_TICKS),
+        default=DEFAULT_STATE_TIMEOUT_TICKS,
+        metavar="N",
+        help="ticks without a new state before failsafe (default %(default)s)",
+    )
+    g.add_argument(
+        "--status-rate",
+        type=number(),
+        default=runtime.DEFAULT_STATUS_RATE,
+        metavar="HZ",
+        help="GUIDANCE_STATUS rate [Hz], 0 for none (default %(default)s)",
+    )
+    g.add_argument(
+        "--heartbeat-timeout",
+        type=number(strict=True),
+        default=runtime.DEFAULT_HEARTBEAT_TIMEOUT,
+        metavar="S",
+        help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
+    )
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     config = load_guidance(args.config)
@@ -150,10 +132,7 @@ def _main(argv: Sequence[str] | None) -> int:
     warning = config.rate_warning()
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
-    try:
-        signing_key = None if args.signing_key is None else load_key(args.signing_key)
-    except SigningKeyError as exc:
-        raise UsageError(f"--signing-key: {exc}") from None
+    key = read_signing_key(args.signing_key)
     link = LinkSettings(
         connection=args.mavlink,
         target_system=args.target_system,
@@ -163,7 +142,7 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.system_id is not None or args.vehicle != "ardupilot"
         else ARDUPILOT_GCS_SYSTEM,
         component_id=args.component_id,
-        signing_key=signing_key,
+        signing_key=key,
     )
     options = runtime.ServiceOptions(
         arm=not args.no_arm,

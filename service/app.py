@@ -78,19 +78,7 @@ def main(
         stack.enter_context(service)
         stack.enter_context(stop_on_signals(stop))
         if telemetry is not None:
-            from service.telemetry.publisher import TelemetryPublisher
-
-            publisher = TelemetryPublisher(
-                link.target_system,
-                settings=telemetry,
-                config=_reported_config(config, link, options, config_path),
-                decimation=telemetry_decimation,
-                on_problem=log.warning,
-            )
-            stack.enter_context(publisher)
-            service.on_tick.append(publisher.tick_hook)
-            service.on_status.append(publisher.status_hook)
-            log.info("telemetry on zenoh (%s)", telemetry.describe())
+            _publish(stack, service, telemetry, telemetry_decimation, config_path)
         service.run(stop, duration)
     log.info(
         "stopped (failsafe setpoint sent); %s; overruns %d; rejected %d",
@@ -98,23 +86,51 @@ def main(
         extra=milestone("stopped"),
     )  # fmt: skip
     if stats_path is not None:
-        counters = service.counters
-        figures = {
-            **service.timing.figures(),
-            "overruns": counters.overruns,
-            "rejected": counters.rejected,
-            "rejected_signature": counters.rejected_signature,
-            "signing": signature_counts(service.link),
-            "peer": None if service.peer is None else service.peer.figures(),
-            "timesync": service.clock.figures().as_json(),
-            "phase_error_ms": _finite_or_none(service.phase_lock.error * MS_PER_S),
-            "failsafe_events": counters.failsafe_events,
-            "setpoints": service.node.seq,
-            "resends": counters.resends,
-            "errors": dict(service.errors),
-        }
-        stats_path.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+        stats_path.write_text(json.dumps(_figures(service), indent=2) + "\n", encoding="utf-8")
     return 0
+
+
+def _publish(
+    stack: contextlib.ExitStack,
+    service: GuidanceService,
+    telemetry: SessionSettings,
+    decimation: int,
+    config_path: Path | None,
+) -> None:
+    """Publish ``service``'s ticks and status on zenoh for as long as ``stack`` is open."""
+    from service.telemetry.publisher import TelemetryPublisher
+
+    link = service.settings
+    publisher = TelemetryPublisher(
+        link.target_system,
+        settings=telemetry,
+        config=_reported_config(service.config, link, service.options, config_path),
+        decimation=decimation,
+        on_problem=log.warning,
+    )
+    stack.enter_context(publisher)
+    service.on_tick.append(publisher.tick_hook)
+    service.on_status.append(publisher.status_hook)
+    log.info("telemetry on zenoh (%s)", telemetry.describe())
+
+
+def _figures(service: GuidanceService) -> dict[str, Any]:
+    """The ``--stats`` file: the loop's timing figures and counters as it stops."""
+    counters = service.counters
+    return {
+        **service.timing.figures(),
+        "overruns": counters.overruns,
+        "rejected": counters.rejected,
+        "rejected_signature": counters.rejected_signature,
+        "signing": signature_counts(service.link),
+        "peer": None if service.peer is None else service.peer.figures(),
+        "timesync": service.clock.figures().as_json(),
+        "phase_error_ms": _finite_or_none(service.phase_lock.error * MS_PER_S),
+        "failsafe_events": counters.failsafe_events,
+        "setpoints": service.node.seq,
+        "resends": counters.resends,
+        "errors": dict(service.errors),
+    }
 
 
 def _reported_config(

@@ -209,7 +209,7 @@ class GuidanceService:
                 self._empty_wakeups = 0
                 now = time.monotonic()
                 self._send_all(session.poll(now))  # a lockstep answer goes out at once
-                if session.early_tick_due(now):
+                if session.schedule.early_tick_due(now):
                     return
             else:
                 self._empty_wakeups += 1

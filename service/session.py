@@ -209,15 +209,10 @@ class GuidanceSession:
                 t = min(t, self.clock.next_wakeup())
         return t
 
-    def early_tick_due(self, now: float) -> bool:
-        """Whether a fresh state makes the tick due before its deadline (the loop stops waiting)."""
-        return self.schedule.early_tick_due(now)
-
     def stop(self, now: float) -> list[Output]:
         """The last outputs: one failsafe (zero-force) setpoint."""
-        state = self.vehicle.state
-        state_time = state.time_s if state is not None else 0.0
-        setpoint = self.node.failsafe_setpoint(self.schedule.node_now(now), state_time)
+        state_time = self.vehicle.latest_time
+        setpoint = self.node.failsafe_setpoint(self.schedule.node_now(now), state_time or 0.0)
         return [*self._outbox, Actuate(setpoint, failsafe_stop=True)]
 
     def status(self, now: float) -> GuidanceStatus:
@@ -227,18 +222,18 @@ class GuidanceSession:
 
     # Transitions ----------------------------------------------------------------------------
 
-    def _fire(self, trigger: Trigger) -> None:
+    def _fire(self, trigger: Trigger | None) -> None:
         """Move by the table's row for (phase, trigger), carrying out its effects; none: stay."""
-        transition = TRANSITIONS.get((self.phase, trigger))
+        transition = TRANSITIONS.get((self.phase, trigger)) if trigger is not None else None
         if transition is not None:
             self.phase = transition.target
             for effect in transition.effects:
                 self._effects[effect]()
 
     def _connected(self) -> None:
-        armed, extra = self.vehicle.armed, milestone("vehicle_connected", armed=self.vehicle.armed)
+        armed = self.vehicle.armed
         self.log.info("vehicle %d/%d connected (%sarmed)", *self.target, "" if armed else "dis",
-                      extra=extra)  # fmt: skip
+                      extra=milestone("vehicle_connected", armed=armed))  # fmt: skip
 
     def _track(self) -> None:
         if self.node.started:
@@ -257,13 +252,13 @@ class GuidanceSession:
         self._announce(Severity.INFO, "tracking resumed", "tracking_resumed")
 
     def _lost(self) -> None:
-        timeout = self.options.heartbeat_timeout
+        timeout, extra = self.options.heartbeat_timeout, milestone("vehicle_lost")
         self.log.warning("vehicle %d/%d lost: no HEARTBEAT for %g s", *self.target, timeout,
-                         extra=milestone("vehicle_lost"))  # fmt: skip
+                         extra=extra)  # fmt: skip
 
     def _restart(self) -> None:
-        """The vehicle's clock went back: a new vehicle process. Follow its clock and, if we
-        arm, arm it again (it starts disarmed); the reference and the estimate carry on."""
+        """A new vehicle process: follow its clock, arm it again if we arm (it starts disarmed);
+        the reference and the estimate carry on."""
         again = "; arming it again" if self.options.arm else ""
         self.log.warning(
             "vehicle restarted (its clock went back from %.2f s to %.2f s: a new process, or its "
@@ -281,8 +276,7 @@ class GuidanceSession:
     def _clock_went_back(self, vehicle_time: float) -> None:
         """TIMESYNC shows the vehicle's clock went back: follow its new clock now, as on a
         restart, rather than drop its states until the restart detector is sure."""
-        if self.vehicle.state is not None:
-            self.vehicle.restarted_from = (self.vehicle.state.time_s, vehicle_time)
+        if self.vehicle.clock_went_back(vehicle_time):
             self._fire(Trigger.RESTARTED)
 
     def _on_heartbeat(self, hb: VehicleHeartbeat, now: float) -> None:
@@ -304,13 +298,11 @@ class GuidanceSession:
         arrival = vehicle.accept(state, now, realtime=realtime)
         if arrival is Arrival.REJECTED:
             self.counters.rejected += 1
-            if realtime and vehicle.state is not None and state.time_s < vehicle.state.time_s:
-                self.clock.ask_now(now)  # has its clock gone back? TIMESYNC will say
+            if realtime and state.time_s < (vehicle.latest_time or 0.0):  # older: gone back?
+                self.clock.ask_now(now)  # TIMESYNC will say
             return
         if arrival is Arrival.NEW and realtime:
-            jumps = self.clock.jumps
-            self.clock.check_state(state.time_s, now)
-            self.clock_watch.after(jumps)
+            self.clock_watch.on_state(state.time_s, now)
         due = self.schedule.on_state(state, arrival is Arrival.REPEATED, now)
         if isinstance(due, Resend):
             self.counters.resends += 1
@@ -323,8 +315,7 @@ class GuidanceSession:
         self.configurator.origin_known()
 
     def _on_rejected(self, event: Rejected, now: float) -> None:
-        self.counters.rejected += 1
-        self.counters.rejected_signature += event.signature
+        self.counters.count_rejected(event.signature)
         self.reports.add(event.kind, event.detail)
 
     def _on_peer(self, event: PeerReport, now: float) -> None:
@@ -337,12 +328,8 @@ class GuidanceSession:
 
     def _tick(self, due: TickDue) -> None:
         """Move the phase by what this tick sees, then send what the phase sends."""
-        trigger = self.ticker.trigger(due, self.phase)
-        if trigger is not None:
-            self._fire(trigger)
+        self._fire(self.ticker.trigger(due, self.phase))
         self._outbox += self.ticker.send(due, self.phase)
-
-    # Helpers --------------------------------------------------------------------------------
 
     def _announce(self, severity: Severity, text: str, event: str) -> None:
         """Log a line (milestone ``event``) and say it to the vehicle in a STATUSTEXT."""

@@ -41,6 +41,11 @@ class Counters:
     failsafe_events: int = 0  # times tracking fell into failsafe
     resends: int = 0  # lockstep answers sent again for a repeated state
 
+    def count_rejected(self, signature: bool = False) -> None:
+        """One message refused (``signature``: by MAVLink 2 signing)."""
+        self.rejected += 1
+        self.rejected_signature += signature
+
 
 class Ticker:
     """The tick's work for a session (module notes); the parts are the session's."""

@@ -285,6 +285,12 @@ class ClockWatch:
             self.on_went_back(event.tc1 / NS_PER_S)
         return []
 
+    def on_state(self, state_time: float, now: float) -> None:
+        """A fresh state stamped ``state_time`` [s, vehicle] arrived at ``now``: check its age."""
+        jumps = self.clock.jumps
+        self.clock.check_state(state_time, now)
+        self.after(jumps)
+
     def after(self, jumps: int) -> None:
         """Report a jump (``jumps`` were counted before), and say once when the clock stops or
         starts keeping ours again."""

@@ -124,9 +124,22 @@ class VehicleView:
             return state
         return replace(state, x=state.x + self.offset[0], y=state.y + self.offset[1])
 
+    @property
+    def latest_time(self) -> float | None:
+        """[s, vehicle] the latest accepted state's time; None: no state yet."""
+        return self.state.time_s if self.state is not None else None
+
+    def clock_went_back(self, vehicle_time: float) -> bool:
+        """TIMESYNC says its clock is now ``vehicle_time`` [s], behind its latest state: note
+        the restart; False if it has no state to have gone back from."""
+        if self.state is None:
+            return False
+        self.restarted_from = (self.state.time_s, vehicle_time)
+        return True
+
     def restarts_with(self, state: VesselState, now: float) -> bool:
         """Whether ``state`` (arrived at ``now``) shows the vehicle's clock went back."""
-        latest = self.state.time_s if self.state is not None else None
+        latest = self.latest_time
         if not self.restart.observe(state.time_s, latest, now):
             return False
         self.restarted_from = (latest if latest is not None else math.nan, state.time_s)
@@ -134,7 +147,7 @@ class VehicleView:
 
     def accept(self, state: VesselState, now: float, *, realtime: bool) -> Arrival:
         """Judge ``state`` against the latest; a new one becomes the latest."""
-        latest = self.state.time_s if self.state is not None else None
+        latest = self.latest_time
         if latest is not None and (state.time_s < latest or (realtime and state.time_s == latest)):
             return Arrival.REJECTED  # out of order or duplicated on the link
         if latest is not None and state.time_s == latest:

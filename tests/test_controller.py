@@ -156,8 +156,8 @@ def test_lyapunov_v2_decreases_along_sampled_run():
     ctrl = GuidanceController.create(MODEL, C1, C2, K0, 0.01)
     v2s: list[float] = []
 
-    def record(k, t, x, ref, out, b):
-        v2, _, _ = _v2_and_derivative(x, out.b_hat, t)
+    def record(tick):
+        v2, _, _ = _v2_and_derivative(tick.x, tick.out.b_hat, tick.t)
         v2s.append(v2)
 
     run_closed_loop(
@@ -244,7 +244,7 @@ def test_rate_limit_predicts_divergence_of_the_nonlinear_loop():
             (0.0, 2.5 - 2.5, 0.0, 0.01, 0.0, 0.0),
             (0.0, 0.0, 0.0),
             int(5 * rate),
-            lambda k, t, x, ref, out, b, errs=errs: errs.append(abs(x[5]) + abs(x[4])),
+            lambda tick, errs=errs: errs.append(abs(tick.x[5]) + abs(tick.x[4])),
         )
         finals[rate] = errs[-1]
     slow, fast = sorted(finals)

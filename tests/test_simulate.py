@@ -57,9 +57,9 @@ def test_integrator_matches_solve_ivp_at_tight_tolerance(paper):
     taus: list[tuple[float, float, float]] = []
     rk_states: list[tuple[float, ...]] = []
 
-    def rec(k, t, x, ref, out, b):
-        taus.append(out.tau)
-        rk_states.append(x)
+    def rec(tick):
+        taus.append(tick.out.tau)
+        rk_states.append(tick.x)
 
     ticks = 3000  # 30 s, through the large initial transient
     run_closed_loop(

@@ -21,9 +21,11 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import NoReturn, TypeVar
 
+from protocol.signing import SigningKeyError, load_key
 from service.core.errors import ParameterError
 
 T = TypeVar("T")
+ArgumentContainer = argparse.ArgumentParser | argparse._ArgumentGroup  # where add_argument goes
 
 EXIT_USAGE = 2
 
@@ -165,6 +167,40 @@ def add_events_fd(parser: argparse.ArgumentParser) -> None:
     """Add ``--events-fd FD`` (see `service.reporting.EventChannel`) to ``parser``."""
     _add_fd(parser, "--events-fd", "milestones (armed, failsafe, restart, ...) as JSON lines to "
             "this inherited file descriptor")  # fmt: skip
+
+
+SIGNING_KEY_HELP = (
+    "MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
+    "python -m protocol.signing keygen FILE)"
+)
+
+
+def add_signing_key(parser: argparse.ArgumentParser | ArgumentContainer, use: str) -> None:
+    """Add ``--signing-key FILE`` to ``parser``; ``use`` says what is signed with it."""
+    parser.add_argument("--signing-key", type=Path, metavar="FILE",
+                        help=f"{SIGNING_KEY_HELP}: {use}")  # fmt: skip
+
+
+def read_signing_key(path: Path | None) -> bytes | None:
+    """The key in ``--signing-key``'s file; a bad file is a `UsageError` naming the option."""
+    try:
+        return None if path is None else load_key(path)
+    except SigningKeyError as exc:
+        raise UsageError(f"--signing-key: {exc}") from None
+
+
+def add_telemetry_options(parser: argparse.ArgumentParser | ArgumentContainer, what: str) -> None:
+    """Add ``--no-telemetry`` and ``--telemetry-decimation N``; ``what`` is what is published."""
+    parser.add_argument(
+        "--no-telemetry", action="store_true", help=f"do not publish {what} on zenoh"
+    )
+    parser.add_argument(
+        "--telemetry-decimation",
+        type=integer(1, 10**6),
+        default=1,
+        metavar="N",
+        help=f"publish every N-th tick's {what} (default 1: every tick)",
+    )
 
 
 def fd_problem(fd: int) -> str | None:
