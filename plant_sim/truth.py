@@ -9,20 +9,10 @@ publishes the truth, so the class lives here.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
-
-import zenoh
+from typing import Any, Unpack
 
 from service.telemetry import schema
-from service.telemetry.publisher import (
-    DEFAULT_FLUSH_PERIOD,
-    DEFAULT_PEER_GRACE,
-    DEFAULT_QUEUE_SIZE,
-    DEFAULT_RETRY_PERIOD,
-    BackgroundPublisher,
-    Report,
-)
-from service.telemetry.session import SessionSettings
+from service.telemetry.publisher import BackgroundPublisher, PublisherOptions
 
 __all__ = ["SimTruthPublisher"]
 
@@ -36,32 +26,10 @@ class SimTruthPublisher(BackgroundPublisher):
 
     role = "sim"
 
-    def __init__(
-        self,
-        sysid: int,
-        *,
-        settings: SessionSettings | None = None,
-        session: zenoh.Session | None = None,
-        decimation: int = 1,
-        queue_size: int = DEFAULT_QUEUE_SIZE,
-        on_problem: Report | None = None,
-        flush_period: float = DEFAULT_FLUSH_PERIOD,
-        retry_period: float = DEFAULT_RETRY_PERIOD,
-        peer_grace: float = DEFAULT_PEER_GRACE,
-    ) -> None:
-        super().__init__(
-            sysid,
-            settings=settings,
-            session=session,
-            decimation=decimation,
-            queue_size=queue_size,
-            on_problem=on_problem,
-            flush_period=flush_period,
-            retry_period=retry_period,
-            peer_grace=peer_grace,
-        )
-        self._state = self._add_channel(schema.SIM_STATE, decimation)
-        self._disturbance = self._add_channel(schema.SIM_DISTURBANCE, decimation)
+    def __init__(self, sysid: int, **options: Unpack[PublisherOptions]) -> None:
+        super().__init__(sysid, **options)
+        self._state = self._add_channel(schema.SIM_STATE, self.decimation)
+        self._disturbance = self._add_channel(schema.SIM_DISTURBANCE, self.decimation)
 
     def publish_state(self, sample: Mapping[str, Any]) -> bool:
         """Queue a true-state sample (:func:`~service.telemetry.schema.sim_state_sample`)."""

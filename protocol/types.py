@@ -25,6 +25,7 @@ types to and from MAVLink messages.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import Any
@@ -47,6 +48,18 @@ ANGLE_WRAP_TOLERANCE = 1.0e-6  # [rad] slack on |err_psi| <= pi for float32 roun
 UINT32_MAX = 2**32 - 1  # [-] largest sequence number or counter on the wire
 ORIGIN_LATITUDE_LIMIT = 85.0  # [deg] bound on |lat0|; the flat-earth map degrades at the poles
 ALTITUDE_LIMIT = 1.0e4  # [m] bound on |alt0| of a geodetic origin
+# (limit, unit) of each kind of field, for `check_fields`
+POSITION = (POSITION_LIMIT, "m")
+HEADING = (HEADING_LIMIT, "rad")
+SPEED = (SPEED_LIMIT, "m/s")
+FORCE = (FORCE_LIMIT, "N")
+MOMENT = (MOMENT_LIMIT, "N.m")
+STATE_BOUNDS = {
+    "x": POSITION, "y": POSITION, "psi": HEADING, "u": SPEED, "v": SPEED,
+    "r": (YAW_RATE_LIMIT, "rad/s"),
+}  # fmt: skip
+FORCE_BOUNDS = {"surge": FORCE, "sway": FORCE, "yaw": MOMENT}
+BHAT = {"bhat_surge": FORCE, "bhat_sway": FORCE, "bhat_yaw": MOMENT}
 
 
 def wrap_angle(a: Any) -> Any:
@@ -131,6 +144,17 @@ def check_magnitude_or_nan(field: str, value: float, limit: float, unit: str) ->
     if math.isnan(value):
         return value
     return check_magnitude(field, value, limit, unit)
+
+
+def check_fields(
+    message: object, bounds: Mapping[str, tuple[float, str]], *, nan_ok: bool = False
+) -> None:
+    """`check_magnitude` on each of ``message``'s fields named in ``bounds`` (name: (limit,
+    unit)), in order, the field named ``Type.name``; with ``nan_ok`` a NaN passes."""
+    check = check_magnitude_or_nan if nan_ok else check_magnitude
+    kind = type(message).__name__
+    for name, (limit, unit) in bounds.items():
+        check(f"{kind}.{name}", getattr(message, name), limit, unit)
 
 
 def check_time(field: str, value: float) -> float:
@@ -248,12 +272,7 @@ class VesselState:
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
         check_time("VesselState.time_s", self.time_s)
-        check_magnitude("VesselState.x", self.x, POSITION_LIMIT, "m")
-        check_magnitude("VesselState.y", self.y, POSITION_LIMIT, "m")
-        check_magnitude("VesselState.psi", self.psi, HEADING_LIMIT, "rad")
-        check_magnitude("VesselState.u", self.u, SPEED_LIMIT, "m/s")
-        check_magnitude("VesselState.v", self.v, SPEED_LIMIT, "m/s")
-        check_magnitude("VesselState.r", self.r, YAW_RATE_LIMIT, "rad/s")
+        check_fields(self, STATE_BOUNDS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,12 +300,7 @@ class GuidanceContext:
 
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
-        check_magnitude("GuidanceContext.ref_x", self.ref_x, POSITION_LIMIT, "m")
-        check_magnitude("GuidanceContext.ref_y", self.ref_y, POSITION_LIMIT, "m")
-        check_magnitude("GuidanceContext.ref_psi", self.ref_psi, HEADING_LIMIT, "rad")
-        check_magnitude("GuidanceContext.bhat_surge", self.bhat_surge, FORCE_LIMIT, "N")
-        check_magnitude("GuidanceContext.bhat_sway", self.bhat_sway, FORCE_LIMIT, "N")
-        check_magnitude("GuidanceContext.bhat_yaw", self.bhat_yaw, MOMENT_LIMIT, "N.m")
+        check_fields(self, {"ref_x": POSITION, "ref_y": POSITION, "ref_psi": HEADING, **BHAT})
 
 
 @dataclass(frozen=True, slots=True)
@@ -333,9 +347,7 @@ class ForceSetpoint:
         check_time("ForceSetpoint.time_s", self.time_s)
         check_time("ForceSetpoint.state_time_s", self.state_time_s)
         check_uint32("ForceSetpoint.seq", self.seq)
-        check_magnitude("ForceSetpoint.surge", self.surge, FORCE_LIMIT, "N")
-        check_magnitude("ForceSetpoint.sway", self.sway, FORCE_LIMIT, "N")
-        check_magnitude("ForceSetpoint.yaw", self.yaw, MOMENT_LIMIT, "N.m")
+        check_fields(self, FORCE_BOUNDS)
         if self.context is not None:
             self.context.validate()
         if self.failsafe:
@@ -424,14 +436,9 @@ class GuidanceStatus:
         check_time("GuidanceStatus.time_s", self.time_s)
         check_mode("GuidanceStatus.mode", int(self.mode))
         check_flags("GuidanceStatus.flags", int(self.flags), GuidanceStatusFlags)
-        check_magnitude_or_nan("GuidanceStatus.err_x", self.err_x, POSITION_LIMIT, "m")
-        check_magnitude_or_nan("GuidanceStatus.err_y", self.err_y, POSITION_LIMIT, "m")
-        check_magnitude_or_nan(
-            "GuidanceStatus.err_psi", self.err_psi, math.pi + ANGLE_WRAP_TOLERANCE, "rad"
-        )
-        check_magnitude_or_nan("GuidanceStatus.bhat_surge", self.bhat_surge, FORCE_LIMIT, "N")
-        check_magnitude_or_nan("GuidanceStatus.bhat_sway", self.bhat_sway, FORCE_LIMIT, "N")
-        check_magnitude_or_nan("GuidanceStatus.bhat_yaw", self.bhat_yaw, MOMENT_LIMIT, "N.m")
+        wrapped = (math.pi + ANGLE_WRAP_TOLERANCE, "rad")
+        errors = {"err_x": POSITION, "err_y": POSITION, "err_psi": wrapped}
+        check_fields(self, {**errors, **BHAT}, nan_ok=True)
         check_uint32("GuidanceStatus.overruns", self.overruns)
         if not math.isnan(self.state_age):
             check_time("GuidanceStatus.state_age", self.state_age)

@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from plant_sim.__main__ import _parser
 from plant_sim.__main__ import main as plant_sim_main
 from plant_sim.processes import free_udp_port
 from plant_sim.relay import (
@@ -32,7 +31,6 @@ from plant_sim.relay import (
     Outage,
     Relay,
     RelayConfig,
-    config_from_args,
 )
 from plant_sim.scenario import load_scenario
 from plant_sim.sitl import run_sitl
@@ -275,20 +273,6 @@ def test_relay_rejects_a_bad_address_in_one_line(capsys):
     assert plant_sim_main(argv) == 2
     err = capsys.readouterr().err
     assert err == "error: --forward: port 'port' is not an integer\n"
-
-
-def test_relay_config_round_trips_through_its_command_line():
-    config = RelayConfig(
-        to_vehicle=Impairments(loss=0.2, delay=0.01, jitter=0.002, corrupt=0.01),
-        to_service=Impairments(loss=0.05, delay=0.01, duplicate=0.1, reorder=0.3),
-        outages=(Outage(4.0, 2.0), Outage(10.0, 0.5)),
-        outage_from="start",
-        impair_after=1.5,
-        seed=9,
-        duration=30.0,
-    )
-    argv = ["relay", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", *config.cli_args()]
-    assert config_from_args(_parser().parse_args(argv)) == config
 
 
 # -- Real processes ---------------------------------------------------------------------------

@@ -718,24 +718,16 @@ def test_service_drops_and_counts_each_hostile_state(lockstep_service, frame, co
     service = lockstep_service
     node = service.node
     before = (service.counters.rejected, dict(service.errors))
-    held = (
-        service.session.vehicle.state,
-        node._beta,
-        service.counters.ticks,
-        node.seq,
-        service.session.phase.mode,
-        service.session.schedule.answer,
-    )
+
+    def held() -> tuple[Any, ...]:
+        session = service.session
+        return (session.vehicle.state, node._beta, service.counters.ticks, node.seq,
+                session.phase.mode, session.schedule.answer)  # fmt: skip
+
+    held_before = held()
     for msg in _parse_all(frame):
         service._handle(msg, time.monotonic())
-    assert (
-        service.session.vehicle.state,
-        node._beta,
-        service.counters.ticks,
-        node.seq,
-        service.session.phase.mode,
-        service.session.schedule.answer,
-    ) == held
+    assert held() == held_before
     if counter == "rejected":
         assert service.counters.rejected == before[0] + 1
     elif counter == "nothing":  # the lockstep vehicle repeating its state: not used again

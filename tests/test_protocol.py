@@ -511,12 +511,15 @@ def test_geodetic_mapping_inverts(lat0: float, lon0: float, x: float, y: float) 
 # --- rejection -----------------------------------------------------------------------------
 
 
+def overridden(msg: Any, **overrides: Any) -> Any:
+    """``msg`` with some fields overridden, parsed from bytes."""
+    fields = {name: getattr(msg, name) for name in msg.fieldnames}
+    return through_wire(type(msg)(**{**fields, **overrides}))
+
+
 def odometry(**overrides: Any) -> Any:
     """An ODOMETRY message of STATE with some fields overridden, parsed from bytes."""
-    msg = mapping.encode_odometry(new_mav(1, 1), STATE)
-    fields = {name: getattr(msg, name) for name in msg.fieldnames}
-    fields.update(overrides)
-    return through_wire(dialect.MAVLink_odometry_message(**fields))
+    return overridden(mapping.encode_odometry(new_mav(1, 1), STATE), **overrides)
 
 
 @pytest.mark.parametrize(
@@ -680,10 +683,7 @@ def test_setpoint_to_all_components_is_accepted() -> None:
 
 def raw_status(**overrides: Any) -> Any:
     """A GUIDANCE_STATUS of STATUS with fields overridden, parsed from bytes."""
-    msg = mapping.encode_guidance_status(new_mav(1, 1), STATUS)
-    fields = {name: getattr(msg, name) for name in msg.fieldnames}
-    fields.update(overrides)
-    return through_wire(dialect.MAVLink_guidance_status_message(**fields))
+    return overridden(mapping.encode_guidance_status(new_mav(1, 1), STATUS), **overrides)
 
 
 @pytest.mark.parametrize(

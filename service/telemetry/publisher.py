@@ -64,7 +64,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Self
+from typing import Any, Self, TypedDict, Unpack
 
 import zenoh
 
@@ -265,6 +265,19 @@ class EnqueueCost:
     mean_s: float
     max_s: float
     calls: int
+
+
+class PublisherOptions(TypedDict, total=False):
+    """The keyword arguments every publisher takes (:class:`TelemetryPublisher`'s parameters)."""
+
+    settings: SessionSettings | None
+    session: zenoh.Session | None
+    decimation: int
+    queue_size: int
+    on_problem: Report | None
+    flush_period: float  # [s]
+    retry_period: float  # [s]
+    peer_grace: float  # [s]
 
 
 class BackgroundPublisher:
@@ -538,32 +551,16 @@ class TelemetryPublisher(BackgroundPublisher):
         self,
         sysid: int,
         *,
-        settings: SessionSettings | None = None,
-        session: zenoh.Session | None = None,
         config: Mapping[str, Any] | None = None,
-        decimation: int = 1,
-        queue_size: int = DEFAULT_QUEUE_SIZE,
-        on_problem: Report | None = None,
-        flush_period: float = DEFAULT_FLUSH_PERIOD,
-        retry_period: float = DEFAULT_RETRY_PERIOD,
-        peer_grace: float = DEFAULT_PEER_GRACE,
         status_period: float = DEFAULT_STATUS_PERIOD,
+        **options: Unpack[PublisherOptions],
     ) -> None:
-        super().__init__(
-            sysid,
-            settings=settings,
-            session=session,
-            decimation=decimation,
-            queue_size=queue_size,
-            on_problem=on_problem,
-            flush_period=flush_period,
-            retry_period=retry_period,
-            peer_grace=peer_grace,
-        )
+        super().__init__(sysid, **options)
         self.config = dict(config or {})
         self.status_period = status_period
-        self._telemetry = self._add_channel(schema.TELEMETRY, decimation)
-        self._status = _Channel(schema.key(sysid, schema.STATUS), 1, max(queue_size // 16, 8))
+        self._telemetry = self._add_channel(schema.TELEMETRY, self.decimation)
+        queue_size = max(self.queue_size // 16, 8)
+        self._status = _Channel(schema.key(sysid, schema.STATUS), 1, queue_size)
         self._status_latest: Mapping[str, Any] = {}
         self._status_change_key: tuple[Any, ...] | None = None
         self._status_seq = 0
