@@ -131,6 +131,8 @@ def check_magnitude(field: str, value: float, limit: float, unit: str) -> float:
     MessageRejected
         If *value* is NaN, infinite, or too large in magnitude.
     """
+    if abs(value) < limit:  # the common case first: NaN and infinities fail it too
+        return value
     check_finite(field, value, unit)
     if not abs(value) < limit:
         raise MessageRejected(
@@ -151,10 +153,10 @@ def check_fields(
 ) -> None:
     """`check_magnitude` on each of ``message``'s fields named in ``bounds`` (name: (limit,
     unit)), in order, the field named ``Type.name``; with ``nan_ok`` a NaN passes."""
-    check = check_magnitude_or_nan if nan_ok else check_magnitude
-    kind = type(message).__name__
     for name, (limit, unit) in bounds.items():
-        check(f"{kind}.{name}", getattr(message, name), limit, unit)
+        value = getattr(message, name)
+        if not abs(value) < limit and not (nan_ok and math.isnan(value)):
+            check_magnitude(f"{type(message).__name__}.{name}", value, limit, unit)
 
 
 def check_time(field: str, value: float) -> float:
