@@ -220,7 +220,7 @@ class VehicleServer:
             event = self.codec.decode(msg)
             if event is not None:
                 session.receive(event, time.monotonic())
-                self._send_all(session.poll(time.monotonic()))  # a lockstep state at once
+                self._send_all(session.take_outputs())  # a lockstep state at once
 
         try:
             while not stop.is_set() and not session.done:

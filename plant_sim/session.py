@@ -181,6 +181,7 @@ class VehicleSession:
         self._outbox: list[Output] = []
         self._start = math.nan  # wall [s] at simulated time 0 (real time)
         self._k = 0  # lockstep step index
+        self._step_unbooked = False  # lockstep: its rows and ground-station messages are due
         self._next_heartbeat = -math.inf  # wall [s]
         self._state_sent = -math.inf  # wall [s] of the latest state sent (lockstep resend)
         self._next_state = 0.0  # simulated [s] (real time)
@@ -237,6 +238,11 @@ class VehicleSession:
     def poll(self, now: float) -> list[Output]:
         """Run what is due at ``now`` [s, wall]; return what to send, in order."""
         box = self._outbox
+        if self._step_unbooked:
+            self._step_unbooked = False  # lockstep: its rows and ground-station messages are due
+            self.vessel.flush_rows()
+            if self._k % self._gcs_every == 0:
+                box.append(SendGcs(self.vessel.state(), self._rejected()))
         if not self.done:
             if self.lockstep:
                 if now - self._state_sent >= LOCKSTEP_RESEND:
@@ -250,8 +256,16 @@ class VehicleSession:
         out, self._outbox = box, []
         return out
 
+    def take_outputs(self) -> list[Output]:
+        """What the events so far ask to send, without running what is due (the loop sends a
+        lockstep state this way as soon as it is stepped)."""
+        out, self._outbox = self._outbox, []
+        return out
+
     def next_wakeup(self) -> float:
         """When :meth:`poll` next has something to do [s, wall]."""
+        if self._step_unbooked:
+            return -math.inf
         t = self._next_heartbeat
         if self.done:
             return t
@@ -291,10 +305,10 @@ class VehicleSession:
             return
         self._k += 1
         vessel.advance(self._k * self.period)
-        self._send_state(now)  # first: the controller works while we do the bookkeeping
-        vessel.flush_rows()
-        if self._k % self._gcs_every == 0:
-            self._outbox.append(SendGcs(vessel.state(), self._rejected()))
+        self._send_state(now)
+        # The rows and the ground station's messages wait for the next poll: the loop sends
+        # the state first (take_outputs), and the controller works while we do them.
+        self._step_unbooked = True
 
     # Real time ------------------------------------------------------------------------------
 

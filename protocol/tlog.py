@@ -4,6 +4,7 @@ A .tlog is a sequence of records, each an 8-byte big-endian timestamp (microseco
 the UNIX epoch) followed by one raw MAVLink frame. pymavlink's ``mavutil.mavlink_connection``
 reads it back (``mavlogfile``), as do MAVExplorer and QGroundControl. Both directions of a link
 are logged; the file is flushed regularly so a stop at any moment leaves whole records.
+Records are packed and written in batches, so logging a message costs a loop little.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ class TlogWriter:
         self.path = path
         self._fh = path.open("wb")
         self._flush_every = flush_every
-        self._pending = 0
+        self._pending: list[tuple[int, bytes]] = []  # ([us] stamp, frame), not yet written
         self.records = 0
 
     def write(self, frame: bytes | bytearray, stamp_s: float | None = None) -> None:
@@ -31,12 +32,18 @@ class TlogWriter:
         if self._fh.closed:
             return
         stamp = time.time() if stamp_s is None else stamp_s
-        self._fh.write(_STAMP.pack(int(stamp * 1e6)) + bytes(frame))
+        self._pending.append((int(stamp * 1e6), bytes(frame)))
         self.records += 1
-        self._pending += 1
-        if self._pending >= self._flush_every:
-            self._fh.flush()
-            self._pending = 0
+        if len(self._pending) >= self._flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write what is pending and flush the file."""
+        if self._fh.closed:
+            return
+        self._fh.write(b"".join(_STAMP.pack(stamp) + frame for stamp, frame in self._pending))
+        self._pending.clear()
+        self._fh.flush()
 
     def write_message(self, msg: Any) -> None:
         """Log a message that was packed or parsed (its buffer is its frame)."""
@@ -47,5 +54,5 @@ class TlogWriter:
     def close(self) -> None:
         """Flush and close (idempotent)."""
         if not self._fh.closed:
-            self._fh.flush()
+            self.flush()
             self._fh.close()

@@ -208,7 +208,7 @@ class GuidanceService:
             if self._drain(until) > 0:
                 self._empty_wakeups = 0
                 now = time.monotonic()
-                self._send_all(session.poll(now))  # a lockstep answer goes out at once
+                self._send_all(session.poll(now))
                 if session.schedule.early_tick_due(now):
                     return
             else:
@@ -220,7 +220,8 @@ class GuidanceService:
         """Handle pending messages, at most `MAX_DRAIN` and only until monotonic time ``until``
         (so that a flood cannot hold a tick past its deadline); return how many."""
         n = 0
-        recv, decode, receive = self.link.recv_msg, self.codec.decode, self.session.receive
+        session = self.session
+        recv, decode, receive = self.link.recv_msg, self.codec.decode, session.receive
         while n < MAX_DRAIN and (n == 0 or time.monotonic() < until):
             try:
                 msg = recv()
@@ -240,6 +241,7 @@ class GuidanceService:
                     receive(event, now)
             except Exception as exc:  # one bad message must not stop control
                 self._reports.add(f"failure handling {msg.get_type()}", repr(exc))
+            self._send_all(session.take_outputs())  # a lockstep answer goes out at once
         if self.peer is not None and self.peer.events:
             rule = self.peer.rule
             for peer_event in self.peer.take_events():

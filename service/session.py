@@ -145,8 +145,7 @@ class GuidanceSession:
             self.node, self.vehicle, self.schedule, self.clock, options, self.counters,
             self.timing, self.reports,
         )  # fmt: skip
-        # The link's peer rule, for status: () -> (peer address or None, changes, drops); set
-        # by the loop where the link has one (udp and tcpin links).
+        # () -> (peer address or None, changes, drops): set by a loop whose link has a peer rule
         self.peer_info: Callable[[], tuple[str | None, int, int]] | None = None
         if traits.needs_origin and config.origin is None:
             log.warning(NO_ORIGIN)
@@ -177,9 +176,7 @@ class GuidanceSession:
 
     def receive(self, event: Event, now: float) -> None:
         """Handle one event that arrived at ``now`` [s, wall]."""
-        outputs = self._handlers[type(event)](event, now)
-        if outputs:
-            self._outbox += outputs
+        self._outbox += self._handlers[type(event)](event, now) or ()
 
     def poll(self, now: float) -> list[Output]:
         """Run what is due at ``now`` [s, wall]; return what to send, in order."""
@@ -196,6 +193,11 @@ class GuidanceSession:
         due = self.schedule.poll(now)
         if due is not None:
             self._tick(due)
+        return self.take_outputs()
+
+    def take_outputs(self) -> list[Output]:
+        """What the events so far ask to send, without running what is due (the loop sends a
+        lockstep answer this way the moment it is decided)."""
         out, self._outbox = self._outbox, []
         return out
 
