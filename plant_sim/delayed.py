@@ -28,21 +28,26 @@ from __future__ import annotations
 import heapq
 import math
 import random
-from dataclasses import dataclass, replace
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from plant_sim.closed_loop import plant_rhs
+from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from protocol.types import VesselState
+from service.config.guidance import GuidanceConfig
+from service.core.model import VesselParameters
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS, GuidanceNode, TickOutput
 from service.phases import TICK_SENDS, TRANSITIONS, Effect, Phase, Sends, tick_trigger
 from service.record.timeseries import COLUMNS, Timeseries, row
 
 NS = 1_000_000_000  # [ns/s]
 _SETPOINT, _PROBE, _TIMEOUT, _SAMPLE, _STATE, _TICK = range(6)  # event order at one instant
+_NO_FORCE = (0.0, 0.0, 0.0)  # [N, N, N m]
 
 
 @dataclass(frozen=True)
@@ -125,105 +130,205 @@ def run_delayed(
     g = scenario.guidance
     config = replace(g, prediction=replace(g.prediction, enabled=prediction))
     node = GuidanceNode(config)
-    ticker = _Ticker(node)
-    rng = random.Random(link.seed)
-    truth, disturbance = scenario.truth, scenario.disturbance()
-    period_ns = _ns(g.period)
-    sample_ns = _ns(1.0 / (link.state_rate or scenario.state_rate))
-    end_ns = _ns(scenario.duration if duration is None else duration)
-    max_step = g.period / scenario.substeps  # [s]
-    timeout_ns = _ns(scenario.setpoint_timeout)
+    loop = _Loop(
+        config=config,
+        link=link,
+        ticker=_Ticker(node),
+        wire=_Wire(link=link, rng=random.Random(link.seed)),
+        truth=scenario.truth,
+        disturbance=scenario.disturbance(),
+        steps=_Steps(
+            period=_ns(g.period),
+            sample=_ns(1.0 / (link.state_rate or scenario.state_rate)),
+            timeout=_ns(scenario.setpoint_timeout),
+            max_step=g.period / scenario.substeps,
+        ),
+        x=(*scenario.eta0, *scenario.nu0),
+    )
+    loop.events.push(0, _SAMPLE)
+    loop.events.push(_ns(link.phase), _TICK)
+    loop.run(_ns(scenario.duration if duration is None else duration))
+    rec = loop.record
+    return DelayedRun(
+        timeseries=Timeseries(np.array(rec.rows, dtype=float).reshape(-1, len(COLUMNS))),
+        horizon=np.array(rec.horizons),
+        prediction_error=np.array(rec.errors),
+        failsafes=loop.ticker.failsafes,
+        timeouts=rec.timeouts,
+        horizon_clips=node.horizon_clips,
+        lost_states=rec.lost_states,
+        lost_setpoints=rec.lost_setpoints,
+    )
 
-    def delay_ns(nominal: float) -> int | None:
-        if link.loss > 0.0 and rng.random() < link.loss:
+
+class _Steps(NamedTuple):
+    """The model's fixed intervals, and the longest integration step."""
+
+    period: int  # [ns] between the service's ticks
+    sample: int  # [ns] between the vehicle's states
+    timeout: int  # [ns] after which the vehicle drops the setpoint it holds
+    max_step: float  # [s] longest RK4 step of the true vessel
+
+
+@dataclass
+class _Events:
+    """The events to come, earliest first; at one instant by kind, then in the order pushed."""
+
+    heap: list[tuple[int, int, int, Any]] = field(default_factory=list)
+    pushed: int = 0  # events pushed so far: the tie-break that keeps the pushing order
+
+    def __bool__(self) -> bool:
+        return bool(self.heap)
+
+    def push(self, t: int, kind: int, data: Any = None) -> None:
+        """An event of ``kind`` at ``t`` [ns]."""
+        self.pushed += 1
+        heapq.heappush(self.heap, (t, kind, self.pushed, data))
+
+    def pop(self) -> tuple[int, int, Any]:
+        """The next event: its time [ns], kind and data."""
+        t, kind, _, data = heapq.heappop(self.heap)
+        return t, kind, data
+
+
+@dataclass
+class _Wire:
+    """The link's seeded draws: each message's delay, or its loss."""
+
+    link: Link
+    rng: random.Random
+
+    def delay_ns(self, nominal: float) -> int | None:
+        """A message's delay [ns] about ``nominal`` [s]; None when it is lost."""
+        link = self.link
+        if link.loss > 0.0 and self.rng.random() < link.loss:
             return None
-        jitter = rng.uniform(-link.jitter, link.jitter) if link.jitter > 0.0 else 0.0
+        jitter = self.rng.uniform(-link.jitter, link.jitter) if link.jitter > 0.0 else 0.0
         return _ns(max(0.0, nominal + jitter))
 
-    events: list[tuple[int, int, int, Any]] = []
-    counter = 0
 
-    def push(t: int, kind: int, data: Any = None) -> None:
-        nonlocal counter
-        counter += 1
-        heapq.heappush(events, (t, kind, counter, data))
+@dataclass
+class _Record:
+    """A row per tick that sent a setpoint, and the run's counts."""
 
-    push(0, _SAMPLE)
-    push(_ns(link.phase), _TICK)
-    x: tuple[float, ...] = (*scenario.eta0, *scenario.nu0)
-    now_ns = 0
-    force = (0.0, 0.0, 0.0)  # applied by the vehicle [N, N, N m]
-    held_seq = 0
-    latest: VesselState | None = None
-    rows: list[tuple[float, ...]] = []
-    horizons: list[float] = []
-    errors: list[float] = []
-    probes: dict[int, tuple[int, float, float]] = {}  # seq -> (row index, x_hat, y_hat)
-    timeouts = lost_states = lost_setpoints = 0
-    while events:
-        t_ns, kind, _, data = heapq.heappop(events)
-        if t_ns > end_ns:
-            break
-        if t_ns > now_ns:
-            x = _integrate(truth, disturbance, force, x, now_ns / NS, t_ns / NS, max_step)
-            now_ns = t_ns
+    rows: list[tuple[float, ...]] = field(default_factory=list)
+    horizons: list[float] = field(default_factory=list)
+    errors: list[float] = field(default_factory=list)  # NaN until the tick's probe
+    # seq -> (row index, x_hat, y_hat): the prediction to check once that setpoint acts
+    probes: dict[int, tuple[int, float, float]] = field(default_factory=dict)
+    timeouts: int = 0
+    lost_states: int = 0
+    lost_setpoints: int = 0
+
+
+@dataclass
+class _Loop:
+    """The vehicle, the link and the service, advanced from event to event."""
+
+    config: GuidanceConfig
+    link: Link
+    ticker: _Ticker
+    wire: _Wire
+    truth: VesselParameters
+    disturbance: Disturbance
+    steps: _Steps
+    x: tuple[float, ...]  # the true vessel at ``now_ns``
+    now_ns: int = 0
+    force: tuple[float, float, float] = _NO_FORCE  # applied by the vehicle [N, N, N m]
+    held_seq: int = 0  # sequence number of the setpoint the vehicle holds
+    latest: VesselState | None = None  # the newest state the service has received
+    events: _Events = field(default_factory=_Events)
+    record: _Record = field(default_factory=_Record)
+
+    def run(self, end_ns: int) -> None:
+        """Handle the events up to ``end_ns`` [ns], the true vessel integrated between them."""
+        while self.events:
+            t_ns, kind, data = self.events.pop()
+            if t_ns > end_ns:
+                break
+            if t_ns > self.now_ns:
+                self.x = _integrate(self.truth, self.disturbance, self.force, self.x,
+                                    self.now_ns / NS, t_ns / NS, self.steps.max_step)  # fmt: skip
+                self.now_ns = t_ns
+            _HANDLERS[kind](self, t_ns, data)
+
+    def setpoint(self, t_ns: int, data: tuple[int, tuple[float, float, float]]) -> None:
+        """A setpoint reaches the vehicle: held if newer than the one it holds."""
+        seq, tau = data
+        if seq > self.held_seq:
+            self.held_seq, self.force = seq, tau
+            self.events.push(t_ns + self.steps.timeout, _TIMEOUT, seq)
+
+    def timeout(self, t_ns: int, seq: int) -> None:
+        """The setpoint ``seq`` has timed out: zero force, if it is still the one held."""
+        if seq == self.held_seq and self.force != _NO_FORCE:
+            self.force = _NO_FORCE
+            self.record.timeouts += 1
+
+    def probe(self, t_ns: int, seq: int) -> None:
+        """Setpoint ``seq`` acts now: how far the tick's prediction is from the truth [m]."""
+        k_row, xh, yh = self.record.probes.pop(seq)
+        self.record.errors[k_row] = math.hypot(self.x[0] - xh, self.x[1] - yh)
+
+    def sample(self, t_ns: int, _: None) -> None:
+        """The vehicle samples its state and sends it."""
+        self.events.push(t_ns + self.steps.sample, _SAMPLE)
+        d = self.wire.delay_ns(self.link.up)
+        if d is None:
+            self.record.lost_states += 1
+        else:
+            self.events.push(t_ns + d, _STATE, VesselState(t_ns / NS, *self.x))
+
+    def state(self, t_ns: int, state: VesselState) -> None:
+        """A state reaches the service: kept if newer than the latest."""
+        if self.latest is None or state.time_s > self.latest.time_s:
+            self.latest = state
+
+    def tick(self, t_ns: int, _: None) -> None:
+        """The service ticks on the latest state it has and sends its setpoint."""
+        self.events.push(t_ns + self.steps.period, _TICK)
+        act_ns = t_ns + _ns(self.link.down)
+        if self.latest is None:
+            return
         t = t_ns / NS
-        if kind == _SETPOINT:
-            seq, tau = data
-            if seq > held_seq:
-                held_seq, force = seq, tau
-                push(t_ns + timeout_ns, _TIMEOUT, seq)
-        elif kind == _TIMEOUT:
-            if data == held_seq and force != (0.0, 0.0, 0.0):
-                force = (0.0, 0.0, 0.0)
-                timeouts += 1
-        elif kind == _PROBE:
-            k_row, xh, yh = probes.pop(data)
-            errors[k_row] = math.hypot(x[0] - xh, x[1] - yh)
-        elif kind == _SAMPLE:
-            push(t_ns + sample_ns, _SAMPLE)
-            d = delay_ns(link.up)
-            if d is None:
-                lost_states += 1
-            else:
-                push(t_ns + d, _STATE, VesselState(t, *x))
-        elif kind == _STATE:
-            if latest is None or data.time_s > latest.time_s:
-                latest = data
-        elif kind == _TICK:
-            push(t_ns + period_ns, _TICK)
-            act_ns = t_ns + _ns(link.down)
-            if latest is None:
-                continue
-            out = ticker.tick(latest, t, act_ns / NS)
-            sp = out.setpoint
-            tau = (0.0, 0.0, 0.0) if sp.failsafe else (sp.surge, sp.sway, sp.yaw)
-            d = delay_ns(link.down)
-            if d is None:
-                lost_setpoints += 1
-            else:
-                push(t_ns + d, _SETPOINT, (sp.seq, tau))
-            assert node.reference_start is not None  # set by the first tick that sends
-            ref = config.reference(t - node.reference_start)
-            b = disturbance(t)
-            b_hat = out.step.b_hat if out.step is not None else (math.nan,) * 3
-            rows.append(row(t=t, state=x, reference=ref.pos, tau=force, b=b, b_hat=b_hat))
-            horizons.append(out.horizon)
-            errors.append(math.nan)
-            if out.predicted is not None and d is not None:
-                probes[sp.seq] = (len(rows) - 1, out.predicted.x, out.predicted.y)
-                push(act_ns, _PROBE, sp.seq)
-    data = np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
-    return DelayedRun(
-        timeseries=Timeseries(data),
-        horizon=np.array(horizons),
-        prediction_error=np.array(errors),
-        failsafes=ticker.failsafes,
-        timeouts=timeouts,
-        horizon_clips=node.horizon_clips,
-        lost_states=lost_states,
-        lost_setpoints=lost_setpoints,
-    )
+        out = self.ticker.tick(self.latest, t, act_ns / NS)
+        sp = out.setpoint
+        tau = _NO_FORCE if sp.failsafe else (sp.surge, sp.sway, sp.yaw)
+        d = self.wire.delay_ns(self.link.down)
+        if d is None:
+            self.record.lost_setpoints += 1
+        else:
+            self.events.push(t_ns + d, _SETPOINT, (sp.seq, tau))
+        self._record_tick(t, out)
+        if out.predicted is not None and d is not None:
+            row_index = len(self.record.rows) - 1
+            self.record.probes[sp.seq] = (row_index, out.predicted.x, out.predicted.y)
+            self.events.push(act_ns, _PROBE, sp.seq)
+
+    def _record_tick(self, t: float, out: TickOutput) -> None:
+        """The row of a tick at ``t`` [s]: the truth, the reference, the force held, b and
+        b_hat; its prediction error still unknown."""
+        start = self.ticker.node.reference_start
+        assert start is not None  # set by the first tick that sends
+        ref = self.config.reference(t - start)
+        b = self.disturbance(t)
+        b_hat = out.step.b_hat if out.step is not None else (math.nan,) * 3
+        self.record.rows.append(
+            row(t=t, state=self.x, reference=ref.pos, tau=self.force, b=b, b_hat=b_hat)
+        )
+        self.record.horizons.append(out.horizon)
+        self.record.errors.append(math.nan)
+
+
+_HANDLERS: dict[int, Callable[[_Loop, int, Any], None]] = {
+    _SETPOINT: _Loop.setpoint,
+    _TIMEOUT: _Loop.timeout,
+    _PROBE: _Loop.probe,
+    _SAMPLE: _Loop.sample,
+    _STATE: _Loop.state,
+    _TICK: _Loop.tick,
+}
+"""What each kind of event does to the loop."""
 
 
 class _Ticker:

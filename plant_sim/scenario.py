@@ -25,11 +25,11 @@ loop, with the scenario's truth as the plant, goes unstable without and with pre
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from plant_sim.disturbance import Disturbance, disturbance_from_list
 from service.config import fields as val
@@ -110,43 +110,39 @@ def load_scenario(path: Path) -> Scenario:
         raise exc.in_file(path) from None
 
 
+_SIMULATION_OPTIONAL = (
+    "disturbance",
+    "substeps",
+    "steady_window",
+    "observer_after",
+    "state_rate",
+    "gcs_rate",
+    "setpoint_timeout",
+    "origin",
+)
+"""Keys of ``simulation`` that have defaults (``duration`` and ``initial_state`` do not)."""
+
+
+class _InitialState(NamedTuple):
+    """``simulation.initial_state``: the true vessel at time 0."""
+
+    eta: tuple[float, float, float]  # [m, m, rad]
+    nu: tuple[float, float, float]  # [m/s, m/s, rad/s]
+
+
 def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
+    """The scenario in ``doc``, read from ``path`` (relative paths and the default name)."""
     base = path.parent
     val.check_keys(doc, "", ("vessel", "guidance", "simulation"), [k for k in TOP_LEVEL_KEYS])
     truth = doc_vessel(doc, base)
     assert truth is not None  # "vessel" is required above
     guidance = guidance_from_mapping(doc["guidance"], base, truth)
     sim = val.mapping(doc["simulation"], "simulation")
-    val.check_keys(
-        sim,
-        "simulation",
-        ("duration", "initial_state"),
-        (
-            "disturbance",
-            "substeps",
-            "steady_window",
-            "observer_after",
-            "state_rate",
-            "gcs_rate",
-            "setpoint_timeout",
-            "origin",
-        ),
-    )
+    val.check_keys(sim, "simulation", ("duration", "initial_state"), _SIMULATION_OPTIONAL)
     duration = val.number(sim["duration"], "simulation.duration", positive=True)
-    init = val.mapping(sim["initial_state"], "simulation.initial_state")
-    val.check_keys(init, "simulation.initial_state", ("eta",), ("nu",))
-    eta0 = val.vec3(init["eta"], "simulation.initial_state.eta")
-    nu0 = val.vec3(init.get("nu", [0.0, 0.0, 0.0]), "simulation.initial_state.nu")
-    b_hat0 = guidance.b_hat0
+    initial = _initial_state(sim)
     substeps = val.integer(sim.get("substeps", 1), "simulation.substeps", minimum=1)
-    window = val.vector(
-        sim.get("steady_window", [0.5 * duration, duration]),
-        "simulation.steady_window",
-        2,
-        nonnegative=True,
-    )
-    if window[1] <= window[0]:
-        raise ConfigError("simulation.steady_window", "end must be after start")
+    window = _steady_window(sim, duration)
     observer_after = val.number(
         sim.get("observer_after", 50.0), "simulation.observer_after", nonnegative=True
     )
@@ -157,15 +153,7 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     timeout = val.number(
         sim.get("setpoint_timeout", 0.5), "simulation.setpoint_timeout", positive=True
     )
-    origin = val.vector(sim.get("origin", [63.4389, 10.3990]), "simulation.origin", 2)
-    if not -85.0 < origin[0] < 85.0:
-        raise ConfigError(
-            "simulation.origin[0]", f"latitude must be within +-85 deg, got {origin[0]:g}"
-        )
-    if not -180.0 <= origin[1] <= 180.0:
-        raise ConfigError(
-            "simulation.origin[1]", f"longitude must be within +-180 deg, got {origin[1]:g}"
-        )
+    origin = _origin(sim)
     spec = sim.get("disturbance")
     # Build once to validate; runs build their own (stateful Gauss-Markov) instances.
     disturbance_from_list(spec, "simulation.disturbance", guidance.period)
@@ -176,15 +164,52 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
         truth=truth,
         guidance=guidance,
         duration=duration,
-        eta0=eta0,
-        nu0=nu0,
-        b_hat0=b_hat0,
+        eta0=initial.eta,
+        nu0=initial.nu,
+        b_hat0=guidance.b_hat0,
         disturbance_spec=spec,
         substeps=substeps,
-        steady_window=(window[0], window[1]),
+        steady_window=window,
         observer_after=observer_after,
         state_rate=state_rate,
         gcs_rate=gcs_rate,
         setpoint_timeout=timeout,
-        origin=(origin[0], origin[1]),
+        origin=origin,
     )
+
+
+def _initial_state(sim: Mapping[str, Any]) -> _InitialState:
+    """``simulation.initial_state``: ``eta``, and ``nu`` (default at rest)."""
+    init = val.mapping(sim["initial_state"], "simulation.initial_state")
+    val.check_keys(init, "simulation.initial_state", ("eta",), ("nu",))
+    return _InitialState(
+        eta=val.vec3(init["eta"], "simulation.initial_state.eta"),
+        nu=val.vec3(init.get("nu", [0.0, 0.0, 0.0]), "simulation.initial_state.nu"),
+    )
+
+
+def _steady_window(sim: Mapping[str, Any], duration: float) -> tuple[float, float]:
+    """``simulation.steady_window`` [s]: start and end (default the second half of the run)."""
+    window = val.vector(
+        sim.get("steady_window", [0.5 * duration, duration]),
+        "simulation.steady_window",
+        2,
+        nonnegative=True,
+    )
+    if window[1] <= window[0]:
+        raise ConfigError("simulation.steady_window", "end must be after start")
+    return (window[0], window[1])
+
+
+def _origin(sim: Mapping[str, Any]) -> tuple[float, float]:
+    """``simulation.origin`` [deg]: latitude and longitude of the local frame's origin."""
+    origin = val.vector(sim.get("origin", [63.4389, 10.3990]), "simulation.origin", 2)
+    if not -85.0 < origin[0] < 85.0:
+        raise ConfigError(
+            "simulation.origin[0]", f"latitude must be within +-85 deg, got {origin[0]:g}"
+        )
+    if not -180.0 <= origin[1] <= 180.0:
+        raise ConfigError(
+            "simulation.origin[1]", f"longitude must be within +-180 deg, got {origin[1]:g}"
+        )
+    return (origin[0], origin[1])

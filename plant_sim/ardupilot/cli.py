@@ -23,6 +23,7 @@ from plant_sim.ardupilot.gate import TickGate
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
 from plant_sim.ardupilot.server import PhysicsServer
+from plant_sim.ardupilot.sitl import add_dependent_argument
 from plant_sim.scenario import Scenario, load_scenario
 from service.config import fields as val
 from service.config.arguments import (
@@ -90,10 +91,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="hold ArduPilot's clock for the guidance ticks reported on this inherited pipe "
         "(8-byte doubles: each tick's state time; plant_sim.ardupilot.gate)",
     )  # fmt: skip
-    p.add_argument(
-        "--tick-horizon", type=seconds, metavar="S",
-        help="(--tick-fd) how far past the latest tick's state ArduPilot may run [s] "
-        f"(default: a control period and {1e3 * STREAM_SLACK:g} ms)",
+    add_dependent_argument(
+        p, "--tick-horizon", "--tick-fd", type=seconds, metavar="S",
+        text="how far past the latest tick's state ArduPilot may run [s] (default: a control "
+        f"period and {1e3 * STREAM_SLACK:g} ms)",
     )  # fmt: skip
     add_ready_fd(p)
     return p

@@ -35,9 +35,9 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -185,81 +185,161 @@ def run_ardupilot_sitl(
     if realtime and speedup != 1.0:
         raise SitlError(f"real time needs --speedup 1 (ArduPilot's clock), got {speedup:g}")
     duration = scenario.duration if duration is None else duration
-    defaults = binary.parents[3] / "Tools" / "autotest" / "default_params" / "rover.parm"
-    if not defaults.is_file():
-        raise SitlError(f"no {defaults} beside the ardurover binary")
+    defaults = _rover_defaults(binary)
     instance = free_instance() if instance is None else instance
     if instance is None:
         raise SitlError("no free ArduPilot instance ports (-I 3..39)")
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="ardurover-"))
-    # One file: the parameter file with this run's additions at the end. A third --defaults
-    # file loses parameters of the second (measured: MAV1_POSITION back to 1 Hz).
+    run_parm = _write_run_parameters(work, speedup)
+    run = _Run(
+        scenario=scenario,
+        out_dir=out_dir,
+        instance=instance,
+        speedup=speedup,
+        lockstep=not realtime,
+        duration=duration,
+        work=work,
+        logs={n: (out_dir / f"{n}.log").open("wb") for n in ("physics", "ardurover")},
+        # Lockstep: the physics holds ArduPilot's clock for each of the service's ticks (gate).
+        pipe=_TickPipe.open() if not realtime else _TickPipe(),
+    )
+    start = time.perf_counter()
+    try:
+        run.start_physics()
+        run.start_ardurover(binary, defaults, run_parm)
+        service, recorder = run.serve(start)
+    finally:
+        run.close()
+    wall = time.perf_counter() - start
+    return _outputs(run, service, recorder, wall)
+
+
+def _rover_defaults(binary: Path) -> Path:
+    """ArduPilot's rover defaults in the source tree ``binary`` was built in."""
+    defaults = binary.parents[3] / "Tools" / "autotest" / "default_params" / "rover.parm"
+    if not defaults.is_file():
+        raise SitlError(f"no {defaults} beside the ardurover binary")
+    return defaults
+
+
+def _write_run_parameters(work: Path, speedup: float) -> Path:
+    """The parameter file with this run's additions at the end, in ``work``.
+
+    One file: a third --defaults file loses parameters of the second (measured:
+    MAV1_POSITION back to 1 Hz).
+    """
     run_parm = work / PARM.name
     run_parm.write_text(PARM.read_text() + "#\n# This run:\n" + extra_parameters(speedup))
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    logs = {n: (out_dir / f"{n}.log").open("wb") for n in ("physics", "ardurover")}
-    procs: dict[str, subprocess.Popen[bytes]] = {}
-    lat, lon = scenario.origin
-    # Lockstep: the physics holds ArduPilot's clock for each of the service's ticks (gate).
-    tick_r, tick_w = os.pipe() if not realtime else (-1, -1)
-    hold = ["--tick-fd", str(tick_r)] if not realtime else []
-    if tick_w >= 0:
-        os.set_blocking(tick_w, False)  # a stuck physics must not stop the control loop
-    start = time.perf_counter()
-    recorder: Recorder | None = None
-    service: GuidanceService | None = None
-    try:
-        procs["physics"] = start_ready(
+    return run_parm
+
+
+@dataclass
+class _TickPipe:
+    """The pipe that reports the service's ticks to the physics' hold (gate); -1: closed, or
+    not used (real time)."""
+
+    read: int = -1  # the physics' end, closed here once it has it
+    write: int = -1  # the service's end (the `Recorder`'s)
+
+    @classmethod
+    def open(cls) -> _TickPipe:
+        """A new pipe, its write end non-blocking."""
+        read, write = os.pipe()
+        os.set_blocking(write, False)  # a stuck physics must not stop the control loop
+        return cls(read=read, write=write)
+
+    def close_read(self) -> None:
+        """Close the read end (the physics has its own copy)."""
+        if self.read >= 0:
+            os.close(self.read)
+            self.read = -1
+
+    def close(self) -> None:
+        """Close both ends that are still open."""
+        self.close_read()
+        if self.write >= 0:
+            os.close(self.write)
+            self.write = -1
+
+
+@dataclass
+class _Run:
+    """One run through ArduPilot: its settings and what it holds until `close`."""
+
+    scenario: Scenario
+    out_dir: Path
+    instance: int  # ArduPilot's -I
+    speedup: float  # [-] ArduPilot's --speedup
+    lockstep: bool  # the service on ArduPilot's clock (else the wall clock)
+    duration: float  # [s] of ArduPilot's time from the first tracking tick
+    work: Path  # ardurover's temporary working directory
+    logs: dict[str, IO[bytes]]  # each process's output, by name
+    pipe: _TickPipe
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    @property
+    def port(self) -> int:
+        """[tcp] ArduPilot's SERIAL0, the service's."""
+        return MAVLINK_PORT + 10 * self.instance
+
+    def start_physics(self) -> None:
+        """``ardupilot-physics`` on the instance's JSON port, once it is ready."""
+        hold = ["--tick-fd", str(self.pipe.read)] if self.pipe.read >= 0 else []
+        out_dir = self.out_dir
+        self.procs["physics"] = start_ready(
             [sys.executable, "-m", "plant_sim", "ardupilot-physics", "--scenario",
-             str(scenario.path), "--port", str(json_port(instance)), "--out", str(out_dir),
-             "--disturbance-start", "signal", "--stats", str(out_dir / "physics.json"), *hold],
-            logs["physics"], env, "ArduPilot physics", pass_fds=(tick_r,) if hold else (),
+             str(self.scenario.path), "--port", str(json_port(self.instance)), "--out",
+             str(out_dir), "--disturbance-start", "signal", "--stats",
+             str(out_dir / "physics.json"), *hold],
+            self.logs["physics"], {**os.environ, "PYTHONUNBUFFERED": "1"}, "ArduPilot physics",
+            pass_fds=(self.pipe.read,) if hold else (),
         )  # fmt: skip
-        if tick_r >= 0:
-            os.close(tick_r)  # the physics has it
-            tick_r = -1
-        procs["ardurover"] = subprocess.Popen(
-            [str(binary), "--model", "JSON:127.0.0.1", "--speedup", f"{speedup:g}",
-             f"-I{instance}", "--wipe", "--home", f"{lat:.7f},{lon:.7f},0,0",
+        self.pipe.close_read()  # the physics has it
+
+    def start_ardurover(self, binary: Path, defaults: Path, run_parm: Path) -> None:
+        """``ardurover`` on the physics, its home at the scenario's origin."""
+        lat, lon = self.scenario.origin
+        self.procs["ardurover"] = subprocess.Popen(
+            [str(binary), "--model", "JSON:127.0.0.1", "--speedup", f"{self.speedup:g}",
+             f"-I{self.instance}", "--wipe", "--home", f"{lat:.7f},{lon:.7f},0,0",
              "--defaults", f"{defaults},{run_parm}"],
-            cwd=work, stdout=logs["ardurover"], stderr=subprocess.STDOUT,
+            cwd=self.work, stdout=self.logs["ardurover"], stderr=subprocess.STDOUT,
         )  # fmt: skip
-        port = MAVLINK_PORT + 10 * instance
-        config = load_guidance(scenario.path)
-        options = ServiceOptions(lockstep=not realtime, status_rate=0.0)
-        service = _connect(config, port, options, procs["ardurover"], out_dir)
+
+    def serve(self, start: float) -> tuple[GuidanceService, Recorder]:
+        """The guidance service on SERIAL0 until the run ends (``start``: its wall clock).
+
+        Raises
+        ------
+        SitlError
+            The service never tracked, or the run was stopped early (why).
+        """
+        config = load_guidance(self.scenario.path)
+        options = ServiceOptions(lockstep=self.lockstep, status_rate=0.0)
+        service = _connect(config, self.port, options, self.procs["ardurover"], self.out_dir)
         stop = threading.Event()
-        writer = TimeseriesWriter(out_dir / "estimate.csv", columns=ESTIMATE_COLUMNS)
-        physics = procs["physics"]
+        writer = TimeseriesWriter(self.out_dir / "estimate.csv", columns=ESTIMATE_COLUMNS)
+        physics = self.procs["physics"]
         recorder = Recorder(
-            writer,
-            duration,
-            lambda: physics.send_signal(signal.SIGUSR1),
-            stop,
-            tick_fd=tick_w if tick_w >= 0 else None,
+            writer=writer,
+            duration=self.duration,
+            on_start=lambda: physics.send_signal(signal.SIGUSR1),
+            stop=stop,
+            tick_fd=self.pipe.write if self.pipe.write >= 0 else None,
         )
         service.on_tick.append(recorder)
         print(
-            f"ArduPilot SITL -I{instance}: MAVLink tcp:127.0.0.1:{port} (service), ground "
-            f"station on tcp:127.0.0.1:{GCS_PORT + 10 * instance}; speedup {speedup:g}",
+            f"ArduPilot SITL -I{self.instance}: MAVLink tcp:127.0.0.1:{self.port} (service), "
+            f"ground station on tcp:127.0.0.1:{GCS_PORT + 10 * self.instance}; speedup "
+            f"{self.speedup:g}",
             flush=True,
         )
-        watchdog = threading.Thread(
-            target=_watch, args=(procs, recorder, stop, start, duration, speedup), daemon=True
-        )
-        watchdog.start()
-
-        def interrupted(signum: int, frame: object) -> None:
-            recorder.why = f"interrupted by signal {signum}"
-            stop.set()
-
-        handlers = {sig: signal.signal(sig, interrupted) for sig in (signal.SIGINT, signal.SIGTERM)}
+        watch_args = (self.procs, recorder, stop, start, self.duration, self.speedup)
+        threading.Thread(target=_watch, args=watch_args, daemon=True).start()
         try:
-            service.run(stop)
+            _run_until_stopped(service, recorder, stop)
         finally:
-            for sig, handler in handlers.items():
-                signal.signal(sig, handler)
             writer.close()
             service.close()
         if recorder.t0 is None:
@@ -268,20 +348,35 @@ def run_ardupilot_sitl(
             )
         if recorder.why is not None:
             raise SitlError(recorder.why)
-    finally:
+        return service, recorder
+
+    def close(self) -> None:
+        """Stop the processes (ardurover first), close the logs and the pipe, and remove the
+        working directory."""
         for name in ("ardurover", "physics"):
-            if name in procs:
+            if name in self.procs:
                 first = signal.SIGTERM if name == "ardurover" else signal.SIGINT
-                processes.stop(procs[name], first, STOP_GRACE)
-        for fh in logs.values():
+                processes.stop(self.procs[name], first, STOP_GRACE)
+        for fh in self.logs.values():
             fh.close()
-        for fd in (tick_r, tick_w):
-            if fd >= 0:
-                os.close(fd)
-        shutil.rmtree(work, ignore_errors=True)
-    wall = time.perf_counter() - start
-    assert service is not None and recorder is not None
-    return _outputs(scenario, out_dir, service, recorder, wall, speedup, instance)
+        self.pipe.close()
+        shutil.rmtree(self.work, ignore_errors=True)
+
+
+def _run_until_stopped(service: GuidanceService, recorder: Recorder, stop: threading.Event) -> None:
+    """Run ``service`` until ``stop``, which SIGINT and SIGTERM set too (saying so in
+    ``recorder.why``); their handlers restored after."""
+
+    def interrupted(signum: int, frame: object) -> None:
+        recorder.why = f"interrupted by signal {signum}"
+        stop.set()
+
+    handlers = {sig: signal.signal(sig, interrupted) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.run(stop)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def _watch(
@@ -337,18 +432,37 @@ def _interp(t: np.ndarray, tt: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def _outputs(
-    scenario: Scenario,
-    out_dir: Path,
-    service: GuidanceService,
-    recorder: Recorder,
-    wall: float,
-    speedup: float,
-    instance: int,
+    run: _Run, service: GuidanceService, recorder: Recorder, wall: float
 ) -> tuple[dict[str, Any], list[str]]:
     """The summary over the truth at the service's ticks, and the estimate's errors."""
+    out_dir = run.out_dir
     truth = Timeseries.read_csv(out_dir / "timeseries.csv")
     est = Timeseries.read_csv(out_dir / "estimate.csv")
     assert recorder.t0 is not None
+    at_ticks = _truth_at_ticks(truth, est)
+    at_ticks.write_csv(out_dir / "truth_at_ticks.csv")
+    tv = est["t_vehicle"]
+    extra: dict[str, Any] = {
+        "mode": "ardupilot-lockstep" if service.options.lockstep else "ardupilot-realtime",
+        "wall_time_s": wall,
+        "speed_x_realtime": float(tv[-1] - tv[0]) / wall if len(tv) > 1 else None,
+        "ardupilot": _ardupilot_figures(run, service, recorder),
+        **_error_figures(run.scenario, est, at_ticks),
+        "service_timing": service.timing.figures(),
+    }
+    s, notes = write_outputs(at_ticks, out_dir, run.scenario, extra, write_csv=False)
+    notes.insert(0, f"physics truth: {out_dir / 'timeseries.csv'}; the service's view: "
+                    f"{out_dir / 'estimate.csv'}; logs: physics.log, ardurover.log")  # fmt: skip
+    figure = _tracks_figure(at_ticks, est, out_dir)
+    if figure is not None:
+        notes.append(f"wrote {figure}")
+    return s, notes
+
+
+def _truth_at_ticks(truth: Timeseries, est: Timeseries) -> Timeseries:
+    """The record at the service's ticks: its times, the reference and the estimate from
+    ``est``, the rest (state, force applied, ``b``) from the truth at ArduPilot's time of each
+    tick."""
     tv = est["t_vehicle"]  # ArduPilot's clock = the physics' (the JSON timestamps)
     tt = truth["t"]
     rows = np.empty((len(est), len(COLUMNS)))
@@ -357,11 +471,38 @@ def _outputs(
         source = est if name in ("x_d", "y_d", "psi_d") or name.startswith("bhat") else truth
         rows[:, i] = source[name] if source is est else _interp(tv, tt, np.asarray(source[name]))
     # psi is continuous in the truth; interpolation across frames keeps it so.
-    at_ticks = Timeseries(rows)
-    at_ticks.write_csv(out_dir / "truth_at_ticks.csv")
+    return Timeseries(rows)
+
+
+def _ardupilot_figures(run: _Run, service: GuidanceService, recorder: Recorder) -> dict[str, Any]:
+    """The summary's ``ardupilot`` section: the run, the link, the hold and the clocks."""
+    physics_file = run.out_dir / "physics.json"
+    physics = json.loads(physics_file.read_text()) if physics_file.is_file() else {}
+    return {
+        "instance": run.instance,
+        "speedup": run.speedup,
+        "armed_and_tracking_at_s": recorder.t0,
+        "failsafe_ticks": recorder.failsafe_ticks,
+        "tick_reports_lost": recorder.tick_reports_lost,
+        "failsafe_events": service.counters.failsafe_events,
+        "rc_saturated": service.errors.get(SCALED, 0),
+        "ekf_origin_offset_m": service.session.vehicle.offset,
+        # Lockstep: from a tick's state (time_boot_ms) to the first physics frame with the
+        # motor PWM it changed, on ArduPilot's clock; the hold's waits (physics.json).
+        "tick_to_thrust": physics.get("tick_to_thrust"),
+        "hold": physics.get("hold"),
+        # ArduPilot's clock against the service's (TIMESYNC): a SITL the machine holds
+        # back runs slow, and the service then stops predicting (`service.timesync`).
+        "vehicle_clock": service.clock.figures().as_json(),
+        "physics_speed_x_realtime": physics.get("speed_x_realtime"),
+    }
+
+
+def _error_figures(scenario: Scenario, est: Timeseries, at_ticks: Timeseries) -> dict[str, Any]:
+    """Steady RMS of control error (estimate - reference) apart from estimation error
+    (estimate - truth); after ``observer_after``, the observer's and the frame model's."""
     lo, hi = scenario.steady_window
     w = (est["t"] >= lo) & (est["t"] <= hi)
-
     ex_c, ey_c = est["x"] - est["x_d"], est["y"] - est["y_d"]
     ex_e, ey_e = est["x"] - at_ticks["x"], est["y"] - at_ticks["y"]
     epsi_e = wrap_angle(est["psi"] - at_ticks["psi"])
@@ -370,31 +511,7 @@ def _outputs(
         a: at_ticks[f"b_{a}"] + at_ticks[f"tau_{a}"] - est[f"tau_{a}"]
         for a in ("surge", "sway", "yaw")
     }
-    stats = service.timing.figures()
-    physics_file = out_dir / "physics.json"
-    physics = json.loads(physics_file.read_text()) if physics_file.is_file() else {}
-    extra: dict[str, Any] = {
-        "mode": "ardupilot-lockstep" if service.options.lockstep else "ardupilot-realtime",
-        "wall_time_s": wall,
-        "speed_x_realtime": float(tv[-1] - tv[0]) / wall if len(tv) > 1 else None,
-        "ardupilot": {
-            "instance": instance,
-            "speedup": speedup,
-            "armed_and_tracking_at_s": recorder.t0,
-            "failsafe_ticks": recorder.failsafe_ticks,
-            "tick_reports_lost": recorder.tick_reports_lost,
-            "failsafe_events": service.counters.failsafe_events,
-            "rc_saturated": service.errors.get(SCALED, 0),
-            "ekf_origin_offset_m": service.session.vehicle.offset,
-            # Lockstep: from a tick's state (time_boot_ms) to the first physics frame with the
-            # motor PWM it changed, on ArduPilot's clock; the hold's waits (physics.json).
-            "tick_to_thrust": physics.get("tick_to_thrust"),
-            "hold": physics.get("hold"),
-            # ArduPilot's clock against the service's (TIMESYNC): a SITL the machine holds
-            # back runs slow, and the service then stops predicting (`service.timesync`).
-            "vehicle_clock": service.clock.figures().as_json(),
-            "physics_speed_x_realtime": physics.get("speed_x_realtime"),
-        },
+    return {
         "control_error_rms": {  # ArduPilot's estimate against the reference
             "x_e_m": rms(ex_c[w]), "y_e_m": rms(ey_c[w]),
             "position_m": rms(np.hypot(ex_c, ey_c)[w]),
@@ -410,15 +527,7 @@ def _outputs(
         "frame_error_rms": {
             a: rms((at_ticks[f"tau_{a}"] - est[f"tau_{a}"])[obs]) for a in ("surge", "sway", "yaw")
         },
-        "service_timing": stats,
     }  # fmt: skip
-    s, notes = write_outputs(at_ticks, out_dir, scenario, extra, write_csv=False)
-    notes.insert(0, f"physics truth: {out_dir / 'timeseries.csv'}; the service's view: "
-                    f"{out_dir / 'estimate.csv'}; logs: physics.log, ardurover.log")  # fmt: skip
-    figure = _tracks_figure(at_ticks, est, out_dir)
-    if figure is not None:
-        notes.append(f"wrote {figure}")
-    return s, notes
 
 
 def _tracks_figure(truth: Timeseries, est: Timeseries, out_dir: Path) -> Path | None:
@@ -465,16 +574,24 @@ def add_autopilot_arguments(parser: Any) -> None:
         help="sitl: our SITL vehicle (default); ardupilot: ArduPilot Rover SITL with the "
         "scenario's vessel as its physics",
     )  # fmt: skip
-    parser.add_argument(
-        "--ardurover", type=Path, metavar="PATH",
-        help="(--autopilot ardupilot) the ardurover SITL binary (default: $ARDUROVER, else "
-        f"{DEFAULT_BINARY})",
+    ardupilot = "--autopilot ardupilot"
+    add_dependent_argument(
+        parser, "--ardurover", ardupilot, type=Path, metavar="PATH",
+        text=f"the ardurover SITL binary (default: $ARDUROVER, else {DEFAULT_BINARY})",
     )  # fmt: skip
-    parser.add_argument(
-        "--speedup", type=float, default=DEFAULT_SPEEDUP, metavar="X",
-        help="(--autopilot ardupilot) ArduPilot's --speedup (default %(default)g; 1 with "
-        "--realtime)",
+    add_dependent_argument(
+        parser, "--speedup", ardupilot, type=float, default=DEFAULT_SPEEDUP, metavar="X",
+        text="ArduPilot's --speedup (default %(default)g; 1 with --realtime)",
     )  # fmt: skip
+
+
+def add_dependent_argument(parser: Any, flag: str, needs: str, *, text: str, **kwargs: Any) -> None:
+    """Add ``flag``, an option that only matters with another (``needs``, such as
+    ``--autopilot ardupilot``); its help ``text`` is said to need it: ``(needs) text``.
+
+    ``kwargs`` go to ``parser.add_argument``.
+    """
+    parser.add_argument(flag, help=f"({needs}) {text}", **kwargs)
 
 
 def main_ardupilot_sitl(args: Any) -> int:

@@ -25,7 +25,7 @@ import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -33,6 +33,7 @@ from protocol.types import Mat3
 from service.core.backstepping import backstepping
 from service.core.controller import GuidanceController
 from service.core.model import VesselParameters, vessel_derivative
+from service.core.observer import DisturbanceObserver
 from service.core.prediction import DEFAULT_MAX_HORIZON, Predictor, SampledObserver, substeps
 from service.core.reference import ReferencePoint
 
@@ -218,26 +219,73 @@ def delayed_spectral_radius(
     if age < 0.0:
         raise ValueError(f"age must not be negative, got {age}")
     period = 1.0 / rate
+    periods = _age_in_periods(age, period)
+    n, f = periods.whole, periods.fraction
+    loop = _LoopState(forces=n + 1)  # tau_(k-1) .. tau_(k-n-1)
+    ctrl = GuidanceController.create(nominal, C1, C2, K0, period)
+    obs = ctrl.observer
+    xs, nu, beta = loop.select(0, 6), loop.select(3, 3), loop.select(6, 3)
+    k0m = np.array(obs.K0M)
+    b_hat = beta + k0m @ nu  # eq. 7
+    lx, lb = _law_jacobian(ctrl)  # tau = lx x_hat + lb b_hat
+    if prediction:
+        x_hat = _predicted_state(nominal, period, age, min(age, max_horizon), n, loop.dim, b_hat)
+    else:
+        x_hat = xs
+    tau = lx @ x_hat + lb @ b_hat
+    tau_kn = loop.force(n - 1) if n >= 1 else tau  # tau_(k-n): acts from s_k + f T
+    tau_kn1 = loop.force(n)  # tau_(k-n-1): acts over [s_k, s_k + f T)
+    x_next = _plant_next(truth, period, f, xs, tau_kn, tau_kn1)
+    if prediction:
+        beta_next = _sampled_observer_next(obs, period, f, beta, nu, tau_kn, tau_kn1)
+    else:
+        beta_next = _observer_next(obs, beta, nu, tau)
+    rows = [x_next, beta_next, tau] + [loop.force(i - 1) for i in range(1, loop.forces)]
+    closed = np.vstack(rows)
+    return float(np.max(np.abs(np.linalg.eigvals(closed))))
+
+
+class _Periods(NamedTuple):
+    """A state age as ``(whole + fraction)`` control periods."""
+
+    whole: int  # [-] n
+    fraction: float  # [-] f, 0 <= f < 1
+
+
+def _age_in_periods(age: float, period: float) -> _Periods:
+    """``age`` [s] in periods of ``period`` [s]; within `_INTEGER_SLACK` of a whole number it
+    is that number (a float quotient must not split a period into a sliver and the rest)."""
     ratio = age / period
     n = math.floor(ratio + _INTEGER_SLACK)
     f = ratio - n
-    f = 0.0 if f < _INTEGER_SLACK else f
-    blocks = n + 1  # forces tau_(k-1) .. tau_(k-n-1)
-    dim = 9 + 3 * blocks
-    ctrl = GuidanceController.create(nominal, C1, C2, K0, period)
-    obs = ctrl.observer
+    return _Periods(whole=n, fraction=0.0 if f < _INTEGER_SLACK else f)
 
-    def sel(start: int, rows: int) -> np.ndarray:
-        m = np.zeros((rows, dim))
+
+@dataclass(frozen=True, slots=True)
+class _LoopState:
+    """The delayed loop's state ``(x(s_k), beta(s_k), tau_(k-1) .. tau_(k-forces))``: rows that
+    pick its parts."""
+
+    forces: int  # [-] the forces held in the state
+
+    @property
+    def dim(self) -> int:
+        """The length of the state."""
+        return 9 + 3 * self.forces
+
+    def select(self, start: int, rows: int) -> np.ndarray:
+        """The ``rows`` components from ``start`` (a rows x dim map)."""
+        m = np.zeros((rows, self.dim))
         m[:, start : start + rows] = np.eye(rows)
         return m
 
-    def block(i: int) -> np.ndarray:  # tau_(k-1-i)
-        return sel(9 + 3 * i, 3)
+    def force(self, i: int) -> np.ndarray:
+        """``tau_(k-1-i)`` (3 x dim)."""
+        return self.select(9 + 3 * i, 3)
 
-    xs, nu, beta = sel(0, 6), sel(3, 3), sel(6, 3)
-    k0m = np.array(obs.K0M)
-    b_hat = beta + k0m @ nu  # eq. 7
+
+def _law_jacobian(ctrl: GuidanceController) -> tuple[np.ndarray, np.ndarray]:
+    """The backstepping law linearised at rest: ``(d tau / d x, d tau / d b_hat)``."""
 
     def law(z: np.ndarray) -> tuple[float, ...]:
         out = backstepping(ctrl.law, (z[0], z[1], z[2]), (z[3], z[4], z[5]), _AT_REST,
@@ -245,46 +293,67 @@ def delayed_spectral_radius(
         return out.tau
 
     lg = _jacobian(law, np.zeros(9))
-    lx, lb = lg[:, :6], lg[:, 6:]  # tau = lx x_hat + lb b_hat
-    if prediction:
-        x_hat = _predicted_state(nominal, period, age, min(age, max_horizon), n, dim, b_hat)
-    else:
-        x_hat = xs
-    tau = lx @ x_hat + lb @ b_hat
-    tau_kn = block(n - 1) if n >= 1 else tau  # tau_(k-n): acts from s_k + f T
-    tau_kn1 = block(n)  # tau_(k-n-1): acts over [s_k, s_k + f T)
+    return lg[:, :6], lg[:, 6:]
+
+
+def _plant_next(
+    truth: VesselParameters,
+    period: float,
+    fraction: float,
+    xs: np.ndarray,
+    tau_kn: np.ndarray,
+    tau_kn1: np.ndarray,
+) -> np.ndarray:
+    """``x(s_(k+1))`` as a map of the loop state: the true plant over a period from ``s_k``,
+    ``tau_kn1`` acting over its first ``fraction`` and ``tau_kn`` over the rest."""
     a, b = _plant_jacobian(truth)
     phi_t, gam_t = _zoh(a, b, period)
     x_next = phi_t @ xs
-    if f > 0.0:
-        phi_b, gam_b = _zoh(a, b, (1.0 - f) * period)
-        gam_a = _zoh(a, b, f * period)[1]
-        x_next = x_next + phi_b @ gam_a @ tau_kn1 + gam_b @ tau_kn
-    else:
-        x_next = x_next + gam_t @ tau_kn
-    if prediction:
-        sampled = SampledObserver(obs)
-        pieces = [(0.0, f * period), (f * period, period)] if f > 0.0 else [(0.0, period)]
+    if fraction > 0.0:
+        phi_b, gam_b = _zoh(a, b, (1.0 - fraction) * period)
+        gam_a = _zoh(a, b, fraction * period)[1]
+        return x_next + phi_b @ gam_a @ tau_kn1 + gam_b @ tau_kn
+    return x_next + gam_t @ tau_kn
 
-        def advance(z: np.ndarray) -> tuple[float, ...]:
-            forces = [(z[6], z[7], z[8]), (z[9], z[10], z[11])][-len(pieces) :]
-            segs = [(p0, p1, tq) for (p0, p1), tq in zip(pieces, forces, strict=True)]
-            return sampled.advance((z[0], z[1], z[2]), (z[3], z[4], z[5]), segs)
 
-        og = _jacobian(advance, np.zeros(12))
-        beta_next = og[:, :3] @ beta + og[:, 3:6] @ nu + og[:, 9:12] @ tau_kn
-        if f > 0.0:
-            beta_next = beta_next + og[:, 6:9] @ tau_kn1
-    else:
+def _sampled_observer_next(
+    obs: DisturbanceObserver,
+    period: float,
+    fraction: float,
+    beta: np.ndarray,
+    nu: np.ndarray,
+    tau_kn: np.ndarray,
+    tau_kn1: np.ndarray,
+) -> np.ndarray:
+    """``beta(s_(k+1))`` with prediction: the observer advanced from sample to sample with
+    the forces that acted (`SampledObserver`), linearised at rest."""
+    sampled = SampledObserver(obs)
+    split = fraction * period
+    pieces = [(0.0, split), (split, period)] if fraction > 0.0 else [(0.0, period)]
 
-        def propagate(z: np.ndarray) -> tuple[float, ...]:
-            return obs.propagate((z[0], z[1], z[2]), (z[3], z[4], z[5]), (z[6], z[7], z[8]))
+    def advance(z: np.ndarray) -> tuple[float, ...]:
+        forces = [(z[6], z[7], z[8]), (z[9], z[10], z[11])][-len(pieces) :]
+        segs = [(p0, p1, tq) for (p0, p1), tq in zip(pieces, forces, strict=True)]
+        return sampled.advance((z[0], z[1], z[2]), (z[3], z[4], z[5]), segs)
 
-        og = _jacobian(propagate, np.zeros(9))
-        beta_next = og[:, :3] @ beta + og[:, 3:6] @ nu + og[:, 6:9] @ tau
-    rows = [x_next, beta_next, tau] + [block(i - 1) for i in range(1, blocks)]
-    closed = np.vstack(rows)
-    return float(np.max(np.abs(np.linalg.eigvals(closed))))
+    og = _jacobian(advance, np.zeros(12))
+    beta_next = og[:, :3] @ beta + og[:, 3:6] @ nu + og[:, 9:12] @ tau_kn
+    if fraction > 0.0:
+        beta_next = beta_next + og[:, 6:9] @ tau_kn1
+    return beta_next
+
+
+def _observer_next(
+    obs: DisturbanceObserver, beta: np.ndarray, nu: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """``beta(s_(k+1))`` without prediction: the observer propagated a period with the force
+    just computed, as if it acted at once; linearised at rest."""
+
+    def propagate(z: np.ndarray) -> tuple[float, ...]:
+        return obs.propagate((z[0], z[1], z[2]), (z[3], z[4], z[5]), (z[6], z[7], z[8]))
+
+    og = _jacobian(propagate, np.zeros(9))
+    return og[:, :3] @ beta + og[:, 3:6] @ nu + og[:, 6:9] @ tau
 
 
 def _predicted_state(

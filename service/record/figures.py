@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, NamedTuple
 
 from service.record.timeseries import Timeseries
 
@@ -31,6 +32,52 @@ def matplotlib_missing() -> str | None:
     return None
 
 
+class _Line(NamedTuple):
+    """One curve of a panel: a column of the record against time."""
+
+    column: str
+    style: str  # matplotlib's format string
+    label: str | None = None  # in the panel's legend (None: no legend)
+
+
+class _Panel(NamedTuple):
+    """One of the three stacked panels of a figure over time."""
+
+    ylabel: str
+    lines: tuple[_Line, ...]
+
+
+_STATES = tuple(
+    _Panel(
+        ylabel=f"{col} [{unit}]",
+        lines=(
+            _Line(column=des, style="r--", label="desired"),
+            _Line(column=col, style="b-", label="actual"),
+        ),
+    )
+    for col, des, unit in (("x", "x_d", "m"), ("y", "y_d", "m"), ("psi", "psi_d", "rad"))
+)
+"""Fig. 2: x, y, psi against desired."""
+
+_INPUTS = tuple(
+    _Panel(ylabel=f"tau {axis} [{unit}]", lines=(_Line(column=f"tau_{axis}", style="b-"),))
+    for axis, unit in _AXES
+)
+"""Fig. 3: the control inputs."""
+
+_DISTURBANCES = tuple(
+    _Panel(
+        ylabel=f"{axis} [{unit}]",
+        lines=(
+            _Line(column=f"b_{axis}", style="r--", label="b"),
+            _Line(column=f"bhat_{axis}", style="b-", label="b_hat"),
+        ),
+    )
+    for axis, unit in _AXES
+)
+"""Fig. 4: the disturbances and their estimates."""
+
+
 def write_figures(ts: Timeseries, out_dir: Path, title: str = "") -> list[Path]:
     """Draw the four figures into ``out_dir`` and return their paths.
 
@@ -44,59 +91,54 @@ def write_figures(ts: Timeseries, out_dir: Path, title: str = "") -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = ts["t"]
     paths = [out_dir / name for name in FIGURE_FILES]
     suffix = f" ({title})" if title else ""
+    _track_figure(plt, ts, "Fig. 1: trajectory in the x-y plane" + suffix, paths[0])
+    _stacked_figure(
+        plt, ts, _STATES, "Fig. 2: desired and actual position and heading" + suffix, paths[1]
+    )
+    _stacked_figure(plt, ts, _INPUTS, "Fig. 3: control inputs" + suffix, paths[2])
+    _stacked_figure(
+        plt, ts, _DISTURBANCES, "Fig. 4: disturbances and their estimates" + suffix, paths[3]
+    )
+    return paths
 
+
+def _track_figure(plt: Any, ts: Timeseries, title: str, path: Path) -> None:
+    """Fig. 1: the track against the reference in the x-y plane (y east, x north)."""
     fig, ax = plt.subplots(figsize=(6, 5))
     ax.plot(ts["y_d"], ts["x_d"], "r--", label="reference")
     ax.plot(ts["y"], ts["x"], "b-", label="actual")
     ax.set_xlabel("y [m] (east)")
     ax.set_ylabel("x [m] (north)")
-    ax.set_title("Fig. 1: trajectory in the x-y plane" + suffix)
+    ax.set_title(title)
     ax.axis("equal")
     ax.legend()
     ax.grid(True)
-    fig.tight_layout()
-    fig.savefig(paths[0], dpi=120)
-    plt.close(fig)
+    _save(plt, fig, path)
 
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    for a, (col, des, unit) in zip(
-        axes, (("x", "x_d", "m"), ("y", "y_d", "m"), ("psi", "psi_d", "rad")), strict=True
-    ):
-        a.plot(t, ts[des], "r--", label="desired")
-        a.plot(t, ts[col], "b-", label="actual")
-        a.set_ylabel(f"{col} [{unit}]")
-        a.grid(True)
-        a.legend(loc="best")
-    axes[0].set_title("Fig. 2: desired and actual position and heading" + suffix)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(paths[1], dpi=120)
-    plt.close(fig)
 
+def _stacked_figure(
+    plt: Any, ts: Timeseries, panels: tuple[_Panel, ...], title: str, path: Path
+) -> None:
+    """Three panels over time, one above the other, sharing the time axis."""
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    for a, (axis, unit) in zip(axes, _AXES, strict=True):
-        a.plot(t, ts[f"tau_{axis}"], "b-")
-        a.set_ylabel(f"tau {axis} [{unit}]")
+    t = ts["t"]
+    for a, panel in zip(axes, panels, strict=True):
+        for line in panel.lines:
+            labelled = {"label": line.label} if line.label is not None else {}
+            a.plot(t, ts[line.column], line.style, **labelled)
+        a.set_ylabel(panel.ylabel)
         a.grid(True)
-    axes[0].set_title("Fig. 3: control inputs" + suffix)
+        if any(line.label is not None for line in panel.lines):
+            a.legend(loc="best")
+    axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(paths[2], dpi=120)
-    plt.close(fig)
+    _save(plt, fig, path)
 
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    for a, (axis, unit) in zip(axes, _AXES, strict=True):
-        a.plot(t, ts[f"b_{axis}"], "r--", label="b")
-        a.plot(t, ts[f"bhat_{axis}"], "b-", label="b_hat")
-        a.set_ylabel(f"{axis} [{unit}]")
-        a.grid(True)
-        a.legend(loc="best")
-    axes[0].set_title("Fig. 4: disturbances and their estimates" + suffix)
-    axes[-1].set_xlabel("t [s]")
+
+def _save(plt: Any, fig: Any, path: Path) -> None:
+    """Lay out ``fig``, write it to ``path`` and free it."""
     fig.tight_layout()
-    fig.savefig(paths[3], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return paths

@@ -17,7 +17,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import IO, Any, Self
 
 import zenoh
@@ -520,50 +520,80 @@ def record(
     start = time.monotonic()
     deadline = math.inf if duration is None else start + duration
     next_flush = start + flush_period
-    chosen = vessel
-    others: set[int] = set()
-    early: dict[int, deque[dict[str, Any]]] = {}  # disturbance samples before the choice
-    sims: set[int] = set()  # vessels whose simulator is alive, before the choice
+    recording = _Recording(writer=writer, note=note, chosen=vessel)
     try:
         while True:
             now = time.monotonic()
             if (stop is not None and stop.is_set()) or now >= deadline:
                 break
             for ev in watcher.poll(min(0.05, max(deadline - now, 0.0))):
-                if chosen is None:
-                    if ev.channel == schema.SIM_DISTURBANCE and ev.data is not None:
-                        early.setdefault(ev.sysid, deque(maxlen=1000)).append(ev.data)
-                    elif ev.channel == schema.SIM_ALIVE:
-                        (sims.add if ev.alive else sims.discard)(ev.sysid)
-                    if ev.channel != schema.TELEMETRY:
-                        continue
-                    chosen = ev.sysid
-                    note(f"recording vessel {chosen}")
-                    writer.truth_expected = writer.truth_expected or chosen in sims
-                    for sample in early.pop(chosen, ()):
-                        writer.add_disturbance(sample)
-                if ev.sysid != chosen:
-                    if ev.channel == schema.TELEMETRY and ev.sysid not in others:
-                        others.add(ev.sysid)
-                        note(f"vessel {ev.sysid} ignored (recording vessel {chosen}; see --vessel)")
-                    continue
-                if ev.channel == schema.TELEMETRY and ev.data is not None:
-                    writer.add_telemetry(ev.data, ev.at)
-                elif ev.channel == schema.SIM_DISTURBANCE and ev.data is not None:
-                    writer.add_disturbance(ev.data)
-                elif ev.channel == schema.SIM_ALIVE and ev.alive:
-                    writer.truth_expected = True
+                recording.take(ev)
             now = time.monotonic()
             if now >= next_flush:
                 writer.flush(now)
                 next_flush = now + flush_period
     finally:
         # Samples still in flight: take what has already arrived, then write everything.
-        for ev in watcher.poll(0.0):
-            if ev.sysid == chosen and ev.data is not None:
-                if ev.channel == schema.TELEMETRY:
-                    writer.add_telemetry(ev.data, ev.at)
-                elif ev.channel == schema.SIM_DISTURBANCE:
-                    writer.add_disturbance(ev.data)
+        recording.take_last(watcher.poll(0.0))
         writer.flush(time.monotonic(), final=True)
     return writer.rows
+
+
+@dataclass
+class _Recording:
+    """Which vessel :func:`record` follows, and the events it passes to the writer.
+
+    Until the first telemetry sample chooses the vessel (unless ``chosen`` is given), the
+    simulators alive and their disturbance samples are kept per vessel, so that the chosen
+    one's truth is not lost to the wait.
+    """
+
+    writer: RecordWriter
+    note: Callable[[str], None]
+    chosen: int | None  # the vessel recorded (None: the first whose telemetry arrives)
+    ignored: set[int] = field(default_factory=set)  # vessels whose telemetry was left out
+    early: dict[int, deque[dict[str, Any]]] = field(default_factory=dict)  # disturbance samples
+    sims: set[int] = field(default_factory=set)  # vessels whose simulator is alive
+
+    def take(self, ev: Event) -> None:
+        """One event while recording."""
+        if self.chosen is None and not self._choose(ev):
+            return
+        if ev.sysid != self.chosen:
+            if ev.channel == schema.TELEMETRY and ev.sysid not in self.ignored:
+                self.ignored.add(ev.sysid)
+                self.note(
+                    f"vessel {ev.sysid} ignored (recording vessel {self.chosen}; see --vessel)"
+                )
+            return
+        if ev.channel == schema.TELEMETRY and ev.data is not None:
+            self.writer.add_telemetry(ev.data, ev.at)
+        elif ev.channel == schema.SIM_DISTURBANCE and ev.data is not None:
+            self.writer.add_disturbance(ev.data)
+        elif ev.channel == schema.SIM_ALIVE and ev.alive:
+            self.writer.truth_expected = True
+
+    def _choose(self, ev: Event) -> bool:
+        """Before the choice: keep what a simulator says; the first telemetry sample chooses
+        its vessel (True: ``ev`` did, and is to be recorded)."""
+        if ev.channel == schema.SIM_DISTURBANCE and ev.data is not None:
+            self.early.setdefault(ev.sysid, deque(maxlen=1000)).append(ev.data)
+        elif ev.channel == schema.SIM_ALIVE:
+            (self.sims.add if ev.alive else self.sims.discard)(ev.sysid)
+        if ev.channel != schema.TELEMETRY:
+            return False
+        self.chosen = ev.sysid
+        self.note(f"recording vessel {self.chosen}")
+        self.writer.truth_expected = self.writer.truth_expected or self.chosen in self.sims
+        for sample in self.early.pop(self.chosen, ()):
+            self.writer.add_disturbance(sample)
+        return True
+
+    def take_last(self, events: Iterable[Event]) -> None:
+        """The chosen vessel's samples that arrived as the recording stopped."""
+        for ev in events:
+            if ev.sysid == self.chosen and ev.data is not None:
+                if ev.channel == schema.TELEMETRY:
+                    self.writer.add_telemetry(ev.data, ev.at)
+                elif ev.channel == schema.SIM_DISTURBANCE:
+                    self.writer.add_disturbance(ev.data)

@@ -113,7 +113,7 @@ unknown); or ``b_surge``, ``b_sway`` [N], ``b_yaw`` [N m], the true disturbance.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from types import MappingProxyType
 from typing import Any, Protocol
 
@@ -261,10 +261,7 @@ def tick_sample(
     time_to_act : float
         From the tick to the moment its force acts on the vehicle [s] (NaN: unknown).
     """
-    st = out.state
-    sp = out.setpoint
-    step = out.step
-    ref = out.reference
+    st, sp, step, ref, p = out.state, out.setpoint, out.step, out.reference, out.predicted
     s: dict[str, Any] = {
         "t": st.time_s,
         "t_node": now,
@@ -276,27 +273,13 @@ def tick_sample(
         "v": st.v,
         "r": st.r,
     }
-    if ref is not None and step is not None:
-        s["x_d"], s["y_d"], s["psi_d"] = ref.pos
-        s["x_e"], s["y_e"], s["psi_e"] = step.eta_e
-    else:
-        s["x_d"] = s["y_d"] = s["psi_d"] = s["x_e"] = s["y_e"] = s["psi_e"] = None
-    p = out.predicted
-    if p is not None:
-        s["x_p"], s["y_p"], s["psi_p"] = p.x, p.y, p.psi
-    else:
-        s["x_p"] = s["y_p"] = s["psi_p"] = None
-    s["tau_cmd_surge"] = sp.surge
-    s["tau_cmd_sway"] = sp.sway
-    s["tau_cmd_yaw"] = sp.yaw
-    if tau_applied is None:
-        s["tau_surge"] = s["tau_sway"] = s["tau_yaw"] = None
-    else:
-        s["tau_surge"], s["tau_sway"], s["tau_yaw"] = (_opt(v) for v in tau_applied)
-    if step is not None:
-        s["bhat_surge"], s["bhat_sway"], s["bhat_yaw"] = step.b_hat
-    else:
-        s["bhat_surge"] = s["bhat_sway"] = s["bhat_yaw"] = None
+    law = (*ref.pos, *step.eta_e) if ref is not None and step is not None else None
+    s |= _fields(_LAW_FIELDS, law)
+    s |= _fields(_PREDICTED_FIELDS, (p.x, p.y, p.psi) if p is not None else None)
+    s |= _fields(_COMMANDED_FIELDS, (sp.surge, sp.sway, sp.yaw))
+    applied = None if tau_applied is None else (_opt(v) for v in tau_applied)
+    s |= _fields(_APPLIED_FIELDS, applied)
+    s |= _fields(_ESTIMATE_FIELDS, step.b_hat if step is not None else None)
     s["failsafe"] = sp.failsafe
     s["saturated"] = step is not None and step.tau != step.tau_requested
     s["overruns"] = overruns
@@ -305,6 +288,22 @@ def tick_sample(
     s["time_to_act"] = _opt(time_to_act)
     s["horizon"] = _opt(out.horizon)
     return s
+
+
+# Groups of telemetry fields set together, in the order they are sent (null together when
+# what they hold is not known).
+_LAW_FIELDS = ("x_d", "y_d", "psi_d", "x_e", "y_e", "psi_e")  # the reference and the error
+_PREDICTED_FIELDS = ("x_p", "y_p", "psi_p")
+_COMMANDED_FIELDS = ("tau_cmd_surge", "tau_cmd_sway", "tau_cmd_yaw")
+_APPLIED_FIELDS = ("tau_surge", "tau_sway", "tau_yaw")
+_ESTIMATE_FIELDS = ("bhat_surge", "bhat_sway", "bhat_yaw")
+
+
+def _fields(names: tuple[str, ...], values: Iterable[Any] | None) -> dict[str, Any]:
+    """``names`` with ``values`` in order, or all null when the values are not known."""
+    if values is None:
+        return dict.fromkeys(names)
+    return dict(zip(names, values, strict=True))
 
 
 def tick_sample_from_timing(out: TickOutput, now: float, timing: _Timing) -> dict[str, Any]:
