@@ -113,24 +113,8 @@ def check_finite(field: str, value: float, unit: str) -> float:
 
 
 def check_magnitude(field: str, value: float, limit: float, unit: str) -> float:
-    """Return *value* if it is finite with ``abs(value) < limit``, else raise.
-
-    Parameters
-    ----------
-    field : str
-        Qualified field name used in the error message.
-    value : float
-        The value to check.
-    limit : float
-        Exclusive bound on the magnitude, in *unit*.
-    unit : str
-        Unit of *value* and *limit*.
-
-    Raises
-    ------
-    MessageRejected
-        If *value* is NaN, infinite, or too large in magnitude.
-    """
+    """Return *value* if it is finite with ``abs(value) < limit`` (the exclusive bound, in
+    *unit*), else raise `MessageRejected` naming *field* (as `check_finite`)."""
     if abs(value) < limit:  # the common case first: NaN and infinities fail it too
         return value
     check_finite(field, value, unit)

@@ -146,14 +146,23 @@ def events_to(fd: int | None) -> Iterator[EventChannel | None]:
         yield None
         return
     channel = EventChannel(fd)
-    root = logging.getLogger()
-    level = root.level
-    root.addHandler(channel)
-    if root.getEffectiveLevel() > logging.INFO:
-        root.setLevel(logging.INFO)
     try:
-        yield channel
+        with handler_on(logging.getLogger(), channel, logging.INFO):
+            yield channel
     finally:
-        root.removeHandler(channel)
-        root.setLevel(level)
         channel.close()
+
+
+@contextlib.contextmanager
+def handler_on(logger: logging.Logger, handler: logging.Handler, level: int) -> Iterator[None]:
+    """``handler`` on ``logger`` while the block runs, the logger's level lowered to ``level``
+    if it was higher; both put back after."""
+    before = logger.level
+    logger.addHandler(handler)
+    if logger.getEffectiveLevel() > level:
+        logger.setLevel(level)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(before)

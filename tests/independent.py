@@ -378,17 +378,17 @@ def linear_sampled_loop(
     # beta' = phi beta + (phi - I) (-D(0) nu + tau + K0 M nu)
     wx = np.hstack([zero, -d0 + k0 @ m]) + kx
     bx, bb = (phi - eye) @ wx, phi + (phi - eye) @ kb
-    n = 6 * (delay + 1) + 3
-    used = slice(6 * delay, 6 * delay + 6)
-    closed = np.zeros((n, n))
-    closed[:6, :6] = ad
-    closed[:6, used] += bd @ kx
-    closed[:6, n - 3 :] = bd @ kb
-    for j in range(1, delay + 1):
-        closed[6 * j : 6 * j + 6, 6 * (j - 1) : 6 * j] = np.eye(6)
-    closed[n - 3 :, used] = bx
-    closed[n - 3 :, n - 3 :] = bb
-    return closed
+    # Built from Kronecker products (the service fills index ranges): the chain of states
+    # shifts down one place a period, the newest is integrated, and the law sees the oldest.
+    first = np.eye(delay + 1)[:, :1]  # column selecting x_k
+    oldest = np.eye(delay + 1)[delay:, :]  # row selecting x_{k-delay}
+    chain = (
+        np.kron(np.eye(delay + 1, k=-1), np.eye(6))
+        + np.kron(first @ first.T, ad)
+        + np.kron(first @ oldest, bd @ kx)
+    )
+    top = np.hstack([chain, np.kron(first, bd @ kb)])
+    return np.vstack([top, np.hstack([np.kron(oldest, bx), bb])])
 
 
 def loop_radius(rate: float, delay: int = 0, **gains: np.ndarray) -> float:

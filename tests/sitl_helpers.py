@@ -23,6 +23,7 @@ from plant_sim.processes import start_ready
 from plant_sim.scenario import load_scenario
 from protocol.mavlink import open_link
 from service.core.model import rotation
+from service.reporting import handler_on
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 
@@ -234,13 +235,5 @@ def log_lines(name: str = "guidance") -> Iterator[list[str]]:
     log, read while it runs; pytest's caplog covers only the test's own thread's records at
     the end)."""
     lines: list[str] = []
-    handler = _Lines(lines)
-    logger = logging.getLogger(name)
-    level = logger.level
-    logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG)
-    try:
+    with handler_on(logging.getLogger(name), _Lines(lines), logging.DEBUG):
         yield lines
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(level)
