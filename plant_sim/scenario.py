@@ -103,11 +103,7 @@ def load_scenario(path: Path) -> Scenario:
     ConfigError
         One line naming the file and the field that is missing or wrong.
     """
-    doc = val.load_yaml(path)
-    try:
-        return _scenario(doc, path)
-    except ConfigError as exc:
-        raise exc.in_file(path) from None
+    return val.load_file(path, lambda doc: _scenario(doc, path))
 
 
 _SIMULATION_OPTIONAL = (

@@ -9,9 +9,9 @@ document, with list indices in brackets (``guidance.gains.C1[2]``).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import yaml
@@ -75,6 +75,18 @@ def load_yaml(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ConfigError("", "expected a YAML mapping at the top level", str(path))
     return data
+
+
+T = TypeVar("T")
+
+
+def load_file(path: Path, build: Callable[[dict[str, Any]], T]) -> T:
+    """``build`` the YAML mapping in ``path``; a `ConfigError` from either names the file."""
+    doc = load_yaml(path)
+    try:
+        return build(doc)
+    except ConfigError as exc:
+        raise exc.in_file(path) from None
 
 
 def mapping(value: Any, path: str) -> Mapping[str, Any]:

@@ -43,13 +43,7 @@ def load_frame(path: Path) -> ThrusterFrame | None:
     ConfigError
         Naming the file and the field for any missing or invalid value.
     """
-    data = val.load_yaml(path)
-    try:
-        if "frame" not in data:
-            return None
-        return frame_from_mapping(data["frame"], "frame")
-    except ConfigError as exc:
-        raise exc.in_file(path) from None
+    return val.load_file(path, lambda d: frame_from_mapping(d["frame"]) if "frame" in d else None)
 
 
 def frame_from_mapping(data: Any, path: str = "frame") -> ThrusterFrame:

@@ -112,16 +112,16 @@ def load_guidance(path: Path) -> GuidanceConfig:
     ConfigError
         One line naming the file and field.
     """
-    doc = val.load_yaml(path)
-    try:
+
+    def build(doc: dict[str, Any]) -> GuidanceConfig:
         val.check_keys(doc, "", ("guidance",), [k for k in TOP_LEVEL_KEYS if k != "guidance"])
         truth = doc_vessel(doc, path.parent)
         config = guidance_from_mapping(doc["guidance"], path.parent, truth)
         return dataclasses.replace(
             config, frame=doc_frame(doc, path.parent), origin=doc_origin(doc)
         )
-    except ConfigError as exc:
-        raise exc.in_file(path) from None
+
+    return val.load_file(path, build)
 
 
 def doc_origin(doc: dict[str, Any]) -> tuple[float, float] | None:

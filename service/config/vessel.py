@@ -19,11 +19,7 @@ def load_vessel(path: Path) -> VesselParameters:
     ConfigError
         Naming the file and the field for any missing or invalid coefficient.
     """
-    data = val.load_yaml(path)
-    try:
-        return vessel_from_mapping(data)
-    except ConfigError as exc:
-        raise exc.in_file(path) from None
+    return val.load_file(path, vessel_from_mapping)
 
 
 def vessel_from_mapping(data: Any, path: str = "") -> VesselParameters:
