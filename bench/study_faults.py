@@ -211,8 +211,8 @@ def inprocess_cell(
     )
     dw = t[ia] >= steady_from
     radius = delayed_spectral_radius(
-        scenario.truth, g.nominal, g.C1, g.C2, g.K0, g.rate, 2.0 * delay,
-        prediction=prediction, max_horizon=g.prediction.max_horizon,
+        g.sampled_loop(scenario.truth), 2.0 * delay, prediction=prediction,
+        max_horizon=g.prediction.max_horizon,
     )  # fmt: skip
     pe = run.prediction_error[w]
     return {

@@ -36,6 +36,7 @@ from service.config.arguments import (
     add_ready_fd,
     add_signing_key,
     add_telemetry_options,
+    command_parser,
     done_signal,
     output_dir,
     output_file,
@@ -56,11 +57,10 @@ SITL_TELEMETRY = "tcp/127.0.0.1:7447"  # zenoh endpoint of the SITL's guidance s
 
 
 def _parser() -> ArgumentParser:
-    p = ArgumentParser(
-        prog="python -m plant_sim",
-        description="CyberShip II simulator: in process, as a MAVLink vehicle, or the whole SITL.",
+    p, sub = command_parser(
+        "python -m plant_sim",
+        "CyberShip II simulator: in process, as a MAVLink vehicle, or the whole SITL.",
     )
-    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     s = sub.add_parser("simulate", help="run a scenario in one process")
     s.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     s.add_argument("--out", required=True, type=Path, help="output directory")

@@ -69,9 +69,7 @@ class Scenario:
     def delay_limits(self) -> DelayLimits:
         """State ages at action at which the loop goes unstable [s], truth as the plant."""
         g = self.guidance
-        return delay_limits(
-            self.truth, g.nominal, g.C1, g.C2, g.K0, g.rate, g.prediction.max_horizon
-        )
+        return delay_limits(g.sampled_loop(self.truth), g.prediction.max_horizon)
 
     def delay_report(self) -> str:
         """One line: the delay the loop tolerates, without and with prediction."""

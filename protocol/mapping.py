@@ -71,12 +71,12 @@ from protocol.constants import MS_PER_S, US_PER_S
 from protocol.mavlink import dialect
 from protocol.types import (
     ANGLE_WRAP_TOLERANCE,
-    FORCE_LIMIT,
-    MOMENT_LIMIT,
-    POSITION_LIMIT,
-    SPEED_LIMIT,
+    FORCE,
+    MOMENT,
+    POSITION,
+    SPEED,
     TIME_LIMIT,
-    YAW_RATE_LIMIT,
+    YAW_RATE,
     ForceSetpoint,
     GeodeticOrigin,
     GuidanceContext,
@@ -330,8 +330,8 @@ def decode_odometry(msg: Any) -> VesselState:
         raise MessageRejected(
             "ODOMETRY.quality", "expected quality in [0, 100] %, got -1 (odometry has failed)"
         )
-    x = check_magnitude("ODOMETRY.x", msg.x, POSITION_LIMIT, "m")
-    y = check_magnitude("ODOMETRY.y", msg.y, POSITION_LIMIT, "m")
+    x = check_magnitude("ODOMETRY.x", msg.x, *POSITION)
+    y = check_magnitude("ODOMETRY.y", msg.y, *POSITION)
     q = [check_finite(f"ODOMETRY.q[{i}]", c, "-") for i, c in enumerate(msg.q)]
     norm = math.sqrt(sum(c * c for c in q))
     if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:
@@ -346,9 +346,9 @@ def decode_odometry(msg: Any) -> VesselState:
         raise MessageRejected(
             "ODOMETRY.q", "heading undefined: the attitude is pitched to +-90 deg"
         )
-    u = check_magnitude("ODOMETRY.vx", msg.vx, SPEED_LIMIT, "m/s")
-    v = check_magnitude("ODOMETRY.vy", msg.vy, SPEED_LIMIT, "m/s")
-    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, YAW_RATE_LIMIT, "rad/s")
+    u = check_magnitude("ODOMETRY.vx", msg.vx, *SPEED)
+    v = check_magnitude("ODOMETRY.vy", msg.vy, *SPEED)
+    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, *YAW_RATE)
     return VesselState(time_s=time_s, x=x, y=y, psi=heading_from_quaternion(q), u=u, v=v, r=r)
 
 
@@ -382,9 +382,9 @@ def encode_force_setpoint(
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_component", target_component, 0, 255)
     # And what goes on the wire: float32 may round a value just inside a limit onto it.
     surge, sway, yaw = float32(setpoint.surge), float32(setpoint.sway), float32(setpoint.yaw)
-    check_magnitude("ForceSetpoint.surge", surge, FORCE_LIMIT, "N")
-    check_magnitude("ForceSetpoint.sway", sway, FORCE_LIMIT, "N")
-    check_magnitude("ForceSetpoint.yaw", yaw, MOMENT_LIMIT, "N.m")
+    check_magnitude("ForceSetpoint.surge", surge, *FORCE)
+    check_magnitude("ForceSetpoint.sway", sway, *FORCE)
+    check_magnitude("ForceSetpoint.yaw", yaw, *MOMENT)
     ctx = setpoint.context
     context = _context_fields(ctx)
     flags = _FAILSAFE_BIT if setpoint.failsafe else 0
@@ -454,9 +454,9 @@ def decode_force_setpoint(
         time_s=time_s,
         state_time_s=state_time_s,
         seq=seq,
-        surge=check_magnitude(f"{name}.surge", msg.surge, FORCE_LIMIT, "N"),
-        sway=check_magnitude(f"{name}.sway", msg.sway, FORCE_LIMIT, "N"),
-        yaw=check_magnitude(f"{name}.yaw", msg.yaw, MOMENT_LIMIT, "N.m"),
+        surge=check_magnitude(f"{name}.surge", msg.surge, *FORCE),
+        sway=check_magnitude(f"{name}.sway", msg.sway, *FORCE),
+        yaw=check_magnitude(f"{name}.yaw", msg.yaw, *MOMENT),
         failsafe=False,
         context=context,
     )
@@ -525,14 +525,14 @@ def decode_guidance_status(msg: Any) -> GuidanceStatus:
         time_s=_time_from_usec(f"{name}.time_usec", msg.time_usec),
         mode=check_mode(f"{name}.mode", msg.mode),
         flags=GuidanceStatusFlags(check_flags(f"{name}.flags", msg.flags, GuidanceStatusFlags)),
-        err_x=check_magnitude_or_nan(f"{name}.err_x", msg.err_x, POSITION_LIMIT, "m"),
-        err_y=check_magnitude_or_nan(f"{name}.err_y", msg.err_y, POSITION_LIMIT, "m"),
+        err_x=check_magnitude_or_nan(f"{name}.err_x", msg.err_x, *POSITION),
+        err_y=check_magnitude_or_nan(f"{name}.err_y", msg.err_y, *POSITION),
         err_psi=check_magnitude_or_nan(
             f"{name}.err_psi", msg.err_psi, math.pi + ANGLE_WRAP_TOLERANCE, "rad"
         ),
-        bhat_surge=check_magnitude_or_nan(f"{name}.bhat_surge", msg.bhat_surge, FORCE_LIMIT, "N"),
-        bhat_sway=check_magnitude_or_nan(f"{name}.bhat_sway", msg.bhat_sway, FORCE_LIMIT, "N"),
-        bhat_yaw=check_magnitude_or_nan(f"{name}.bhat_yaw", msg.bhat_yaw, MOMENT_LIMIT, "N.m"),
+        bhat_surge=check_magnitude_or_nan(f"{name}.bhat_surge", msg.bhat_surge, *FORCE),
+        bhat_sway=check_magnitude_or_nan(f"{name}.bhat_sway", msg.bhat_sway, *FORCE),
+        bhat_yaw=check_magnitude_or_nan(f"{name}.bhat_yaw", msg.bhat_yaw, *MOMENT),
         overruns=check_uint32(f"{name}.overruns", msg.overruns),
         state_age=state_age,
         ticks=check_uint32(f"{name}.ticks", msg.ticks),

@@ -54,10 +54,8 @@ HEADING = (HEADING_LIMIT, "rad")
 SPEED = (SPEED_LIMIT, "m/s")
 FORCE = (FORCE_LIMIT, "N")
 MOMENT = (MOMENT_LIMIT, "N.m")
-STATE_BOUNDS = {
-    "x": POSITION, "y": POSITION, "psi": HEADING, "u": SPEED, "v": SPEED,
-    "r": (YAW_RATE_LIMIT, "rad/s"),
-}  # fmt: skip
+YAW_RATE = (YAW_RATE_LIMIT, "rad/s")
+STATE_BOUNDS = {"x": POSITION, "y": POSITION, "psi": HEADING, "u": SPEED, "v": SPEED, "r": YAW_RATE}
 FORCE_BOUNDS = {"surge": FORCE, "sway": FORCE, "yaw": MOMENT}
 BHAT = {"bhat_surge": FORCE, "bhat_sway": FORCE, "bhat_yaw": MOMENT}
 

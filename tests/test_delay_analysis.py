@@ -12,7 +12,12 @@ import pytest
 
 from plant_sim.delayed import Link, run_delayed
 from plant_sim.scenario import Scenario, load_scenario
-from service.core.sample_rate import delay_limits, delayed_spectral_radius, spectral_radius
+from service.core.sample_rate import (
+    SampledLoop,
+    delay_limits,
+    delayed_spectral_radius,
+    spectral_radius,
+)
 from service.record.timeseries import tracking_errors
 from tests.conftest import PAPER
 
@@ -23,9 +28,8 @@ PERIOD = 1.0 / RATE  # [s]
 def _radius(paper: Scenario, age: float, prediction: bool, scale: float = 1.0) -> float:
     g = paper.guidance
     nominal = paper.truth if scale == 1.0 else paper.truth.scaled(scale)
-    return delayed_spectral_radius(
-        paper.truth, nominal, g.C1, g.C2, g.K0, RATE, age, prediction=prediction
-    )
+    loop = SampledLoop(paper.truth, nominal, g.C1, g.C2, g.K0, RATE)
+    return delayed_spectral_radius(loop, age, prediction=prediction)
 
 
 def test_without_prediction_it_is_the_one_sample_delay_analysis(paper):
@@ -67,7 +71,7 @@ def test_long_horizons(paper):
 @pytest.mark.slow
 def test_delay_limits(paper):
     g = paper.guidance
-    lim = delay_limits(paper.truth, g.nominal, g.C1, g.C2, g.K0, RATE, 0.5)
+    lim = delay_limits(SampledLoop(paper.truth, g.nominal, g.C1, g.C2, g.K0, RATE), 0.5)
     assert 0.02 < lim.without_prediction < 0.03
     assert 0.52 < lim.with_prediction < 0.55
     assert "with prediction" in paper.delay_report()

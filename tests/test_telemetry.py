@@ -52,10 +52,10 @@ from service.telemetry.session import (
     open_session,
     wait_for_peers,
 )
+from tests.conftest import ROOT, ZENOH_CONFIGS
 
-ROOT = Path(__file__).resolve().parent.parent
-PEER_LOCALHOST = ROOT / "deploy" / "zenoh" / "peer-localhost.json5"
-CLIENT_ROUTER = ROOT / "deploy" / "zenoh" / "client-router.json5"
+PEER_LOCALHOST = ZENOH_CONFIGS / "peer-localhost.json5"
+CLIENT_ROUTER = ZENOH_CONFIGS / "client-router.json5"
 RATE = 100.0  # [Hz]
 
 

@@ -42,11 +42,11 @@ from service.telemetry.session import (
     build_config,
     open_session,
 )
+from tests.conftest import ZENOH_CONFIGS
 
-ROOT = Path(__file__).resolve().parent.parent
-VESSEL_TLS = ROOT / "deploy" / "zenoh" / "vessel-tls.json5"
-SHORE_TLS = ROOT / "deploy" / "zenoh" / "shore-tls.json5"
-MAKE_CERTS = ROOT / "deploy" / "zenoh" / "make-certs.sh"
+VESSEL_TLS = ZENOH_CONFIGS / "vessel-tls.json5"
+SHORE_TLS = ZENOH_CONFIGS / "shore-tls.json5"
+MAKE_CERTS = ZENOH_CONFIGS / "make-certs.sh"
 SYSID = 1
 WAIT = 5.0  # [s] longest wait for what should happen
 REAL_AFTER = 20  # real samples the watcher must see after an attack before it is judged

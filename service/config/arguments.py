@@ -19,7 +19,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import NoReturn, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 from protocol.signing import SigningKeyError, load_key
 from service.core.errors import ParameterError
@@ -173,6 +173,13 @@ SIGNING_KEY_HELP = (
     "MAVLink 2 signing key file (64 hex digits, mode 0600; make one with "
     "python -m protocol.signing keygen FILE)"
 )
+
+
+def command_parser(prog: str, description: str) -> tuple[ArgumentParser, Any]:
+    """A parser of ``prog COMMAND ...`` and its subparsers (``add_parser`` each command; the
+    chosen one is ``args.command``)."""
+    parser = ArgumentParser(prog=prog, description=description)
+    return parser, parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
 
 def add_signing_key(parser: argparse.ArgumentParser | ArgumentContainer, use: str) -> None:

@@ -37,7 +37,13 @@ from service.core.controller import NO_LIMITS, GuidanceController
 from service.core.model import VesselParameters
 from service.core.prediction import DEFAULT_MAX_HORIZON, PredictionSettings
 from service.core.reference import Reference
-from service.core.sample_rate import DelayLimits, RateLimits, delay_limits, rate_limits
+from service.core.sample_rate import (
+    DelayLimits,
+    RateLimits,
+    SampledLoop,
+    delay_limits,
+    rate_limits,
+)
 from service.core.thrusters import ThrusterFrame
 
 DEFAULT_RATE = 100.0  # [Hz]: 2.2x the 45 Hz one-sample-delay limit of the paper's gains
@@ -73,10 +79,11 @@ class GuidanceConfig:
     def delay_limits(self) -> DelayLimits:
         """State ages at action [s] at which the loop goes unstable, with the nominal model as
         the plant (:func:`service.core.sample_rate.delay_limits`; about a second, then cached)."""
-        return delay_limits(
-            self.nominal, self.nominal, self.C1, self.C2, self.K0, self.rate,
-            self.prediction.max_horizon,
-        )  # fmt: skip
+        return delay_limits(self.sampled_loop(self.nominal), self.prediction.max_horizon)
+
+    def sampled_loop(self, truth: VesselParameters) -> SampledLoop:
+        """This controller at its rate on the plant ``truth`` (for the delay analysis)."""
+        return SampledLoop(truth, self.nominal, self.C1, self.C2, self.K0, self.rate)
 
     @property
     def period(self) -> float:

@@ -185,13 +185,21 @@ def _plant_jacobian(model: VesselParameters) -> tuple[np.ndarray, np.ndarray]:
     return jac[:, :6], jac[:, 6:]
 
 
+@dataclass(frozen=True)
+class SampledLoop:
+    """The loop a delay analysis linearises: the plant, the controller's model and gains, and
+    the rate it runs at."""
+
+    truth: VesselParameters  # the plant
+    nominal: VesselParameters  # the controller's model of it
+    C1: Mat3  # [1/s] eq. 21
+    C2: Mat3  # eq. 26
+    K0: Mat3  # [1/s] eq. 8
+    rate: float  # [Hz]
+
+
 def delayed_spectral_radius(
-    truth: VesselParameters,
-    nominal: VesselParameters,
-    C1: Mat3,
-    C2: Mat3,
-    K0: Mat3,
-    rate: float,
+    loop: SampledLoop,
     age: float,
     *,
     prediction: bool = True,
@@ -199,8 +207,8 @@ def delayed_spectral_radius(
 ) -> float:
     """Spectral radius of the linearised loop whose state is ``age`` [s] old at action.
 
-    The plant is ``truth`` (linearised at rest, discretised exactly under the zero-order hold);
-    the controller (law, observer and predictor, with the nominal model ``nominal``) is
+    The plant is ``loop.truth`` (linearised at rest, discretised exactly under the zero-order hold);
+    the controller (law, observer and predictor, with the nominal model ``loop.nominal``) is
     linearised from the implemented code, as :func:`spectral_radius` does. Tick ``k``'s force
     acts over ``[k T, (k + 1) T)``; its state was sampled at ``s_k = k T - age`` (any real
     ``age >= 0``: a fraction of a period splits the plant's and the observer's interval at the
@@ -218,29 +226,30 @@ def delayed_spectral_radius(
     """
     if age < 0.0:
         raise ValueError(f"age must not be negative, got {age}")
+    truth, nominal, rate = loop.truth, loop.nominal, loop.rate
     period = 1.0 / rate
     periods = _age_in_periods(age, period)
     n, f = periods.whole, periods.fraction
-    loop = _LoopState(forces=n + 1)  # tau_(k-1) .. tau_(k-n-1)
-    ctrl = GuidanceController.create(nominal, C1, C2, K0, period)
+    parts = _LoopState(forces=n + 1)  # tau_(k-1) .. tau_(k-n-1)
+    ctrl = GuidanceController.create(nominal, loop.C1, loop.C2, loop.K0, period)
     obs = ctrl.observer
-    xs, nu, beta = loop.select(0, 6), loop.select(3, 3), loop.select(6, 3)
+    xs, nu, beta = parts.select(0, 6), parts.select(3, 3), parts.select(6, 3)
     k0m = np.array(obs.K0M)
     b_hat = beta + k0m @ nu  # eq. 7
     lx, lb = _law_jacobian(ctrl)  # tau = lx x_hat + lb b_hat
     if prediction:
-        x_hat = _predicted_state(nominal, period, age, min(age, max_horizon), n, loop.dim, b_hat)
+        x_hat = _predicted_state(nominal, period, age, min(age, max_horizon), n, parts.dim, b_hat)
     else:
         x_hat = xs
     tau = lx @ x_hat + lb @ b_hat
-    tau_kn = loop.force(n - 1) if n >= 1 else tau  # tau_(k-n): acts from s_k + f T
-    tau_kn1 = loop.force(n)  # tau_(k-n-1): acts over [s_k, s_k + f T)
+    tau_kn = parts.force(n - 1) if n >= 1 else tau  # tau_(k-n): acts from s_k + f T
+    tau_kn1 = parts.force(n)  # tau_(k-n-1): acts over [s_k, s_k + f T)
     x_next = _plant_next(truth, period, f, xs, tau_kn, tau_kn1)
     if prediction:
         beta_next = _sampled_observer_next(obs, period, f, beta, nu, tau_kn, tau_kn1)
     else:
         beta_next = _observer_next(obs, beta, nu, tau)
-    rows = [x_next, beta_next, tau] + [loop.force(i - 1) for i in range(1, loop.forces)]
+    rows = [x_next, beta_next, tau] + [parts.force(i - 1) for i in range(1, parts.forces)]
     closed = np.vstack(rows)
     return float(np.max(np.abs(np.linalg.eigvals(closed))))
 
@@ -407,14 +416,7 @@ def _rk4_jacobian(
 
 
 def delay_limits(
-    truth: VesselParameters,
-    nominal: VesselParameters,
-    C1: Mat3,
-    C2: Mat3,
-    K0: Mat3,
-    rate: float,
-    max_horizon: float = DEFAULT_MAX_HORIZON,
-    search: float = DELAY_SEARCH,
+    loop: SampledLoop, max_horizon: float = DEFAULT_MAX_HORIZON, search: float = DELAY_SEARCH
 ) -> DelayLimits:
     """The first state age at action [s] at which the loop is unstable, without and with
     prediction (scanned in whole periods, then bisected to :data:`DELAY_RESOLUTION`)."""
@@ -422,12 +424,11 @@ def delay_limits(
     def limit(prediction: bool) -> float:
         def unstable(age: float) -> bool:
             radius = delayed_spectral_radius(
-                truth, nominal, C1, C2, K0, rate, age,
-                prediction=prediction, max_horizon=max_horizon,
-            )  # fmt: skip
+                loop, age, prediction=prediction, max_horizon=max_horizon
+            )
             return radius >= 1.0
 
-        period = 1.0 / rate
+        period = 1.0 / loop.rate
         if unstable(0.0):
             return 0.0
         k = 1
@@ -441,4 +442,4 @@ def delay_limits(
             k += 1
         return math.inf
 
-    return DelayLimits(rate, limit(False), limit(True), max_horizon, search)
+    return DelayLimits(loop.rate, limit(False), limit(True), max_horizon, search)

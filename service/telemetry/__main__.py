@@ -27,6 +27,7 @@ import zenoh
 from service.config.arguments import (
     ArgumentParser,
     UsageError,
+    command_parser,
     integer,
     run,
     seconds,
@@ -51,11 +52,9 @@ _vessel = integer(0, 255, what="a system id in [0, 255]")  # a --vessel (MAVLink
 
 
 def _parser() -> ArgumentParser:
-    p = ArgumentParser(
-        prog="python -m service.telemetry",
-        description="Watch, record and plot the vessels' zenoh telemetry.",
+    p, sub = command_parser(
+        "python -m service.telemetry", "Watch, record and plot the vessels' zenoh telemetry."
     )
-    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
     w = sub.add_parser("watch", help="live table of the vessels found through liveliness")
     w.add_argument("--vessel", type=_vessel, metavar="N", help="only this system id")
