@@ -5,8 +5,12 @@ Prints:
 * the loopback UDP round trip of this machine (two processes, plain sockets), the baseline;
 * the paper's 400 s scenario in process (no MAVLink), the floor the lockstep SITL is measured
   against;
-* one tick's messages through the codec (ODOMETRY and GUIDANCE_FORCE_SETPOINT: our validated
-  encode, pymavlink's pack and parse, our validated decode), the rest of that floor;
+* one tick's messages through the codec (ODOMETRY and GUIDANCE_FORCE_SETPOINT with its
+  context, as the service sends it: our validated encode, pymavlink's pack and parse, our
+  validated decode), the rest of that floor;
+* a tick's work (codec and maths, without the link or the sessions) in its two halves, back to
+  back and each after a wait blocked in select, as a process of the lockstep pair does it (it
+  comes back to cold caches): the floors a tick is compared with, printed as ratios;
 * the same in lockstep over MAVLink: wall time and speed-up over real time, end to end
   (process start to outputs; target >= 50x) and of the loop alone, and the cost per tick of
   both processes together (target <= 120 us, telemetry on as the SITL runs it), beside the
@@ -30,17 +34,21 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import yaml
 
-from plant_sim.scenario import load_scenario
+from plant_sim.closed_loop import plant_rhs
+from plant_sim.integrator import integrate
+from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.simulate import simulate
 from plant_sim.sitl import run_sitl, telemetry_args
 from protocol import mapping
 from protocol.mavlink import GUIDANCE_COMPONENT, new_mav
-from protocol.types import ForceSetpoint, VesselState
+from protocol.types import ForceSetpoint, GuidanceContext, VesselState
 
+LOOP_GAP = 300e-6  # [s] how long a lockstep process blocks between its messages, about
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
 
@@ -77,8 +85,16 @@ def codec_per_tick(rounds: int = 3000) -> dict[str, float]:
     """Median cost [us] of each step one lockstep tick puts its two messages through."""
     vehicle, service = new_mav(1, 1), new_mav(1, GUIDANCE_COMPONENT)
     state = VesselState(12.34, 1.0, 2.0, 0.5, 0.1, 0.02, 0.01)
+    context = GuidanceContext(1.0, 2.0, 0.5, 0.1, -0.1, 0.01)  # the service sends one
     setpoint = ForceSetpoint(
-        time_s=12.34, state_time_s=12.34, seq=7, surge=1.0, sway=2.0, yaw=0.5, failsafe=False
+        time_s=12.34,
+        state_time_s=12.34,
+        seq=7,
+        surge=1.0,
+        sway=2.0,
+        yaw=0.5,
+        failsafe=False,
+        context=context,
     )
     odometry = mapping.encode_odometry(vehicle, state)
     odometry_bytes = odometry.pack(vehicle)
@@ -105,6 +121,62 @@ def codec_per_tick(rounds: int = 3000) -> dict[str, float]:
             times[i] = time.perf_counter_ns() - t0
         out[name] = float(np.median(times)) * 1e-3
     return out
+
+
+class TickWork(NamedTuple):
+    """[us] medians of one lockstep tick's two halves of work, each as one process does it."""
+
+    vehicle: float  # setpoint parsed and decoded, the plant stepped, ODOMETRY encoded and packed
+    service: float  # ODOMETRY parsed and decoded, the controller stepped, the setpoint packed
+
+
+def tick_work(scenario: Scenario, gap: float, rounds: int = 2000) -> TickWork:
+    """The work of a lockstep tick without its link or session machinery, each half timed
+    after a ``gap`` [s] blocked in select (0: back to back, as a microbenchmark runs it).
+
+    A process of the lockstep pair blocks while the other works, and comes back to cold caches
+    and a core that may have slowed: the same work then takes two to four times as long as it
+    does back to back. A floor that the loop can reach is measured the way the loop runs."""
+    g = scenario.guidance
+    controller = g.controller()
+    vehicle, service = new_mav(1, 1), new_mav(1, GUIDANCE_COMPONENT)
+    x = (*scenario.eta0, *scenario.nu0)
+    beta = controller.initial_beta(x[3:6], scenario.b_hat0)
+    disturbance = scenario.disturbance()
+    idle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    setpoint_bytes = b""
+    halves: dict[str, list[float]] = {"vehicle": [], "service": []}
+    with idle:
+        for k in range(rounds):
+            t = k * g.period
+            select.select([idle], [], [], gap)
+            t0 = time.perf_counter_ns()
+            if setpoint_bytes:
+                sp = mapping.decode_force_setpoint(vehicle.parse_char(setpoint_bytes))
+                tau = (sp.surge, sp.sway, sp.yaw)
+                rhs = plant_rhs(scenario.truth, disturbance, tau)
+                x = integrate(rhs, t, x, g.period, scenario.substeps)
+            state = VesselState(t, *x)
+            odometry = mapping.encode_odometry(vehicle, state).pack(vehicle)
+            halves["vehicle"].append(time.perf_counter_ns() - t0)
+            select.select([idle], [], [], gap)
+            t0 = time.perf_counter_ns()
+            seen = mapping.decode_odometry(service.parse_char(odometry))
+            eta, nu = (seen.x, seen.y, seen.psi), (seen.u, seen.v, seen.r)
+            ref = g.reference(t)
+            out = controller.step(beta, eta, nu, ref)
+            beta = out.beta
+            context = GuidanceContext(*ref.pos, *out.b_hat)
+            setpoint = ForceSetpoint(
+                time_s=t, state_time_s=t, seq=k, surge=out.tau[0], sway=out.tau[1],
+                yaw=out.tau[2], failsafe=False, context=context,
+            )  # fmt: skip
+            msg = mapping.encode_force_setpoint(
+                service, setpoint, target_system=1, target_component=1
+            )
+            setpoint_bytes = msg.pack(service)
+            halves["service"].append(time.perf_counter_ns() - t0)
+    return TickWork(**{k: float(np.median(v[rounds // 10 :])) * 1e-3 for k, v in halves.items()})
 
 
 def _scenario_copy(tmp: Path, duration: float) -> Path:
@@ -176,6 +248,16 @@ def main() -> None:
             f"us; {bare:.0f} us with pymavlink's pack and parse alone (no checks of ours); the "
             f"120 us target is {'above' if bare < 120 else 'below'} both"
         )
+        hot, cold = tick_work(in_process, 0.0), tick_work(in_process, LOOP_GAP)
+        floor_hot = hot.vehicle + hot.service + b50 * 1e3
+        floor_loop = cold.vehicle + cold.service + b50 * 1e3
+        print(
+            f"a tick's work (codec and maths, no link or session machinery), vehicle + service "
+            f"half: back to back {hot.vehicle:.0f} + {hot.service:.0f} us; each after "
+            f"{LOOP_GAP * 1e6:.0f} us blocked, as the loop runs it, {cold.vehicle:.0f} + "
+            f"{cold.service:.0f} us; with the loopback round trip, floors of {floor_hot:.0f} us "
+            f"(back to back) and {floor_loop:.0f} us (as the loop runs)"
+        )
 
         summary, svc, veh, wall = _run(_scenario_copy(tmp, lock_s), tmp / "lockstep", False)
         loop = veh["loop_wall_s"]
@@ -193,12 +275,16 @@ def main() -> None:
               f"setpoints {veh['setpoints_accepted']}, stale {veh['setpoints_stale']}; "
               f"settled below 5 cm at "
               f"{summary['settling_time_5cm_s']} s")  # fmt: skip
+        ratio_hot, ratio_loop = per_tick / floor_hot, per_tick / floor_loop
+        print(f"  per tick / floor: {ratio_hot:.2f}x the back-to-back floor, {ratio_loop:.2f}x "
+              "the floor as the loop runs (target <= 1.5x)")  # fmt: skip
 
         _, _, veh, wall = _run(_scenario_copy(tmp, lock_s), tmp / "lockstep-bare", False, False)
         loop = veh["loop_wall_s"]
         print(f"  the same without zenoh telemetry: end to end {wall:.2f} s = "
               f"{lock_s / wall:.1f}x; loop {loop:.2f} s = {lock_s / loop:.1f}x, "
-              f"{loop / veh['ticks'] * 1e6:.0f} us per tick")  # fmt: skip
+              f"{loop / veh['ticks'] * 1e6:.0f} us per tick = "
+              f"{loop / veh['ticks'] * 1e6 / floor_loop:.2f}x the floor as the loop runs")  # fmt: skip
 
         summary, svc, veh, wall = _run(_scenario_copy(tmp, rt_s), tmp / "realtime", True)
         j, age, late = svc["jitter"], svc["state_age"], svc["lateness"]

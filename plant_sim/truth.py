@@ -62,5 +62,7 @@ class SimTruthPublisher(BackgroundPublisher):
         tau_applied : (3,), optional
             Force applied over the step [N, N, N m].
         """
-        self._state.offer(schema.sim_state_sample(t, state, tau_applied))
-        self._disturbance.offer(schema.disturbance_sample(t, b))
+        if self._state.due():  # samples are built only for the steps that are sent
+            self._state.keep(schema.sim_state_sample(t, state, tau_applied))
+        if self._disturbance.due():
+            self._disturbance.keep(schema.disturbance_sample(t, b))

@@ -72,6 +72,7 @@ from protocol.mavlink import dialect
 from protocol.types import (
     ANGLE_WRAP_TOLERANCE,
     FORCE,
+    HEADING,
     MOMENT,
     POSITION,
     SPEED,
@@ -380,16 +381,16 @@ def encode_force_setpoint(
     setpoint.validate()
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_system", target_system, 1, 255)
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_component", target_component, 0, 255)
-    # And what goes on the wire: float32 may round a value just inside a limit onto it.
-    surge, sway, yaw = float32(setpoint.surge), float32(setpoint.sway), float32(setpoint.yaw)
-    check_magnitude("ForceSetpoint.surge", surge, *FORCE)
-    check_magnitude("ForceSetpoint.sway", sway, *FORCE)
-    check_magnitude("ForceSetpoint.yaw", yaw, *MOMENT)
     ctx = setpoint.context
-    context = _context_fields(ctx)
+    forces = (setpoint.surge, setpoint.sway, setpoint.yaw)
     flags = _FAILSAFE_BIT if setpoint.failsafe else 0
-    if ctx is not None:
-        GuidanceContext(*context).validate()
+    if ctx is None:
+        (surge, sway, yaw), context = _on_the_wire(forces), _NO_CONTEXT
+    else:
+        values = (*forces, ctx.ref_x, ctx.ref_y, ctx.ref_psi, ctx.bhat_surge, ctx.bhat_sway,
+                  ctx.bhat_yaw)  # fmt: skip
+        wire = _on_the_wire(values)
+        (surge, sway, yaw), context = wire[:3], wire[3:]
         flags |= _CONTEXT_BIT
     return mav.guidance_force_setpoint_encode(
         usec_from_seconds(setpoint.time_s),
@@ -465,10 +466,26 @@ def decode_force_setpoint(
 _CONTEXT_FIELDS = ("ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw")
 
 
-def _context_fields(context: GuidanceContext | None) -> tuple[float, ...]:
-    if context is None:
-        return (math.nan,) * len(_CONTEXT_FIELDS)
-    return tuple(float32(getattr(context, f)) for f in _CONTEXT_FIELDS)
+_NO_CONTEXT = (math.nan,) * len(_CONTEXT_FIELDS)
+# What a setpoint puts on the wire as float32, in the order of _on_the_wire's values
+_WIRE_CHECKS = (
+    ("ForceSetpoint.surge", FORCE), ("ForceSetpoint.sway", FORCE), ("ForceSetpoint.yaw", MOMENT),
+    ("GuidanceContext.ref_x", POSITION), ("GuidanceContext.ref_y", POSITION),
+    ("GuidanceContext.ref_psi", HEADING), ("GuidanceContext.bhat_surge", FORCE),
+    ("GuidanceContext.bhat_sway", FORCE), ("GuidanceContext.bhat_yaw", MOMENT),
+)  # fmt: skip
+_FLOAT32S = {n: struct.Struct(f"<{n}f") for n in (3, len(_WIRE_CHECKS))}
+
+
+def _on_the_wire(values: tuple[float, ...]) -> tuple[float, ...]:
+    """``values`` (validated) as float32 puts them on the wire, checked again: rounding may
+    put a value just inside a limit onto it."""
+    packer = _FLOAT32S[len(values)]
+    rounded: tuple[float, ...] = packer.unpack(packer.pack(*values))
+    for (field, (limit, unit)), value in zip(_WIRE_CHECKS, rounded, strict=False):
+        if not abs(value) < limit:
+            check_magnitude(field, value, limit, unit)
+    return rounded
 
 
 def _decode_context(msg: Any) -> GuidanceContext:

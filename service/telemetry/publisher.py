@@ -163,14 +163,25 @@ class _Channel:
         self.queue: deque[tuple[int, Mapping[str, Any]]] = deque(maxlen=queue_size)
         self.publisher: zenoh.Publisher | None = None
 
-    def offer(self, sample: Mapping[str, Any]) -> bool:
+    def due(self) -> bool:
+        """Count one offer; whether it is one to keep (every ``decimation``-th): a caller
+        builds the sample only then."""
         self.offered += 1
         self.countdown -= 1
         if self.countdown > 0:
             return False
         self.countdown = self.decimation
+        return True
+
+    def keep(self, sample: Mapping[str, Any]) -> None:
+        """Queue a sample that `due` said to keep."""
         self.queue.append((self.seq, sample))
         self.seq += 1
+
+    def offer(self, sample: Mapping[str, Any]) -> bool:
+        if not self.due():
+            return False
+        self.keep(sample)
         return True
 
     def drain(self) -> list[tuple[int, Mapping[str, Any]]]:
@@ -594,7 +605,8 @@ class TelemetryPublisher(BackgroundPublisher):
 
     def tick_hook(self, out: TickOutput, now: float, timing: Any) -> None:
         """``GuidanceService.on_tick`` hook: publish the tick (``timing`` is a ``TickTiming``)."""
-        self._telemetry.offer(schema.tick_sample_from_timing(out, now, timing))
+        if self._telemetry.due():  # a sample is built only for the ticks that are sent
+            self._telemetry.keep(schema.tick_sample_from_timing(out, now, timing))
 
     def status_hook(self, status: GuidanceStatus) -> None:
         """``GuidanceService.on_status`` hook: offer the status."""
