@@ -284,7 +284,8 @@ def main() -> None:
         print(f"  the same without zenoh telemetry: end to end {wall:.2f} s = "
               f"{lock_s / wall:.1f}x; loop {loop:.2f} s = {lock_s / loop:.1f}x, "
               f"{loop / veh['ticks'] * 1e6:.0f} us per tick = "
-              f"{loop / veh['ticks'] * 1e6 / floor_loop:.2f}x the floor as the loop runs")  # fmt: skip
+              f"{loop / veh['ticks'] * 1e6 / floor_loop:.2f}x the floor as the loop runs"
+              )  # fmt: skip
 
         summary, svc, veh, wall = _run(_scenario_copy(tmp, rt_s), tmp / "realtime", True)
         j, age, late = svc["jitter"], svc["state_age"], svc["lateness"]
