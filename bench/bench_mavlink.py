@@ -156,7 +156,7 @@ def tick_work(scenario: Scenario, gap: float, rounds: int = 2000) -> TickWork:
                 tau = (sp.surge, sp.sway, sp.yaw)
                 rhs = plant_rhs(scenario.truth, disturbance, tau)
                 x = integrate(rhs, t, x, g.period, scenario.substeps)
-            state = VesselState(t, *x)
+            state = VesselState.of(t, x)
             odometry = mapping.encode_odometry(vehicle, state).pack(vehicle)
             halves["vehicle"].append(time.perf_counter_ns() - t0)
             select.select([idle], [], [], gap)
@@ -166,7 +166,10 @@ def tick_work(scenario: Scenario, gap: float, rounds: int = 2000) -> TickWork:
             ref = g.reference(t)
             out = controller.step(beta, eta, nu, ref)
             beta = out.beta
-            context = GuidanceContext(*ref.pos, *out.b_hat)
+            (rx, ry, rpsi), (bx, by, bz) = ref.pos, out.b_hat
+            context = GuidanceContext(
+                ref_x=rx, ref_y=ry, ref_psi=rpsi, bhat_surge=bx, bhat_sway=by, bhat_yaw=bz
+            )
             setpoint = ForceSetpoint(
                 time_s=t, state_time_s=t, seq=k, surge=out.tau[0], sway=out.tau[1],
                 yaw=out.tau[2], failsafe=False, context=context,

@@ -277,7 +277,7 @@ class _Loop:
         if d is None:
             self.record.lost_states += 1
         else:
-            self.events.push(t_ns + d, _STATE, VesselState(t_ns / NS, *self.x))
+            self.events.push(t_ns + d, _STATE, VesselState.of(t_ns / NS, self.x))
 
     def state(self, t_ns: int, state: VesselState) -> None:
         """A state reaches the service: kept if newer than the latest."""

@@ -199,7 +199,7 @@ class SimulatedVessel:
     def state(self) -> VesselState:
         """The true state now (psi continuous)."""
         x = self.x
-        return VesselState(self.t, x[0], x[1], x[2], x[3], x[4], x[5])
+        return VesselState.of(self.t, x)
 
     def advance(self, until: float) -> None:
         """Integrate the true plant from the current time to ``until`` [s]."""

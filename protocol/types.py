@@ -253,6 +253,11 @@ class VesselState:
     v: float
     r: float
 
+    @classmethod
+    def of(cls, time_s: float, x: StateLike) -> VesselState:
+        """The state ``x`` = (x, y, psi, u, v, r) at ``time_s`` [s]."""
+        return cls(time_s=time_s, x=x[0], y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5])
+
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
         check_time("VesselState.time_s", self.time_s)
@@ -324,7 +329,15 @@ class ForceSetpoint:
     @classmethod
     def zero_failsafe(cls, time_s: float, state_time_s: float, seq: int) -> ForceSetpoint:
         """Return a failsafe setpoint: zero force and moment, failsafe flag set."""
-        return cls(time_s, state_time_s, seq, 0.0, 0.0, 0.0, failsafe=True)
+        return cls(
+            time_s=time_s,
+            state_time_s=state_time_s,
+            seq=seq,
+            surge=0.0,
+            sway=0.0,
+            yaw=0.0,
+            failsafe=True,
+        )
 
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is non-finite or out of range."""

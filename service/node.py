@@ -212,7 +212,7 @@ class GuidanceNode:
         self._record(act_at, applied.force)
         self.history.forget_before(self._obs_time if self._obs_time is not None else sampled_at)
         step = StepOutput(applied.force, law.tau_requested, b_hat, law.eta_e, beta)
-        predicted = VesselState(state.time_s + horizon, *x)
+        predicted = VesselState.of(state.time_s + horizon, x)
         return self._emit(now, state, step, applied, ref, t_ref, predicted, horizon, clipped)
 
     def hold(self, state: VesselState, now: float, act_at: float | None = None) -> TickOutput:
@@ -261,7 +261,10 @@ class GuidanceNode:
         self.saturated = step.tau != step.tau_requested
         self.seq += 1
         (rx, ry, rpsi), b_hat = ref.pos, step.b_hat
-        context = GuidanceContext(rx, ry, rpsi, b_hat[0], b_hat[1], b_hat[2])
+        context = GuidanceContext(
+            ref_x=rx, ref_y=ry, ref_psi=rpsi, bhat_surge=b_hat[0], bhat_sway=b_hat[1],
+            bhat_yaw=b_hat[2],
+        )  # fmt: skip
         surge, sway, yaw = applied.force
         setpoint = ForceSetpoint(
             time_s=now,

@@ -227,7 +227,9 @@ class GuidanceSession:
     def _fire(self, trigger: Trigger | None) -> None:
         """Move by the table's row for (phase, trigger), carrying out its effects; none: stay."""
         transition = TRANSITIONS.get((self.phase, trigger)) if trigger is not None else None
-        if transition is not None:
+        if transition is not None and trigger is not None:
+            self.log.info("phase: %s -> %s (%s)", self.phase.value, transition.target.value,
+                          trigger.value)  # fmt: skip
             self.phase = transition.target
             for effect in transition.effects:
                 self._effects[effect]()
@@ -325,8 +327,6 @@ class GuidanceSession:
             self._announce(Severity.NOTICE, event.text, "peer")
         else:
             self.log.info("%s", event.text)
-
-    # The tick -------------------------------------------------------------------------------
 
     def _tick(self, due: TickDue) -> None:
         """Move the phase by what this tick sees, then send what the phase sends."""
