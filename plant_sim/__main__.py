@@ -38,6 +38,7 @@ from service.config.arguments import (
     add_telemetry_options,
     command_parser,
     done_signal,
+    exit_process,
     output_dir,
     output_file,
     read_signing_key,
@@ -281,5 +282,10 @@ def _main(argv: Sequence[str] | None) -> int:
     return 2
 
 
+def cli() -> None:
+    """The installed script: `main`, then `exit_process`."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

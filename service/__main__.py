@@ -22,6 +22,7 @@ from service.config.arguments import (
     add_ready_fd,
     add_signing_key,
     add_telemetry_options,
+    exit_process,
     integer,
     number,
     output_file,
@@ -180,5 +181,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run(_main, argv)
 
 
+def cli() -> None:
+    """The installed script: `main`, then `exit_process`."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

@@ -285,3 +285,24 @@ def test_the_installed_commands_give_the_same_one_line(fill):
             _check(outcome, expected)
         except AssertionError as exc:
             raise AssertionError(f"{label}: {exc}") from None
+
+
+EXIT_WITH_A_THREAD_LEFT = """
+import sys, threading, time
+from service.config.arguments import exit_process
+threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
+print("written before the exit", end="")  # no newline: only a flush puts it out
+sys.stderr.write("and this")
+exit_process(3)
+"""
+
+
+def test_an_entry_point_that_leaves_a_thread_behind_exits_with_its_code_and_output():
+    """`exit_process` with a daemon thread still running (as a telemetry thread left inside a
+    zenoh call): the process ends at once with the code, what it wrote flushed."""
+    done = subprocess.run(
+        [sys.executable, "-c", EXIT_WITH_A_THREAD_LEFT], capture_output=True, timeout=20,
+        cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 3
+    assert done.stdout == b"written before the exit" and done.stderr == b"and this"

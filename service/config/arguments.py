@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import os
 import signal
@@ -146,6 +147,23 @@ def run(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None 
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
+
+
+def exit_process(code: int) -> NoReturn:
+    """End the process with ``code`` (an entry point's last call).
+
+    A daemon thread still inside native code at exit (a zenoh call that had not returned when
+    its publisher gave up waiting for it) aborts the interpreter's finalization ("FATAL:
+    exception not rethrown", status -6) when the call returns into a finalizing interpreter.
+    Then the process ends without finalizing, once what it wrote is flushed: every output is
+    written before ``main`` returns."""
+    if any(t.daemon and t.is_alive() for t in threading.enumerate()):
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 READY = b"ready\n"  # --ready-fd: listening

@@ -351,6 +351,11 @@ class BackgroundPublisher:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(JOIN_TIMEOUT)
+            if self._thread.is_alive():  # inside a zenoh call that has not returned
+                self._reporter.problem(
+                    "close", f"the telemetry thread did not stop within {JOIN_TIMEOUT:g} s "
+                    "(a zenoh call had not returned); left behind"
+                )  # fmt: skip
             self._thread = None
 
     def __enter__(self) -> Self:
