@@ -15,10 +15,12 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from plant_sim.disturbance import Disturbance
-from plant_sim.integrator import integrate
+from plant_sim.integrator import integrate, rk4_step
 from plant_sim.scenario import Scenario
+from plant_sim.sensors import QUANTITIES, SensorSuite
 from protocol.types import StateLike
 from service.core.controller import GuidanceController, StepOutput
+from service.core.estimator import Observation, StateEstimator
 from service.core.model import VesselParameters, vessel_derivative
 from service.core.reference import Reference, ReferencePoint
 
@@ -62,6 +64,7 @@ def run_closed_loop(
     *,
     substeps: int = 1,
     measure: Measurement | None = None,
+    estimation: Estimation | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``ticks`` control ticks (``t = 0 .. (ticks - 1) T``) and return the state after.
@@ -70,24 +73,73 @@ def run_closed_loop(
     ----------
     measure : callable, optional
         Maps the true state to what the controller sees (e.g. a heading in [0, 2 pi)).
+    estimation : Estimation, optional
+        Sensors sampled at every physics step and the estimator the controller sees through
+        (instead of ``measure``).
     progress : callable, optional
         Called with the tick index every 1000 ticks.
     """
     period = controller.period
+    h = period / substeps
     x = tuple(x0)
     y = measure(x) if measure else x
     beta = controller.initial_beta(y[3:6], b_hat0)
     for k in range(ticks):
         t = k * period
-        y = measure(x) if measure else x
+        if estimation is not None:
+            estimation.sample(t, x)
+            y = estimation.estimate()
+        else:
+            y = measure(x) if measure else x
         ref = reference(t)
         out = controller.step(beta, y[0:3], y[3:6], ref)
         recorder(TickRecord(k=k, t=t, x=x, ref=ref, out=out, b=disturbance(t)))
         beta = out.beta
-        x = integrate(plant_rhs(truth, disturbance, out.tau), t, x, period, substeps)
+        f = plant_rhs(truth, disturbance, out.tau)
+        if estimation is None:
+            x = integrate(f, t, x, period, substeps)
+        else:
+            estimation.advance(out)
+            for s in range(substeps):  # the sensors see every physics step
+                if s > 0:
+                    estimation.sample(t + s * h, x)
+                x = rk4_step(f, t + s * h, x, h)
         if progress is not None and k % 1000 == 0:
             progress(k)
     return x
+
+
+class Estimation:
+    """Sensors on the true vessel and the service's estimator on what they deliver.
+
+    Parameters
+    ----------
+    sensors : SensorSuite
+        What the vessel's instruments give.
+    estimator : StateEstimator
+        The service's filter, started at the run's initial estimate.
+    """
+
+    def __init__(self, sensors: SensorSuite, estimator: StateEstimator) -> None:
+        self.sensors, self.estimator = sensors, estimator
+        self._arrived: list[Observation] = []
+
+    def sample(self, t: float, x: StateLike) -> None:
+        """The sensors at physics step ``t`` [s] of the true state ``x``."""
+        for m in self.sensors.step(t, x):
+            components = tuple(QUANTITIES.index(q) for q in m.measures)
+            self._arrived.append(Observation(m.taken_at, components, m.values, m.sigma))
+
+    def estimate(self) -> StateLike:
+        """What arrived since the last tick fused: the estimate the tick uses."""
+        self.estimator.fuse(self._arrived)
+        self._arrived = []
+        return self.estimator.state
+
+    def advance(self, out: StepOutput) -> None:
+        """The tick's applied force and disturbance estimate act until the next tick."""
+        (t0, t1, t2), (b0, b1, b2) = out.tau, out.b_hat
+        self.estimator.advance((t0 + b0, t1 + b1, t2 + b2))
 
 
 def tick_count(duration: float, period: float) -> int:
@@ -103,6 +155,7 @@ def run_scenario(
     disturbance: Disturbance | None = None,
     x0: StateLike | None = None,
     measure: Measurement | None = None,
+    estimation: Estimation | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``scenario``'s closed loop for ``seconds`` (default its duration) and return the
@@ -119,5 +172,6 @@ def run_scenario(
         recorder,
         substeps=scenario.substeps,
         measure=measure,
+        estimation=estimation,
         progress=progress,
     )
