@@ -151,3 +151,18 @@ def test_outliers_in_a_row_mean_the_estimate_is_off_and_it_starts_trusting_again
         est.advance(FORCE)
     assert est.rejected == 4 and est.restarts == 1
     assert est.state[0] == pytest.approx(truth[-1][0] + 1.0, abs=0.01)
+
+
+def test_one_stream_accepted_does_not_hide_another_stream_rejected_in_a_row():
+    """The streak of outliers that restarts the estimate is per kind of measurement: a gyro
+    that passes must not keep resetting a position stream's streak."""
+    rng = np.random.default_rng(6)
+    truth = truth_run(100)
+    est = estimator(accel_noise=(0.01, 0.01, 0.01), rejections_before_reset=5)
+    for k, x in enumerate(truth[:-1]):
+        moved = (x[0] + 1.0, *x[1:]) if k >= 50 else x
+        gyro = Observation(k * T, (5,), (x[5] + rng.normal(0.0, 0.005),), (0.005,))
+        est.fuse([pose(moved, k * T, rng), gyro])
+        est.advance(FORCE)
+    assert est.restarts == 1 and est.rejected == 4
+    assert est.state[0] == pytest.approx(truth[-1][0] + 1.0, abs=0.01)

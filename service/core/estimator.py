@@ -57,7 +57,7 @@ class EstimatorSettings:
     initial_sigma: State = (0.01, 0.01, 0.01, 0.05, 0.05, 0.05)  # [m, m, rad, m/s, m/s, rad/s]
     gate: float = 0.999  # chi-square probability beyond which an innovation is an outlier
     history: int = 32  # ticks kept to put late measurements in at their time
-    rejections_before_reset: int = 10  # outliers in a row that mean the estimate is off
+    rejections_before_reset: int = 10  # outliers of one kind in a row: the estimate is off
 
 
 class _Node(NamedTuple):
@@ -117,7 +117,7 @@ class StateEstimator:
         self.rejected = 0  # beyond the gate
         self.too_old = 0  # taken before the history kept
         self.restarts = 0  # times the estimate started again from a measurement (see _update)
-        self._rejected_in_a_row = 0
+        self._rejected_in_a_row: dict[tuple[int, ...], int] = {}  # per kind of measurement
         self.last_accepted = -math.inf  # [s] when the newest used measurement was taken
 
     @property
@@ -230,19 +230,20 @@ class StateEstimator:
         if float(y @ S_inv @ y) > self._gates[len(idx)]:
             if not first:
                 return x, P
-            self._rejected_in_a_row += 1
-            if self._rejected_in_a_row < self.settings.rejections_before_reset:
+            streak = self._rejected_in_a_row.get(obs.components, 0) + 1
+            self._rejected_in_a_row[obs.components] = streak
+            if streak < self.settings.rejections_before_reset:
                 self.rejected += 1
                 return x, P
             # So many in a row: the estimate is off, not the sensors. Start again from this
             # measurement, with the initial uncertainty.
             self.restarts += 1
-            self._rejected_in_a_row = 0
+            self._rejected_in_a_row[obs.components] = 0
             x = x.copy()
             x[idx] += y
             return x, np.diag(np.square(self.settings.initial_sigma))
         if first:
-            self._rejected_in_a_row = 0
+            self._rejected_in_a_row[obs.components] = 0
             self.accepted += 1
             self.last_accepted = max(self.last_accepted, obs.taken_at)
         PHt = P[:, idx]
