@@ -37,6 +37,7 @@ from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import simulate  # noqa: E402
 from protocol.types import wrap_angle  # noqa: E402
 from service.core.controller import GuidanceController, StepOutput  # noqa: E402
+from service.core.estimator import Observation, StateEstimator  # noqa: E402
 from service.core.model import (  # noqa: E402
     coriolis_matrix,
     damping_matrix,
@@ -47,6 +48,7 @@ from service.core.reference import ReferencePoint  # noqa: E402
 
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
 STEP_TARGET_US = 10.0  # [us] per controller step
+ESTIMATOR_TARGET_US = 50.0  # [us] per estimator tick (issue 18)
 SPEEDUP_TARGET = 2.0  # over the NumPy matrix-form baseline
 SCENARIO_TARGET_S = 2.0  # [s] wall time of the paper's 400 s scenario
 BATCH_TARGET_S = 60.0  # [s] wall time of 1000 vessels x 400 s
@@ -214,6 +216,31 @@ def bench_step(scenario: Scenario) -> list[Row]:
     ]
 
 
+def bench_estimator(scenario: Scenario) -> list[Row]:
+    """Median time of one estimator tick as mocap feeds it: a pose measurement 5 ms late
+    (put in at its time: one kept tick replayed) and the prediction to the next tick."""
+    g = scenario.guidance
+    est = StateEstimator(g.nominal, g.period, (*scenario.eta0, *scenario.nu0))
+    force = (0.5, 0.2, 0.05)  # [N, N, N m]
+    sigma = (0.001, 0.001, 0.0017)  # [m, m, rad]
+
+    def tick() -> None:
+        x = est.state
+        est.fuse([Observation(est.t - 0.005, (0, 1, 2), (x[0], x[1], x[2]), sigma)])
+        est.advance(force)
+
+    median_us([tick], 20, 50)  # warm-up
+    (t_tick,) = median_us([tick], 100, 50)
+    return [
+        Row(
+            "estimator tick, mocap 5 ms late (StateEstimator.fuse + advance)",
+            f"{t_tick:.1f} us",
+            f"<= {ESTIMATOR_TARGET_US:g} us",
+            _status(t_tick <= ESTIMATOR_TARGET_US),
+        )
+    ]
+
+
 def bench_scenario(scenario: Scenario, judged: bool) -> list[Row]:
     """Wall time of ``simulate`` for the scenario, median of 3."""
     walls = []
@@ -351,6 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(flush=True)
 
     rows = bench_step(scenario)
+    rows += bench_estimator(scenario)
     rows += bench_scenario(scenario, judged)
     growth: list[str] = []
     if args.skip_batch:
