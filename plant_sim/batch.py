@@ -256,6 +256,10 @@ def batch_run(
     BatchResult
         Settling time, steady-window sums and peak force per vessel.
     """
+    if scenario.guidance.estimator is not None:  # the estimator is not vectorised
+        raise ConfigError("guidance.estimator", "batch runs do not run the estimator yet").in_file(
+            scenario.path
+        )
     seeds_arr = _seed_array(seeds)
     n = int(seeds_arr.size)
     disturbance = batch_disturbance(scenario, [int(s) for s in seeds_arr], extra_gauss_markov)

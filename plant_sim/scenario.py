@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from plant_sim.disturbance import Disturbance, disturbance_from_list
+from plant_sim.sensors import SensorConfig, sensors_from_mapping
 from service.config import fields as val
 from service.config.fields import ConfigError
 from service.config.guidance import (
@@ -64,6 +65,8 @@ class Scenario:
     gcs_rate: float = 4.0  # [Hz]
     setpoint_timeout: float = 0.5  # [s]
     origin: tuple[float, float] = (63.4389, 10.3990)  # [deg] latitude, longitude
+    # What the vessel's instruments give (plant_sim.sensors); None: the exact state each step
+    sensors: SensorConfig | None = None
 
     @cached_property
     def delay_limits(self) -> DelayLimits:
@@ -152,6 +155,7 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     # Build once to validate; runs build their own (stateful Gauss-Markov) instances.
     disturbance_from_list(spec, "simulation.disturbance", guidance.period)
     name = val.text(doc.get("name", path.stem), "name")
+    sensors = _sensors(doc, guidance, substeps)
     return Scenario(
         name=name,
         path=path,
@@ -169,7 +173,34 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
         gcs_rate=gcs_rate,
         setpoint_timeout=timeout,
         origin=origin,
+        sensors=sensors,
     )
+
+
+def check_runs_over_mavlink(scenario: Scenario) -> None:
+    """Raise `ConfigError` (naming the file) for what only the in-process run has yet."""
+    if scenario.guidance.estimator is not None:
+        raise ConfigError(
+            "guidance.estimator",
+            "the SITL and the service do not run the estimator yet: in-process runs only "
+            "(python -m plant_sim simulate)",
+        ).in_file(scenario.path)
+
+
+def _sensors(
+    doc: Mapping[str, Any], guidance: GuidanceConfig, substeps: int
+) -> SensorConfig | None:
+    """The ``sensors:`` section; one that does not give the whole state needs an estimator."""
+    if "sensors" not in doc:
+        return None
+    config = sensors_from_mapping(doc["sensors"], "sensors", guidance.rate * substeps)
+    if config.profile != "ideal" and guidance.estimator is None:
+        raise ConfigError(
+            "sensors.profile",
+            f"{config.profile} does not measure the whole state: the guidance needs an "
+            "estimator (guidance.estimator)",
+        )
+    return config
 
 
 def _initial_state(sim: Mapping[str, Any]) -> _InitialState:

@@ -49,6 +49,7 @@ __all__ = [
     "PROFILES",
     "QUANTITIES",
     "Measurement",
+    "SensorConfig",
     "SensorSuite",
     "StreamSpec",
     "sensors_from_mapping",
@@ -172,7 +173,20 @@ class SensorSuite:
         return out
 
 
-def sensors_from_mapping(data: Any, path: str, physics_rate: float) -> SensorSuite:
+@dataclass(frozen=True)
+class SensorConfig:
+    """A validated ``sensors:`` section; each run builds its own `suite` (they hold state)."""
+
+    profile: str
+    streams: Mapping[str, StreamSpec]
+    seed: int = 0
+
+    def suite(self) -> SensorSuite:
+        """Fresh sensors, seeded as configured."""
+        return SensorSuite(self.streams, self.seed)
+
+
+def sensors_from_mapping(data: Any, path: str, physics_rate: float) -> SensorConfig:
     """Read a ``sensors:`` section (module notes); ``physics_rate`` [Hz] bounds stream rates.
 
     Raises
@@ -199,7 +213,7 @@ def sensors_from_mapping(data: Any, path: str, physics_rate: float) -> SensorSui
             raise val.ConfigError(
                 where, f"{spec.rate:g} Hz is above the physics rate, {physics_rate:g} Hz"
             )
-    return SensorSuite(streams, seed)
+    return SensorConfig(profile, streams, seed)
 
 
 _OVERRIDABLE = ("rate", "sigma", "latency", "bias_walk", "occlusion_rate", "occlusion_duration")

@@ -6,9 +6,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from plant_sim.closed_loop import Measurement, TickRecord, run_scenario, tick_count
+from plant_sim.closed_loop import Estimation, Measurement, TickRecord, run_scenario, tick_count
 from plant_sim.scenario import Scenario
+from plant_sim.sensors import PROFILES, SensorConfig
+from service.core.estimator import StateEstimator
 from service.record.timeseries import COLUMNS, Timeseries, row
+
+IDEAL = SensorConfig("ideal", PROFILES["ideal"])  # the exact state at every physics step
 
 
 class TimeseriesRecorder:
@@ -36,7 +40,23 @@ def simulate(
     measure: Measurement | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Timeseries:
-    """Run the scenario's closed loop in process and return one row per control tick."""
+    """Run the scenario's closed loop in process and return one row per control tick. With a
+    ``guidance.estimator``, the law sees the vessel through its sensors (the exact state at
+    every step without a ``sensors:`` section) and the estimator."""
     recorder = TimeseriesRecorder(tick_count(scenario.duration, scenario.guidance.period))
-    run_scenario(scenario, recorder, measure=measure, progress=progress)
+    run_scenario(
+        scenario, recorder, measure=measure, estimation=estimation_of(scenario), progress=progress
+    )
     return recorder.timeseries()
+
+
+def estimation_of(scenario: Scenario) -> Estimation | None:
+    """The scenario's sensors and its guidance's estimator, fresh; None without an estimator."""
+    g = scenario.guidance
+    if g.estimator is None:
+        return None
+    sensors = scenario.sensors if scenario.sensors is not None else IDEAL
+    x0 = (*scenario.eta0, *scenario.nu0)
+    return Estimation(
+        sensors.suite(), StateEstimator(g.nominal, g.period, x0, settings=g.estimator)
+    )

@@ -4,18 +4,24 @@ occlusions, reproducibility, and one-line errors for bad configuration."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import plant_sim.__main__
+from plant_sim.scenario import load_scenario
 from plant_sim.sensors import (
     PROFILES,
     QUANTITIES,
     Measurement,
-    SensorSuite,
+    SensorConfig,
     sensors_from_mapping,
 )
+from plant_sim.simulate import simulate
 from service.config.fields import ConfigError
+from service.config.guidance import load_guidance
+from tests.conftest import PAPER, ROOT
 
 PHYSICS_RATE = 200.0  # [Hz] twice the fastest stream's rate
 DT = 1.0 / PHYSICS_RATE  # [s]
@@ -26,9 +32,9 @@ def truth(t: float) -> tuple[float, ...]:
     return (4.0 * math.sin(0.02 * t), 2.5 * (1 - math.cos(0.02 * t)), 0.02 * t, 0.08, 0.0, 0.02)
 
 
-def run(suite: SensorSuite, seconds: float) -> list[tuple[float, Measurement]]:
+def run(config: SensorConfig, seconds: float) -> list[tuple[float, Measurement]]:
     """(delivery time, measurement) for ``seconds`` of physics steps."""
-    out = []
+    suite, out = config.suite(), []
     for k in range(round(seconds * PHYSICS_RATE) + 1):
         t = k * DT
         out += [(t, m) for m in suite.step(t, truth(t))]
@@ -139,3 +145,61 @@ def test_bad_sensor_configuration_is_one_line_naming_the_field(section, message)
     with pytest.raises(ConfigError) as info:
         sensors_from_mapping(section, "sensors", PHYSICS_RATE)
     assert str(info.value).startswith(message) and "\n" not in str(info.value)
+
+
+# -- The shipped scenario, and what does not run it yet --------------------------------------
+
+MOCAP = ROOT / "deploy" / "scenarios" / "paper-mocap.yaml"
+
+
+def _figures(ts) -> tuple[float, np.ndarray, np.ndarray]:
+    """Steady RMS position error [m] (200-400 s), RMS change of tau per tick there, max |tau|."""
+    t = ts["t"]
+    w = t >= 200.0
+    ex, ey = ts["x"] - ts["x_d"], ts["y"] - ts["y_d"]
+    tau = np.column_stack([ts["tau_surge"], ts["tau_sway"], ts["tau_yaw"]])
+    chatter = np.sqrt(np.mean(np.diff(tau[w], axis=0) ** 2, axis=0))
+    return float(np.sqrt(np.mean(ex[w] ** 2 + ey[w] ** 2))), chatter, np.abs(tau).max(axis=0)
+
+
+@pytest.mark.slow  # two 400 s runs in process, one through the estimator (about 25 s)
+def test_the_mocap_scenario_meets_its_targets_against_the_ideal_run_in_process():
+    """Issue 18's mocap targets, in process: steady RMS within 1.25x the ideal run's (paper's
+    gains), force chatter at most 0.1 a tick, max |tau| within 1.5x the ideal run's."""
+    ideal = _figures(simulate(load_scenario(PAPER)))
+    mocap = _figures(simulate(load_scenario(MOCAP)))
+    assert mocap[0] <= 1.25 * ideal[0], (mocap[0], ideal[0])
+    assert np.all(mocap[1] <= 0.1), mocap[1]
+    assert np.all(mocap[2] <= 1.5 * ideal[2]), (mocap[2], ideal[2])
+
+
+def _variant(tmp_path, text: str, drop: str = "") -> Path:
+    doc = MOCAP.read_text().replace("../vessels/", f"{ROOT}/deploy/vessels/")
+    path = tmp_path / "variant.yaml"
+    path.write_text(doc.replace(drop, "") + text)
+    return path
+
+
+def test_sensors_that_miss_velocity_need_an_estimator_in_one_line(tmp_path):
+    estimator = (
+        "  estimator:                            # the EKF between the measurements and the law\n"
+    )
+    path = _variant(tmp_path, "", drop=estimator)
+    path.write_text(
+        path.read_text().replace("    accel_noise: [0.003, 0.003, 0.006]", "    # gone")
+    )
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path)
+    assert str(info.value).endswith(
+        "sensors.profile: mocap does not measure the whole state: the guidance needs an "
+        "estimator (guidance.estimator)"
+    )
+
+
+def test_what_does_not_run_the_estimator_yet_says_so_in_one_line(capsys):
+    """The SITL and the service: one line and status 2, before any process starts."""
+    assert plant_sim.__main__.main(["sitl", "--scenario", str(MOCAP), "--out", "/nonexistent"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "guidance.estimator: the SITL and the service do not run" in err
+    with pytest.raises(ConfigError, match="the service does not run the estimator yet"):
+        load_guidance(MOCAP)

@@ -27,13 +27,14 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from protocol.types import Mat3
+from protocol.types import Mat3, State
 from service.config import fields as val
 from service.config.fields import ConfigError
 from service.config.frame import load_frame
 from service.config.reference import reference_from_mapping
 from service.config.vessel import load_vessel
 from service.core.controller import NO_LIMITS, GuidanceController
+from service.core.estimator import EstimatorSettings
 from service.core.model import VesselParameters
 from service.core.prediction import DEFAULT_MAX_HORIZON, PredictionSettings
 from service.core.reference import Reference
@@ -48,7 +49,7 @@ from service.core.thrusters import ThrusterFrame
 
 DEFAULT_RATE = 100.0  # [Hz]: 2.2x the 45 Hz one-sample-delay limit of the paper's gains
 RATE_MARGIN = 2.0  # recommended ratio of the rate to the one-sample-delay limit
-TOP_LEVEL_KEYS = ("name", "description", "vessel", "guidance", "simulation")
+TOP_LEVEL_KEYS = ("name", "description", "vessel", "guidance", "simulation", "sensors")
 MAX_HORIZON_LIMIT = 2.0  # [s] largest prediction.max_horizon (200 RK4 steps a tick at 100 Hz)
 
 
@@ -67,6 +68,9 @@ class GuidanceConfig:
     raw: dict[str, Any]  # the guidance section as written, for reports
     b_hat0: tuple[float, float, float] = (0.0, 0.0, 0.0)  # initial estimate [N, N, N m]
     prediction: PredictionSettings = field(default_factory=PredictionSettings)
+    # The state estimator between the vehicle's measurements and the law; None: none, the
+    # states are used as the vehicle sends them.
+    estimator: EstimatorSettings | None = None
     # The boat's thrusters (the vessel file's frame: section), for profiles that command
     # actuators rather than a force (ArduPilot's RC overrides); None: the file has none.
     frame: ThrusterFrame | None = None
@@ -124,6 +128,12 @@ def load_guidance(path: Path) -> GuidanceConfig:
         val.check_keys(doc, "", ("guidance",), [k for k in TOP_LEVEL_KEYS if k != "guidance"])
         truth = doc_vessel(doc, path.parent)
         config = guidance_from_mapping(doc["guidance"], path.parent, truth)
+        if config.estimator is not None:
+            raise ConfigError(
+                "guidance.estimator",
+                "the service does not run the estimator yet: in-process runs only "
+                "(python -m plant_sim simulate)",
+            )
         return dataclasses.replace(
             config, frame=doc_frame(doc, path.parent), origin=doc_origin(doc)
         )
@@ -178,7 +188,9 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     """Validate a ``guidance`` section; ``truth`` is the default nominal model."""
     path = "guidance"
     data = val.mapping(data, path)
-    optional = ("nominal_model", "rate", "actuator_limits", "initial_b_hat", "prediction")
+    optional = (
+        "nominal_model", "rate", "actuator_limits", "initial_b_hat", "prediction", "estimator",
+    )  # fmt: skip
     val.check_keys(data, path, ("gains", "reference"), optional)
     nominal = _nominal(data.get("nominal_model"), base, truth)
     gains = val.mapping(data["gains"], "guidance.gains")
@@ -191,6 +203,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     limits = _limits(data.get("actuator_limits"))
     b_hat0 = val.vec3(data.get("initial_b_hat", [0.0, 0.0, 0.0]), "guidance.initial_b_hat")
     prediction = _prediction(data.get("prediction"))
+    estimator = _estimator(data.get("estimator"))
     lim = rate_limits(nominal, C1, C2, K0)
     if rate <= lim.zoh:
         raise ConfigError(
@@ -201,7 +214,30 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     return GuidanceConfig(
         nominal=nominal, C1=C1, C2=C2, K0=K0, rate=rate, reference=reference, limits=limits,
         rate_limits=lim, raw=dict(data), b_hat0=b_hat0, prediction=prediction,
+        estimator=estimator,
     )  # fmt: skip
+
+
+def _estimator(data: Any) -> EstimatorSettings | None:
+    """``guidance.estimator``: the state estimator's settings; absent: states used as sent."""
+    path = "guidance.estimator"
+    if data is None:
+        return None
+    data = val.mapping(data, path)
+    val.check_keys(data, path, (), ("accel_noise", "initial_sigma", "gate", "history"))
+    d = EstimatorSettings()
+    return EstimatorSettings(
+        accel_noise=val.vec3(data.get("accel_noise", d.accel_noise), f"{path}.accel_noise",
+                             positive=True),
+        initial_sigma=_state6(data.get("initial_sigma", d.initial_sigma), f"{path}.initial_sigma"),
+        gate=val.number(data.get("gate", d.gate), f"{path}.gate", positive=True, maximum=1.0),
+        history=val.integer(data.get("history", d.history), f"{path}.history", minimum=1),
+    )  # fmt: skip
+
+
+def _state6(value: Any, path: str) -> State:
+    x = val.vector(value, path, 6, positive=True)
+    return (x[0], x[1], x[2], x[3], x[4], x[5])
 
 
 def _prediction(data: Any) -> PredictionSettings:
