@@ -15,7 +15,7 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -305,12 +305,12 @@ def vehicle(
 
 
 def service(
-    procs: list, scen: Path, port: int, stats: Path, log: Path
+    procs: list, scen: Path, port: int, stats: Path, log: Path, extra: Sequence[str] = ()
 ) -> tuple[subprocess.Popen[bytes], Events]:
     """A real-time guidance service sending to ``port``; and its milestones."""
     events = Events()
     p = start(["service", "--config", str(scen), "--mavlink", f"udpout:127.0.0.1:{port}",
-               "--stats", str(stats), *NO_TELEMETRY], log, events)  # fmt: skip
+               "--stats", str(stats), *NO_TELEMETRY, *extra], log, events)  # fmt: skip
     procs.extend((p, events))
     return p, events
 
@@ -492,10 +492,15 @@ def test_a_2_s_outage_gives_zero_force_a_failsafe_and_both_recover(tmp_path, pro
     )  # fmt: skip
     procs.append(relay)
     v, v_events = vehicle(procs, scen, vport, out, vlog)
-    s, s_events = service(procs, scen, rport, tmp_path / "service.json", slog)
+    # The vehicle's HEARTBEAT comes once a second, so two of them can be 3 s apart across a 2 s
+    # outage: beyond the default 3 s timeout, the vehicle would (rightly) be lost. This test
+    # is about the states' outage; losing the vehicle is tests/test_phases.py's.
+    heartbeat = ("--heartbeat-timeout", str(OUTAGE.duration + 3.0))
+    s, s_events = service(procs, scen, rport, tmp_path / "service.json", slog, heartbeat)
     timeout = START_TIMEOUT + OUTAGE.start + OUTAGE.duration + 5.0
     v_events.wait_for("setpoints_resumed", timeout)
     time.sleep(RECOVERY_AFTER + 0.5)
+    stopped_at = time.time()  # [s, wall] the vehicle's events carry the same clock
     stop_with(s, signal.SIGINT, slog)  # first: without the vehicle's states it would fail safe
     stop_with(v, signal.SIGINT, vlog)
     stop_with(relay, signal.SIGINT, rlog)
@@ -519,8 +524,11 @@ def test_a_2_s_outage_gives_zero_force_a_failsafe_and_both_recover(tmp_path, pro
     assert json.loads((tmp_path / "service.json").read_text())["failsafe_events"] == 1
     timeout_event = v_events.wait_for("setpoint_timeout", 0.0)
     assert "no setpoint for 0.5 s, applying zero force" in timeout_event["text"]
-    assert v_events.names().count("setpoint_timeout") == 1
-    assert json.loads((out / "stats.json").read_text())["timeouts"] == 1
+    # One in the outage; a busy machine may take the vehicle's stop past its timeout after the
+    # service's last setpoint, which is a second one, after the stop.
+    timeouts = [e["time"] for e in v_events.seen if e["event"] == "setpoint_timeout"]
+    assert sum(t < stopped_at for t in timeouts) == 1
+    assert json.loads((out / "stats.json").read_text())["timeouts"] == len(timeouts)
     counts = json.loads((tmp_path / "relay.json").read_text())["counts"]
     assert counts["to_vehicle"]["dropped_outage"] > 150  # 2 s of 100 Hz setpoints
     # 2 s of states at 100 Hz, the control rate the service asks the vehicle for
