@@ -375,9 +375,14 @@ class PhaseLock:
         simulator stepping on our setpoints), whose phase would follow every nudge. Latched."""
         if len(self._moves) < FOLLOW_ARRIVALS:
             return False
-        shift = sum(s for s, _ in self._moves) / len(self._moves)
-        if abs(shift) < 0.5 * self.max_step:
-            return False  # too little shifting to tell
+        shifts = [s for s, _ in self._moves]
+        # Chasing a follower keeps the shift at its limit, one way: the target moves with it.
+        # An independent stream's error is corrected within a few arrivals, so anything less
+        # (a stream held back for a moment by a busy machine, say) is no evidence.
+        if not (all(s >= 0.9 * self.max_step for s in shifts)
+                or all(s <= -0.9 * self.max_step for s in shifts)):  # fmt: skip
+            return False
+        shift = sum(shifts) / len(shifts)
         # Averaged, the arrivals' jitter cancels: an independent stream does not move at all.
         move = sum(m for _, m in self._moves) / len(self._moves)
         self.follows_us = abs(move - shift) < 0.25 * abs(shift)

@@ -33,6 +33,7 @@ RMS_BOUND = 0.02
 
 
 @pytest.mark.slow
+@pytest.mark.exclusive  # it counts failsafes on the wall clock: the machine to itself
 def test_realtime_sitl_through_50_ms_each_way_tracks_with_prediction(tmp_path: Path) -> None:
     path = near_reference(tmp_path, RUN)
     scenario = replace(load_scenario(path), path=path)

@@ -321,3 +321,17 @@ def test_a_lockstep_vehicle_with_the_service_on_its_timer_is_its_in_process_twin
     deviation = float(np.nanmax(twin.deviation))
     print(f"\nlockstep vehicle, service on its timer: {deviation * 1e3:.2f} mm from the twin")
     assert deviation < 0.003, (tmp_path / "service.log").read_text()[-2000:]
+
+
+def test_a_stream_held_back_for_a_moment_is_not_taken_for_one_that_follows_us():
+    """An independent 100 Hz stream delayed a little more at each of 20 arrivals (a vehicle
+    that a busy machine holds back, as a CI run did) moves while the lock shifts: that is no
+    proof it follows our ticks, and the lock keeps locking after."""
+    lock, period, origin = PhaseLock(), 0.01, 0.0
+    arrival, late = 0.0043, 0.0
+    for k in range(200):
+        if 40 <= k < 60:
+            late += 150e-6  # [s] a little later each time
+        origin += lock.on_arrival(arrival + k * period + late, origin, period)
+    assert not lock.follows_us
+    assert abs(lock.error) < 1e-4  # locked again: the tick 0.4 ms after the arrival
