@@ -63,6 +63,7 @@ module opens no sockets.
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from dataclasses import replace
 from typing import Any
@@ -71,8 +72,9 @@ from protocol.constants import MS_PER_S, US_PER_S
 from protocol.mavlink import dialect
 from protocol.types import (
     ANGLE_WRAP_TOLERANCE,
+    CONTEXT_BOUNDS,
     FORCE,
-    HEADING,
+    FORCE_BOUNDS,
     MOMENT,
     POSITION,
     SPEED,
@@ -387,9 +389,7 @@ def encode_force_setpoint(
     if ctx is None:
         (surge, sway, yaw), context = _on_the_wire(forces), _NO_CONTEXT
     else:
-        values = (*forces, ctx.ref_x, ctx.ref_y, ctx.ref_psi, ctx.bhat_surge, ctx.bhat_sway,
-                  ctx.bhat_yaw)  # fmt: skip
-        wire = _on_the_wire(values)
+        wire = _on_the_wire((*forces, *_CONTEXT_VALUES(ctx)))
         (surge, sway, yaw), context = wire[:3], wire[3:]
         flags |= _CONTEXT_BIT
     return mav.guidance_force_setpoint_encode(
@@ -463,17 +463,16 @@ def decode_force_setpoint(
     )
 
 
-_CONTEXT_FIELDS = ("ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw")
+_CONTEXT_FIELDS = tuple(CONTEXT_BOUNDS)  # GuidanceContext's fields, the message's names too
+_CONTEXT_VALUES = operator.attrgetter(*_CONTEXT_FIELDS)
 
 
 _NO_CONTEXT = (math.nan,) * len(_CONTEXT_FIELDS)
 # What a setpoint puts on the wire as float32, in the order of _on_the_wire's values
 _WIRE_CHECKS = (
-    ("ForceSetpoint.surge", FORCE), ("ForceSetpoint.sway", FORCE), ("ForceSetpoint.yaw", MOMENT),
-    ("GuidanceContext.ref_x", POSITION), ("GuidanceContext.ref_y", POSITION),
-    ("GuidanceContext.ref_psi", HEADING), ("GuidanceContext.bhat_surge", FORCE),
-    ("GuidanceContext.bhat_sway", FORCE), ("GuidanceContext.bhat_yaw", MOMENT),
-)  # fmt: skip
+    *((f"ForceSetpoint.{name}", bound) for name, bound in FORCE_BOUNDS.items()),
+    *((f"GuidanceContext.{name}", bound) for name, bound in CONTEXT_BOUNDS.items()),
+)
 _FLOAT32S = {n: struct.Struct(f"<{n}f") for n in (3, len(_WIRE_CHECKS))}
 
 

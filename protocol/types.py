@@ -58,6 +58,7 @@ YAW_RATE = (YAW_RATE_LIMIT, "rad/s")
 STATE_BOUNDS = {"x": POSITION, "y": POSITION, "psi": HEADING, "u": SPEED, "v": SPEED, "r": YAW_RATE}
 FORCE_BOUNDS = {"surge": FORCE, "sway": FORCE, "yaw": MOMENT}
 BHAT = {"bhat_surge": FORCE, "bhat_sway": FORCE, "bhat_yaw": MOMENT}
+CONTEXT_BOUNDS = {"ref_x": POSITION, "ref_y": POSITION, "ref_psi": HEADING, **BHAT}
 
 
 def wrap_angle(a: Any) -> Any:
@@ -289,7 +290,7 @@ class GuidanceContext:
 
     def validate(self) -> None:
         """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
-        check_fields(self, {"ref_x": POSITION, "ref_y": POSITION, "ref_psi": HEADING, **BHAT})
+        check_fields(self, CONTEXT_BOUNDS)
 
 
 @dataclass(frozen=True, slots=True)

@@ -230,7 +230,7 @@ class GuidanceService:
                 break
             except Exception as exc:  # a parser failure must not stop control
                 self._reports.add("receive failure", repr(exc))
-                self.counters.rejected += 1
+                self.counters.count_rejected()
                 break
             if msg is None:
                 break

@@ -301,7 +301,7 @@ class GuidanceSession:
             self._fire(Trigger.RESTARTED)
         arrival = vehicle.accept(state, now, realtime=realtime)
         if arrival is Arrival.REJECTED:
-            self.counters.rejected += 1
+            self.counters.count_rejected()
             if realtime and state.time_s < (vehicle.latest_time or 0.0):  # older: gone back?
                 self.clock.ask_now(now)  # TIMESYNC will say
             return
