@@ -453,17 +453,29 @@ def test_hook_exceptions_are_reported_once_and_do_not_stop_control(config, vehic
 
 
 @pytest.mark.slow  # on the wall clock
-def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles):
+def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles, monkeypatch):
     vehicle = vehicles(armed=True, streaming=True)
     period = config.period
     timings: list[TickTiming] = []
+    locked: list[float] = []  # the phase lock's total shift of the grid at each tick [s]
+    shift = [0.0]
 
     def slow_once(out: Any, now: float, timing: TickTiming) -> None:
         timings.append(timing)
+        locked.append(shift[0])
         if len(timings) == 20:
             time.sleep(5.5 * period)  # the loop is stuck past several deadlines
 
     with serving(config, vehicle) as (service, _):
+        lock = service.phase_lock
+        arrival = lock.on_arrival
+
+        def counted(*args: float) -> float:  # the lock's shifts, passed on unchanged
+            step = arrival(*args)
+            shift[0] += step
+            return step
+
+        monkeypatch.setattr(lock, "on_arrival", counted)
         service.on_tick.append(slow_once)
         assert wait_until(lambda: len(timings) >= 60, 3.0)
         overruns = service.counters.overruns
@@ -473,16 +485,17 @@ def test_overrun_skips_missed_deadlines_without_burst_or_drift(config, vehicles)
     assert late.missed == math.floor(late.lateness / period)
     assert overruns >= late.missed
     assert late.overruns >= late.missed
-    # No burst: after the late tick the next one waits for a future deadline.
-    after = [t.wake for t in timings[20:50]]
-    assert all(b - a > 0.2 * period for a, b in itertools.pairwise(after))
-    # No drift: deadlines stay on the grid start + k T, which only the phase lock moves, by at
-    # most its step per state arrival (two arrivals per tick at the vehicle's 200 Hz): a late
-    # tick does not push the schedule back.
-    nudge = 2 * service.phase_lock.max_step  # [s] per tick, at most
-    for a, b in itertools.pairwise(timings):
-        k = (b.deadline - a.deadline) / period
-        assert abs(k - round(k)) * period <= nudge * max(1, round(k)) + 1e-9
+    # No burst: every tick after the late one is due at a deadline after the previous tick ran,
+    # never at one skipped while the loop was stuck. (Not the spacing of wake-ups: on a loaded
+    # machine a tick woken late can rightly be followed at once by the next, due just after.)
+    for a, b in itertools.pairwise(timings[20:]):
+        assert b.deadline > a.wake, (a, b)
+    # No drift: the deadlines stay on the grid start + k T, moved only by the phase lock; a
+    # late tick does not push it back (the sleep of 5.5 periods would show as half a period off).
+    start = timings[0].deadline - locked[0]
+    for t, moved in zip(timings, locked, strict=True):
+        k = (t.deadline - moved - start) / period
+        assert abs(k - round(k)) * period <= 1e-9, t
 
 
 # Lockstep -------------------------------------------------------------------------------------
