@@ -11,6 +11,7 @@ with the same controller code.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -34,6 +35,8 @@ class TickRecord(NamedTuple):
     ref: ReferencePoint  # the reference sample
     out: StepOutput  # the controller's output
     b: tuple[Any, Any, Any]  # [N, N, N m] the true disturbance at the tick
+    estimate: StateLike | None = None  # what the controller saw, with an estimator
+    measured: tuple[float, float, float] | None = None  # the pose measured for it (NaN: none)
 
 
 Recorder = Callable[[TickRecord], None]
@@ -93,7 +96,11 @@ def run_closed_loop(
             y = measure(x) if measure else x
         ref = reference(t)
         out = controller.step(beta, y[0:3], y[3:6], ref)
-        recorder(TickRecord(k=k, t=t, x=x, ref=ref, out=out, b=disturbance(t)))
+        recorder(TickRecord(
+            k=k, t=t, x=x, ref=ref, out=out, b=disturbance(t),
+            estimate=None if estimation is None else y,
+            measured=None if estimation is None else estimation.measured,
+        ))  # fmt: skip
         beta = out.beta
         f = plant_rhs(truth, disturbance, out.tau)
         if estimation is None:
@@ -123,6 +130,7 @@ class Estimation:
     def __init__(self, sensors: SensorSuite, estimator: StateEstimator) -> None:
         self.sensors, self.estimator = sensors, estimator
         self._arrived: list[Observation] = []
+        self.measured = (math.nan, math.nan, math.nan)  # the tick's newest x, y, psi measured
 
     def sample(self, t: float, x: StateLike) -> None:
         """The sensors at physics step ``t`` [s] of the true state ``x``."""
@@ -132,14 +140,19 @@ class Estimation:
 
     def estimate(self) -> StateLike:
         """What arrived since the last tick fused: the estimate the tick uses."""
+        pose = [math.nan, math.nan, math.nan]
+        for obs in sorted(self._arrived, key=lambda o: o.taken_at):
+            for i, value in zip(obs.components, obs.values, strict=True):
+                if i < len(pose):
+                    pose[i] = value
+        self.measured = (pose[0], pose[1], pose[2])
         self.estimator.fuse(self._arrived)
         self._arrived = []
         return self.estimator.state
 
     def advance(self, out: StepOutput) -> None:
         """The tick's applied force and disturbance estimate act until the next tick."""
-        (t0, t1, t2), (b0, b1, b2) = out.tau, out.b_hat
-        self.estimator.advance((t0 + b0, t1 + b1, t2 + b2))
+        self.estimator.advance(out.tau, out.b_hat)
 
 
 def tick_count(duration: float, period: float) -> int:

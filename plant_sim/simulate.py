@@ -10,7 +10,7 @@ from plant_sim.closed_loop import Estimation, Measurement, TickRecord, run_scena
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import PROFILES, SensorConfig
 from service.core.estimator import StateEstimator
-from service.record.timeseries import COLUMNS, Timeseries, row
+from service.record.timeseries import COLUMNS, ESTIMATION_COLUMNS, Timeseries, row
 
 IDEAL = SensorConfig("ideal", PROFILES["ideal"])  # the exact state at every physics step
 
@@ -18,20 +18,24 @@ IDEAL = SensorConfig("ideal", PROFILES["ideal"])  # the exact state at every phy
 class TimeseriesRecorder:
     """A :data:`~plant_sim.closed_loop.Recorder` that fills the rows of :data:`COLUMNS`."""
 
-    def __init__(self, ticks: int) -> None:
-        self.data = np.empty((ticks, len(COLUMNS)))
+    def __init__(self, ticks: int, estimating: bool = False) -> None:
+        self.columns = COLUMNS + (ESTIMATION_COLUMNS if estimating else ())
+        self.data = np.empty((ticks, len(self.columns)))
         self.count = 0
 
     def __call__(self, tick: TickRecord) -> None:
-        self.data[tick.k] = row(
+        line = row(
             t=tick.t, state=tick.x, reference=tick.ref.pos, tau=tick.out.tau, b=tick.b,
             b_hat=tick.out.b_hat,
         )  # fmt: skip
+        if tick.estimate is not None and tick.measured is not None:
+            line = (*line, *tick.measured, *tick.estimate)
+        self.data[tick.k] = line
         self.count = tick.k + 1
 
     def timeseries(self) -> Timeseries:
         """The rows recorded so far."""
-        return Timeseries(self.data[: self.count].copy())
+        return Timeseries(self.data[: self.count].copy(), self.columns)
 
 
 def simulate(
@@ -43,10 +47,10 @@ def simulate(
     """Run the scenario's closed loop in process and return one row per control tick. With a
     ``guidance.estimator``, the law sees the vessel through its sensors (the exact state at
     every step without a ``sensors:`` section) and the estimator."""
-    recorder = TimeseriesRecorder(tick_count(scenario.duration, scenario.guidance.period))
-    run_scenario(
-        scenario, recorder, measure=measure, estimation=estimation_of(scenario), progress=progress
-    )
+    estimation = estimation_of(scenario)
+    ticks = tick_count(scenario.duration, scenario.guidance.period)
+    recorder = TimeseriesRecorder(ticks, estimating=estimation is not None)
+    run_scenario(scenario, recorder, measure=measure, estimation=estimation, progress=progress)
     return recorder.timeseries()
 
 

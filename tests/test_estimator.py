@@ -18,6 +18,7 @@ from tests.conftest import ROOT
 MODEL = load_vessel(ROOT / "deploy" / "vessels" / "cybership2.yaml")
 T = 0.01  # [s] the control period
 FORCE = (0.5, 0.2, 0.05)  # [N, N, N m] held: the boat turns slowly ahead
+NO_B = (0.0, 0.0, 0.0)  # [N, N, N m] the observer's estimate, a known input
 POSE = (0, 1, 2)  # x, y, psi
 POSE_SIGMA = (0.001, 0.001, math.radians(0.1))  # [m, m, rad] mocap's
 X0 = (1.0, 1.0, 0.3, 0.1, 0.0, 0.0)  # the true start
@@ -51,7 +52,7 @@ def test_velocities_converge_from_a_wrong_start_with_position_alone():
     est = estimator(x0=(*X0[:3], 0.0, 0.05, 0.02), accel_noise=(0.01, 0.01, 0.01))
     for k, x in enumerate(truth):
         est.fuse([pose(x, k * T, rng)])
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     err = np.array(est.state) - np.array(truth_run(1001)[-1])
     assert np.all(np.abs(err[3:]) < [0.003, 0.003, 0.003]), err  # [m/s, m/s, rad/s]
     assert np.all(np.abs(err[:3]) < [0.002, 0.002, 0.003]), err
@@ -68,7 +69,7 @@ def test_its_covariance_is_consistent_over_seeds():
         est = estimator(accel_noise=(accel, accel, accel), initial_sigma=(0.01,) * 6)
         for k, x in enumerate(truth[:-1]):
             est.fuse([pose(x, k * T, rng)])
-            est.advance(FORCE)
+            est.advance(FORCE, NO_B)
         e = np.array(est.state) - np.array(truth[-1])
         nees.append(float(e @ np.linalg.solve(est.P, e)))
     low, high = chi2.ppf([0.025, 0.975], 6 * runs) / runs
@@ -87,7 +88,7 @@ def _run(delays: dict[int, int], ticks: int = 200, order=sorted) -> StateEstimat
     est = estimator(accel_noise=(0.01, 0.01, 0.01))
     for k in range(ticks + 10):
         est.fuse(order(due.get(k, []), key=lambda o: -o.taken_at))
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     return est
 
 
@@ -104,7 +105,7 @@ def test_late_and_out_of_order_measurements_go_in_at_their_time():
 def test_a_measurement_older_than_the_history_is_counted_not_used():
     est = estimator(history=8)
     for _ in range(20):
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     before = est.state
     est.fuse([Observation(0.05, POSE, (5.0, 5.0, 0.0), POSE_SIGMA)])
     assert est.too_old == 1 and est.state == before
@@ -119,7 +120,7 @@ def test_it_coasts_through_a_gap_and_trusts_the_first_measurement_after_it():
         est.fuse([] if gap else [pose(x, k * T, rng)])
         if k == 399:
             sigma_in_gap = math.sqrt(est.P[0, 0])
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     assert sigma_in_gap > 5 * POSE_SIGMA[0]  # the covariance grew through the gap
     assert est.rejected == 0  # the first measurements after it were not taken for outliers
     assert abs(est.state[0] - truth[-1][0]) < 0.003
@@ -131,7 +132,7 @@ def test_a_one_metre_jump_is_rejected_counted_and_changes_nothing():
     est = estimator(accel_noise=(0.01, 0.01, 0.01))
     for k, x in enumerate(truth[:-1]):
         est.fuse([pose(x, k * T, rng)])
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     before = est.state
     x, t = truth[-1], est.t
     est.fuse([Observation(t, POSE, (x[0] + 1.0, x[1], x[2]), POSE_SIGMA)])
@@ -148,7 +149,7 @@ def test_outliers_in_a_row_mean_the_estimate_is_off_and_it_starts_trusting_again
     for k, x in enumerate(truth[:-1]):
         moved = (x[0] + 1.0, *x[1:]) if k >= 50 else x
         est.fuse([pose(moved, k * T, rng)])
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     assert est.rejected == 4 and est.restarts == 1
     assert est.state[0] == pytest.approx(truth[-1][0] + 1.0, abs=0.01)
 
@@ -163,6 +164,35 @@ def test_one_stream_accepted_does_not_hide_another_stream_rejected_in_a_row():
         moved = (x[0] + 1.0, *x[1:]) if k >= 50 else x
         gyro = Observation(k * T, (5,), (x[5] + rng.normal(0.0, 0.005),), (0.005,))
         est.fuse([pose(moved, k * T, rng), gyro])
-        est.advance(FORCE)
+        est.advance(FORCE, NO_B)
     assert est.restarts == 1 and est.rejected == 4
     assert est.state[0] == pytest.approx(truth[-1][0] + 1.0, abs=0.01)
+
+
+def test_its_own_disturbance_estimate_finds_a_force_it_was_not_told_of():
+    """With ``disturbance_noise`` the filter carries b itself: a constant force unknown to it
+    (the observer's b_hat given as zero) is found from the poses alone, and the velocities
+    stay right; taken as a known input, the same wrong b_hat leaves them off."""
+    b_true = (1.0, -0.6, 0.15)  # [N, N, N m]
+    pushed = (FORCE[0] + b_true[0], FORCE[1] + b_true[1], FORCE[2] + b_true[2])
+    x, truth = X0, [X0]
+    for _ in range(3000):
+        x = rk4_step(lambda t, s: vessel_derivative(MODEL, s, pushed), 0.0, x, T)
+        truth.append(x)
+    errors = {}
+    for own in (True, False):
+        rng = np.random.default_rng(4)
+        est = estimator(accel_noise=(0.01, 0.01, 0.01),
+                        disturbance_noise=(0.05, 0.05, 0.05) if own else None)  # fmt: skip
+        late = []  # velocity errors over the last 10 s
+        for k, xk in enumerate(truth[:-1]):
+            est.fuse([pose(xk, k * T, rng)])
+            est.advance(FORCE, NO_B)
+            if k >= 2000:
+                late.append(np.array(est.state[3:]) - np.array(truth[k + 1][3:]))
+        errors[own] = np.sqrt(np.mean(np.square(late), axis=0))
+        if own:
+            assert est.disturbance is not None
+            assert np.allclose(est.disturbance, b_true, atol=0.1), est.disturbance
+    assert np.all(errors[True] < 0.003), errors  # RMS [m/s, m/s, rad/s]
+    assert np.max(errors[False] / errors[True]) > 3.0, errors

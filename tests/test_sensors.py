@@ -21,6 +21,7 @@ from plant_sim.sensors import (
 from plant_sim.simulate import simulate
 from service.config.fields import ConfigError
 from service.config.guidance import load_guidance
+from service.record.timeseries import summary
 from tests.conftest import PAPER, ROOT
 
 PHYSICS_RATE = 200.0  # [Hz] twice the fastest stream's rate
@@ -167,10 +168,19 @@ def test_the_mocap_scenario_meets_its_targets_against_the_ideal_run_in_process()
     """Issue 18's mocap targets, in process: steady RMS within 1.25x the ideal run's (paper's
     gains), force chatter at most 0.1 a tick, max |tau| within 1.5x the ideal run's."""
     ideal = _figures(simulate(load_scenario(PAPER)))
-    mocap = _figures(simulate(load_scenario(MOCAP)))
+    run = simulate(load_scenario(MOCAP))
+    mocap = _figures(run)
     assert mocap[0] <= 1.25 * ideal[0], (mocap[0], ideal[0])
     assert np.all(mocap[1] <= 0.1), mocap[1]
     assert np.all(mocap[2] <= 1.5 * ideal[2]), (mocap[2], ideal[2])
+    # The occlusions (0.5 s, every 30 s on average): the record shows them as ticks without a
+    # pose measured, and the vessel stays within 2 cm of its track through each.
+    gaps = summary(run)["measurement_gaps"]
+    assert gaps["count"] >= 5 and gaps["longest_s"] == pytest.approx(0.5, abs=0.02), gaps
+    assert gaps["max_position_error_m"] <= 0.02, gaps
+    measured = np.isfinite(run["x_m"])
+    assert 0.9 < measured.mean() < 1.0  # mocap at 100 Hz: a pose each tick but in the gaps
+    assert np.all(np.isfinite(run["x_hat"]))  # the estimate coasts through them
 
 
 def _variant(tmp_path, text: str, drop: str = "") -> Path:
@@ -203,3 +213,28 @@ def test_what_does_not_run_the_estimator_yet_says_so_in_one_line(capsys):
     assert err.count("\n") == 1 and "guidance.estimator: the SITL and the service do not run" in err
     with pytest.raises(ConfigError, match="the service does not run the estimator yet"):
         load_guidance(MOCAP)
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("    disturbance_noise: [1.0, -1.0, 1.0]\n",
+         "guidance.estimator.disturbance_noise[1]: must be positive, got -1"),
+        ("    initial_disturbance_sigma: [1.0, 1.0]\n",
+         "guidance.estimator.initial_disturbance_sigma: expected 3 numbers, got 2"),
+    ],
+)  # fmt: skip
+def test_bad_estimator_settings_are_one_line_naming_the_field(tmp_path, line, message):
+    anchor = "    accel_noise: [0.003, 0.003, 0.006]"
+    path = _variant(tmp_path, "")
+    path.write_text(path.read_text().replace(anchor, line + anchor))
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path)
+    assert message in str(info.value) and "\n" not in str(info.value), str(info.value)
+
+
+def test_the_gnss_scenario_loads_with_its_own_disturbance_estimate():
+    scenario = load_scenario(ROOT / "deploy" / "scenarios" / "paper-gnss.yaml")
+    assert scenario.sensors is not None and scenario.sensors.profile == "gnss_imu"
+    settings = scenario.guidance.estimator
+    assert settings is not None and settings.disturbance_noise == (3.0, 3.0, 3.0)

@@ -224,9 +224,16 @@ def _estimator(data: Any) -> EstimatorSettings | None:
     if data is None:
         return None
     data = val.mapping(data, path)
-    val.check_keys(data, path, (), ("accel_noise", "initial_sigma", "gate", "history"))
+    val.check_keys(data, path, (), ("accel_noise", "initial_sigma", "gate", "history",
+                                    "disturbance_noise", "initial_disturbance_sigma"))  # fmt: skip
     d = EstimatorSettings()
+    own = data.get("disturbance_noise")
     return EstimatorSettings(
+        disturbance_noise=None if own is None else val.vec3(
+            own, f"{path}.disturbance_noise", positive=True),
+        initial_disturbance_sigma=val.vec3(
+            data.get("initial_disturbance_sigma", d.initial_disturbance_sigma),
+            f"{path}.initial_disturbance_sigma", positive=True),
         accel_noise=val.vec3(data.get("accel_noise", d.accel_noise), f"{path}.accel_noise",
                              positive=True),
         initial_sigma=_state6(data.get("initial_sigma", d.initial_sigma), f"{path}.initial_sigma"),

@@ -58,6 +58,11 @@ class EstimatorSettings:
     gate: float = 0.999  # chi-square probability beyond which an innovation is an outlier
     history: int = 32  # ticks kept to put late measurements in at their time
     rejections_before_reset: int = 10  # outliers of one kind in a row: the estimate is off
+    # None: the disturbance observer's b_hat is a known input. Otherwise the filter carries its
+    # own disturbance, a random walk of this density [N, N, N m per root second], and predicts
+    # with it instead (module notes).
+    disturbance_noise: Vec3 | None = None
+    initial_disturbance_sigma: Vec3 = (2.0, 2.0, 2.0)  # [N, N, N m]
 
 
 class _Node(NamedTuple):
@@ -67,7 +72,7 @@ class _Node(NamedTuple):
     t: float  # [s] the tick
     x: np.ndarray  # the estimate at t before the interval's measurements, (6,)
     P: np.ndarray  # its covariance, (6, 6)
-    force: Vec3  # [N, N, N m] tau + b_hat over [t, t + T)
+    force: Vec3  # [N, N, N m] the known force over [t, t + T): tau, plus b_hat (module notes)
     observations: tuple[Observation, ...]  # taken in [t, t + T)
 
 
@@ -100,12 +105,18 @@ class StateEstimator:
         self.model, self.period = model, period
         self.settings = settings = settings if settings is not None else EstimatorSettings()
         self.t = t0
-        self.x = np.array(x0, dtype=float)
-        self.P = np.diag(np.square(settings.initial_sigma))
+        own = settings.disturbance_noise
+        self._own_disturbance = own is not None
+        self.x = np.array([*x0, *((0.0,) * 3 * self._own_disturbance)], dtype=float)
+        self._P0 = np.diag(np.square(
+            (*settings.initial_sigma, *(settings.initial_disturbance_sigma if own else ()))
+        ))  # fmt: skip
+        self.P = self._P0
         self._prior = (self.x, self.P)  # the estimate at t before this tick's measurements
         self._now: list[Observation] = []  # this tick's measurements, in
         q = np.square(settings.accel_noise)
-        self._q = np.diag([0.0, 0.0, 0.0, *q])  # [per s] continuous process noise density
+        qb = np.square(own) if own is not None else ()
+        self._q = np.diag([0.0, 0.0, 0.0, *q, *qb])  # [per s] continuous process noise density
         self._history: deque[_Node] = deque(maxlen=settings.history)
         m = model
         self._m_inv = np.array(
@@ -125,6 +136,12 @@ class StateEstimator:
         """The estimate at ``t``."""
         x = self.x
         return (x[0], x[1], x[2], x[3], x[4], x[5])
+
+    @property
+    def disturbance(self) -> Vec3 | None:
+        """The filter's own disturbance estimate [N, N, N m], if it carries one."""
+        x = self.x
+        return (x[6], x[7], x[8]) if self._own_disturbance else None
 
     # The tick -------------------------------------------------------------------------------
 
@@ -149,9 +166,13 @@ class StateEstimator:
             self.x, self.P = self._update(self.x, self.P, obs, first=True)
             self._now.append(obs)
 
-    def advance(self, force: Vec3) -> None:
-        """The tick's force (``tau`` applied plus ``b_hat``) acts until the next tick: keep
-        this tick, and predict to the next."""
+    def advance(self, tau: Vec3, b_hat: Vec3) -> None:
+        """The tick's applied force ``tau`` and the observer's ``b_hat`` act until the next
+        tick: keep this tick, and predict to the next."""
+        if self._own_disturbance:
+            force = tau
+        else:
+            force = (tau[0] + b_hat[0], tau[1] + b_hat[1], tau[2] + b_hat[2])
         prior_x, prior_P = self._prior
         self._history.append(_Node(self.t, prior_x, prior_P, force, tuple(self._now)))
         self.x, self.P = self._predict(self.x, self.P, force, self.period)
@@ -190,11 +211,18 @@ class StateEstimator:
         if dt <= 0.0:
             return x, P
         model, xs = self.model, x.tolist()
+        if self._own_disturbance:
+            b, xs = xs[6:], xs[:6]
+            force = (force[0] + b[0], force[1] + b[1], force[2] + b[2])
         k1 = vessel_derivative(model, tuple(xs), force)
         mid = tuple(xi + 0.5 * dt * ki for xi, ki in zip(xs, k1, strict=True))
         k2 = vessel_derivative(model, mid, force)
         x_next = np.array([xi + dt * ki for xi, ki in zip(xs, k2, strict=True)])
         F = self._jacobian(xs, dt)
+        if self._own_disturbance:  # the random walk holds b; nu_dot = M^-1 (... + b)
+            x_next = np.concatenate((x_next, x[6:]))
+            F = np.block([[F, np.zeros((6, 3))], [np.zeros((3, 6)), np.eye(3)]])
+            F[3:6, 6:9] = dt * self._m_inv
         return x_next, F @ P @ F.T + self._q * dt
 
     def _jacobian(self, x: list[float], dt: float) -> np.ndarray:
@@ -241,7 +269,7 @@ class StateEstimator:
             self._rejected_in_a_row[obs.components] = 0
             x = x.copy()
             x[idx] += y
-            return x, np.diag(np.square(self.settings.initial_sigma))
+            return x, self._P0
         if first:
             self._rejected_in_a_row[obs.components] = 0
             self.accepted += 1

@@ -31,6 +31,13 @@ COLUMNS: tuple[str, ...] = (
 
 NAN3 = (math.nan, math.nan, math.nan)  # a triple the row's source does not know
 
+ESTIMATION_COLUMNS: tuple[str, ...] = (
+    "x_m", "y_m", "psi_m",
+    "x_hat", "y_hat", "psi_hat", "u_hat", "v_hat", "r_hat",
+)  # fmt: skip
+"""Extra columns of a run with a state estimator: the newest measurement of the pose that came
+in for the tick (NaN where none did; m, m, rad) and the estimate the tick used (as the state)."""
+
 
 def row(
     *,
@@ -53,6 +60,8 @@ TAU_COLUMNS = slice(COLUMN_INDEX["tau_surge"], COLUMN_INDEX["tau_yaw"] + 1)  # a
 DISTURBANCE_COLUMNS = slice(COLUMN_INDEX["b_surge"], COLUMN_INDEX["b_yaw"] + 1)  # true b
 
 POSITION_TOLERANCE = 0.05  # [m] for the summary's convergence time
+AXES = ("surge", "sway", "yaw")
+GAP_MIN = 0.1  # [s] ticks without a pose measured for this long at least are a gap (summary)
 
 
 class TimeseriesError(UsageError, ValueError):
@@ -182,6 +191,7 @@ def summary(
     lo, hi = steady_window
     w = (t >= lo) & (t <= hi)
     obs = t >= observer_after
+    tau = np.column_stack([ts[f"tau_{axis}"] for axis in AXES])
     out: dict[str, Any] = {
         "ticks": len(ts),
         "duration_s": float(t[-1] - t[0]) if len(ts) else 0.0,
@@ -195,16 +205,47 @@ def summary(
         },
         "steady_max_position_error_m": float(pos[w].max()) if w.any() else None,
         "max_abs_tau": {
-            axis: float(np.max(np.abs(ts[f"tau_{axis}"]))) if len(ts) else None
-            for axis in ("surge", "sway", "yaw")
+            axis: float(np.max(np.abs(ts[f"tau_{axis}"]))) if len(ts) else None for axis in AXES
         },
+        # What thrusters must follow: the RMS change of the force from one tick to the next.
+        "steady_tau_change_rms": {axis: rms(np.diff(tau[w, i])) for i, axis in enumerate(AXES)},
         "observer_after_s": observer_after,
         "observer_rms_error": {
-            axis: rms(ts[f"b_{axis}"][obs] - ts[f"bhat_{axis}"][obs])
-            for axis in ("surge", "sway", "yaw")
+            axis: rms(ts[f"b_{axis}"][obs] - ts[f"bhat_{axis}"][obs]) for axis in AXES
         },
     }
+    if "x_hat" in ts.columns:
+        e = {q: ts[f"{q}_hat"][w] - ts[q][w] for q in ("x", "y", "psi", "u", "v", "r")}
+        out["steady_estimate_rms_error"] = {
+            "position_m": rms(np.hypot(e["x"], e["y"])),
+            "psi_rad": rms(wrap_angle(e["psi"])),
+            **{
+                f"{q}_{unit}": rms(e[q]) for q, unit in (("u", "m_s"), ("v", "m_s"), ("r", "rad_s"))
+            },
+        }
+        out["measurement_gaps"] = measurement_gaps(ts, pos)
     return out
+
+
+def measurement_gaps(ts: Timeseries, position_error: np.ndarray) -> dict[str, Any]:
+    """The runs of ticks without a position measured (``x_m`` NaN) for `GAP_MIN` or longer
+    after the first measurement (occlusions, dropouts): how many, the longest, and the largest
+    estimate and tracking errors within them (to the first tick measured again)."""
+    t = ts["t"]
+    measured = np.isfinite(ts["x_m"])
+    first = int(np.argmax(measured)) if measured.any() else len(t)
+    edges = np.diff(np.concatenate(([0], (~measured[first:]).astype(np.int8), [0])))
+    starts, ends = np.nonzero(edges == 1)[0] + first, np.nonzero(edges == -1)[0] + first
+    period = float(np.median(np.diff(t))) if len(t) > 1 else math.inf
+    gaps = [(a, b) for a, b in zip(starts, ends, strict=True) if (b - a) * period >= GAP_MIN]
+    estimate = np.hypot(ts["x_hat"] - ts["x"], ts["y_hat"] - ts["y"])
+    inside = [slice(a, min(b + 1, len(t))) for a, b in gaps]
+    return {
+        "count": len(gaps),
+        "longest_s": max(((b - a) * period for a, b in gaps), default=None),
+        "max_estimate_error_m": max((float(estimate[s].max()) for s in inside), default=None),
+        "max_position_error_m": max((float(position_error[s].max()) for s in inside), default=None),
+    }
 
 
 def write_summary(summary_: dict[str, Any], path: Path) -> None:
@@ -232,6 +273,9 @@ def format_summary(s: dict[str, Any]) -> str:
     rms = s["steady_rms"]
     tau = s["max_abs_tau"]
     obs = s["observer_rms_error"]
+    chatter = s.get("steady_tau_change_rms", dict.fromkeys(AXES))
+    est = s.get("steady_estimate_rms_error")
+    gaps = s.get("measurement_gaps")
     lo, hi = s["steady_window_s"]
     return "\n".join(
         [
@@ -245,5 +289,26 @@ def format_summary(s: dict[str, Any]) -> str:
             f"observer RMS error after {s['observer_after_s']:g} s: "
             f"surge {f(obs['surge'], '.3f', 'N')}, sway {f(obs['sway'], '.3f', 'N')}, "
             f"yaw {f(obs['yaw'], '.3f', 'N m')}",
+            f"steady RMS change of tau per tick: surge {f(chatter['surge'], '.3f', 'N')}, "
+            f"sway {f(chatter['sway'], '.3f', 'N')}, yaw {f(chatter['yaw'], '.3f', 'N m')}",
         ]
+        + (
+            [
+                f"steady estimate RMS error: position {f(est['position_m'], '.2f', 'mm', 1e3)}, "
+                f"psi {f(est['psi_rad'], '.2e', 'rad')}, u {f(est['u_m_s'], '.1f', 'mm/s', 1e3)}, "
+                f"v {f(est['v_m_s'], '.1f', 'mm/s', 1e3)}, r {f(est['r_rad_s'], '.2e', 'rad/s')}"
+            ]
+            if est
+            else []
+        )
+        + (
+            [
+                f"pose measurement gaps of {GAP_MIN:g} s or more: {gaps['count']}, longest "
+                f"{f(gaps['longest_s'], '.2f', 's')}; within them estimate error up to "
+                f"{f(gaps['max_estimate_error_m'], '.2f', 'mm', 1e3)}, position error up to "
+                f"{f(gaps['max_position_error_m'], '.2f', 'mm', 1e3)}"
+            ]
+            if gaps
+            else []
+        )
     )
