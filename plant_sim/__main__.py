@@ -23,7 +23,7 @@ from plant_sim.outputs import write_outputs
 from plant_sim.progress import ProgressBar
 from plant_sim.relay import add_arguments as add_relay_arguments
 from plant_sim.relay import main_relay
-from plant_sim.scenario import check_runs_over_mavlink, load_scenario
+from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate
 from plant_sim.sitl import telemetry_args
 from protocol.mavlink import GUIDANCE_COMPONENT, LinkError
@@ -149,7 +149,6 @@ def main_serve(a: argparse.Namespace) -> int:
     from plant_sim.serve import ServeSettings, VehicleServer
 
     scenario = load_scenario(a.scenario)
-    check_runs_over_mavlink(scenario)
     sysid = a.sysid
     if not 1 <= sysid <= 255:
         raise UsageError(f"--sysid: expected 1..255, got {sysid}")
@@ -213,7 +212,6 @@ def main_sitl(
 
     read_signing_key(signing_key)  # a bad key file fails here, in one line, not in a child
     scenario = load_scenario(scenario_path)
-    check_runs_over_mavlink(scenario)
     if telemetry is not None:
         try:  # a bad endpoint fails here, in one line, not in a child
             build_config(SessionSettings(listen=(telemetry,)))

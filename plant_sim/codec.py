@@ -46,6 +46,9 @@ class SitlVehicleLink:
         }
         self._encoders: dict[type, Callable[[Any], Sequence[Any]]] = {
             vs.SendState: lambda out: (mapping.encode_odometry(self.mav, out.state),),
+            vs.SendReading: lambda out: (
+                mapping.encode_reading(self.mav, out.reading, estimator_type=out.source),
+            ),
             vs.SendGcs: self._gcs,
             vs.SendHeartbeat: self._heartbeat,
             vs.SendAck: lambda out: (

@@ -177,13 +177,13 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     )
 
 
-def check_runs_over_mavlink(scenario: Scenario) -> None:
-    """Raise `ConfigError` (naming the file) for what only the in-process run has yet."""
+def check_runs_through_ardupilot(scenario: Scenario) -> None:
+    """Raise `ConfigError` (naming the file) for what the ArduPilot runners do not run yet."""
     if scenario.guidance.estimator is not None:
         raise ConfigError(
             "guidance.estimator",
-            "the SITL and the service do not run the estimator yet: in-process runs only "
-            "(python -m plant_sim simulate)",
+            "the ArduPilot runners do not run the estimator yet (ArduPilot's EKF gives the "
+            "state): python -m plant_sim simulate, sitl or serve",
         ).in_file(scenario.path)
 
 

@@ -42,7 +42,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from protocol.types import StateLike
+from protocol.constants import EstimatorType
+from protocol.types import SensorReading, StateLike
 from service.config import fields as val
 
 __all__ = [
@@ -68,6 +69,7 @@ class StreamSpec:
     rate: float  # [Hz]
     sigma: tuple[float, ...]  # white noise, one per quantity [m, rad, m/s, rad/s]
     latency: float = 0.0  # [s] from taking a measurement to its delivery
+    source: EstimatorType = EstimatorType.NAIVE  # what it is on the wire (ODOMETRY)
     bias_walk: tuple[float, ...] = ()  # [unit/sqrt(s)] random-walk bias per quantity; () none
     occlusion_rate: float = 0.0  # [1/s] occlusions start at this mean rate
     occlusion_duration: float = 0.0  # [s] each lasts this long
@@ -81,6 +83,18 @@ class Measurement(NamedTuple):
     measures: tuple[str, ...]  # which quantities
     values: tuple[float, ...]  # their measured values
     sigma: tuple[float, ...]  # the white noise's standard deviation of each
+    source: EstimatorType = EstimatorType.NAIVE  # its stream's kind of sensor
+
+    def reading(self) -> SensorReading:
+        """As the wire carries it: every component, NaN where not measured."""
+        values, sigma = [math.nan] * 6, [math.nan] * 6
+        for q, value, s in zip(self.measures, self.values, self.sigma, strict=True):
+            values[_INDEX[q]], sigma[_INDEX[q]] = value, s
+        v, n = values, sigma
+        return SensorReading(
+            time_s=self.taken_at, values=(v[0], v[1], v[2], v[3], v[4], v[5]),
+            sigma=(n[0], n[1], n[2], n[3], n[4], n[5]),
+        )  # fmt: skip
 
 
 _MOCAP_PSI = math.radians(0.1)  # [rad]
@@ -89,11 +103,14 @@ PROFILES: dict[str, dict[str, StreamSpec]] = {
     "ideal": {"state": StreamSpec(QUANTITIES, math.inf, (0.0,) * 6)},
     "mocap": {
         "pose": StreamSpec(("x", "y", "psi"), 100.0, (0.001, 0.001, _MOCAP_PSI), latency=0.005,
-                           occlusion_rate=1.0 / 30.0, occlusion_duration=0.5),
+                           occlusion_rate=1.0 / 30.0, occlusion_duration=0.5,
+                           source=EstimatorType.MOCAP),
     },
     "gnss_imu": {
-        "gnss": StreamSpec(("x", "y"), 10.0, (0.01, 0.01), latency=0.05),
-        "heading": StreamSpec(("psi",), 10.0, (_GNSS_PSI,), latency=0.05),
+        "gnss": StreamSpec(("x", "y"), 10.0, (0.01, 0.01), latency=0.05,
+                           source=EstimatorType.GPS),
+        "heading": StreamSpec(("psi",), 10.0, (_GNSS_PSI,), latency=0.05,
+                              source=EstimatorType.GPS),
         "gyro": StreamSpec(("r",), 100.0, (0.005,), bias_walk=(1e-4,)),
     },
 }  # fmt: skip
@@ -137,7 +154,7 @@ class _Stream:
         if self._occluded(t):
             return  # drawn all the same: an occlusion does not shift the noise after it
         values = tuple(float(x[i]) + float(n) for i, n in zip(self.index, noise, strict=True))
-        measurement = Measurement(self.name, t, spec.measures, values, spec.sigma)
+        measurement = Measurement(self.name, t, spec.measures, values, spec.sigma, spec.source)
         self.in_flight.append((t + spec.latency, measurement))
 
     def delivered(self, t: float) -> list[Measurement]:

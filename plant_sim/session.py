@@ -27,9 +27,9 @@ from typing import Any
 
 from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
-from protocol.constants import NS_PER_S, MavCmd, MavResult, MsgId, Severity
+from protocol.constants import NS_PER_S, EstimatorType, MavCmd, MavResult, MsgId, Severity
 from protocol.mapping import usec_from_seconds
-from protocol.types import ForceSetpoint, VesselState
+from protocol.types import ForceSetpoint, SensorReading, VesselState
 from service.reporting import Reports, milestone
 from service.upkeep import HEARTBEAT_PERIOD
 
@@ -38,6 +38,7 @@ ROUND_TRIP_WINDOW = 2**17  # round trips kept for the figures (about 22 min at 1
 MAX_STATE_RATE = 1000.0  # [Hz] fastest state stream a MavCmd.SET_MESSAGE_INTERVAL may ask
 SENT_AT_KEPT = 256  # [-] state send times remembered for the round-trip figures
 STATUSTEXT_LENGTH = 50  # [chars]
+NO_READING = (math.nan,) * 6  # a clock reading's values and sigmas: nothing measured
 
 
 log = logging.getLogger("plant_sim")
@@ -103,6 +104,15 @@ class SendState:
 
 
 @dataclass(frozen=True, slots=True)
+class SendReading:
+    """A sensor reading (ODOMETRY of what was measured), or the vehicle's clock (a reading
+    that measures nothing) in place of the state when the vessel has sensors."""
+
+    reading: SensorReading
+    source: EstimatorType
+
+
+@dataclass(frozen=True, slots=True)
 class SendGcs:
     """What a ground station needs: attitude, positions, SYS_STATUS error counts."""
 
@@ -142,7 +152,7 @@ class SendText:
     text: str
 
 
-Output = SendState | SendGcs | SendHeartbeat | SendAck | SendTimesync | SendText
+Output = SendState | SendReading | SendGcs | SendHeartbeat | SendAck | SendTimesync | SendText
 
 
 class VehicleSession:
@@ -321,6 +331,7 @@ class VehicleSession:
             self.done = True
             return
         vessel.flush_rows()
+        self._send_readings()  # each as soon as it arrives
         if t >= self._next_state:
             self._send_state(now)
             self.ticks += 1
@@ -335,13 +346,23 @@ class VehicleSession:
 
     def _send_state(self, now: float) -> None:
         state = self.vessel.state()
-        self._outbox.append(SendState(state))
+        if self.vessel.sensors is None:
+            self._outbox.append(SendState(state))
+        else:  # what the sensors delivered by now, then the clock: the truth stays here
+            self.vessel.advance(state.time_s)
+            self._send_readings()
+            clock = SensorReading(time_s=state.time_s, values=NO_READING, sigma=NO_READING)
+            self._outbox.append(SendReading(clock, EstimatorType.UNKNOWN))
         self._state_sent = now
         sent_at = self._sent_at
         sent_at[usec_from_seconds(state.time_s)] = now
         if len(sent_at) > SENT_AT_KEPT:
             for key in sorted(sent_at)[: -SENT_AT_KEPT // 2]:
                 del sent_at[key]
+
+    def _send_readings(self) -> None:
+        for m in self.vessel.take_readings():
+            self._outbox.append(SendReading(m.reading(), m.source))
 
     def _rejected(self) -> int:
         c = self.vessel.counters

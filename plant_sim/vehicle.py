@@ -37,6 +37,7 @@ from plant_sim.closed_loop import plant_rhs
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
+from plant_sim.sensors import Measurement, SensorSuite
 from protocol.types import ForceSetpoint, GuidanceContext, Vec3, VesselState
 from service.record.timeseries import NAN3, row
 
@@ -140,6 +141,12 @@ class SimulatedVessel:
         self._context: GuidanceContext | None = None
         self._next_row = 0  # index k of the next control tick to record
         self._released = False  # guidance has taken over: from then on the plant moves
+        sensors = scenario.sensors
+        # The exact state needs no sensors: the session sends it (ODOMETRY) as it is.
+        self.sensors: SensorSuite | None = (
+            sensors.suite() if sensors is not None and sensors.profile != "ideal" else None
+        )
+        self._delivered: list[Measurement] = []  # sensor readings arrived, not yet taken
 
     # Commands ---------------------------------------------------------------------------
 
@@ -214,12 +221,24 @@ class SimulatedVessel:
             expiry = self._sp_time + self.timeout
             if t < expiry < end and self.armed and not self._failsafe_cmd:
                 end = expiry
+            self._sense(t)
             if self._released:
                 tau = self.applied_force(t)
                 rhs = plant_rhs(self.scenario.truth, self.disturbance, tau)
                 self.x = rk4_step(rhs, t, self.x, end - t)
             self.t = end
             self._check_timeout(end)
+        self._sense(self.t)  # what arrives at ``until`` is there to send at it
+
+    def _sense(self, t: float) -> None:
+        """The sensors at a physics step (a stream takes nothing twice at one time)."""
+        if self.sensors is not None:
+            self._delivered += self.sensors.step(t, self.x)
+
+    def take_readings(self) -> list[Measurement]:
+        """The sensor readings that arrived since the last call, in order."""
+        out, self._delivered = self._delivered, []
+        return out
 
     def finish(self) -> None:
         """Record the row of the current tick if time stands on one not yet recorded (the last

@@ -15,6 +15,7 @@ __all__ = [
     "MS_PER_S",
     "NS_PER_S",
     "US_PER_S",
+    "EstimatorType",
     "MavCmd",
     "MavResult",
     "MavState",
@@ -69,6 +70,15 @@ class ModeFlag(enum.IntFlag):
 
     CUSTOM_MODE_ENABLED = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     SAFETY_ARMED = dialect.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+class EstimatorType(enum.IntEnum):
+    """MAV_ESTIMATOR_TYPE of an ODOMETRY: what produced it (a sensor reading's source)."""
+
+    UNKNOWN = dialect.MAV_ESTIMATOR_TYPE_UNKNOWN
+    NAIVE = dialect.MAV_ESTIMATOR_TYPE_NAIVE
+    GPS = dialect.MAV_ESTIMATOR_TYPE_GPS
+    MOCAP = dialect.MAV_ESTIMATOR_TYPE_MOCAP
 
 
 class MsgId(enum.IntEnum):

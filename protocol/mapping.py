@@ -30,6 +30,17 @@ Messages
     `protocol.types` limits; roll and pitch are discarded; ``z``, ``vz``,
     ``rollspeed``, ``pitchspeed`` and the covariances are ignored. The decoded
     heading lies in (-pi, pi].
+`SensorReading` <-> ODOMETRY
+    What a vehicle's sensors measured, for a service that estimates the state
+    (``guidance.estimator``): the same message and frames, ``time_usec`` the
+    time it was taken, NaN for what is not measured (all of ``q`` for the
+    heading), each measured value's variance on its covariance's diagonal
+    (``pose_covariance`` [0], [6], [20] for x, y, yaw; ``velocity_covariance``
+    likewise for vx, vy, yawspeed), infinite where not measured. ODOMETRY is
+    what motion-capture and visual-odometry bridges already send an autopilot,
+    and it carries a time and a covariance for any subset of the state: one
+    message for every stream (see docs/sensors.md). A reading that measures
+    nothing says only the vehicle's time: the SITL vehicle's clock.
 `ForceSetpoint` <-> GUIDANCE_FORCE_SETPOINT (id 52100, this dialect)
     Times in us; ``flags`` bit ``GUIDANCE_SETPOINT_FLAGS_FAILSAFE`` = failsafe.
     When that bit is set the force fields are ignored and decode as 0.
@@ -87,6 +98,7 @@ from protocol.types import (
     GuidanceStatus,
     GuidanceStatusFlags,
     MessageRejected,
+    SensorReading,
     VesselState,
     check_finite,
     check_flags,
@@ -335,7 +347,17 @@ def decode_odometry(msg: Any) -> VesselState:
         )
     x = check_magnitude("ODOMETRY.x", msg.x, *POSITION)
     y = check_magnitude("ODOMETRY.y", msg.y, *POSITION)
-    q = [check_finite(f"ODOMETRY.q[{i}]", c, "-") for i, c in enumerate(msg.q)]
+    psi = heading_of_odometry_q(msg.q)
+    u = check_magnitude("ODOMETRY.vx", msg.vx, *SPEED)
+    v = check_magnitude("ODOMETRY.vy", msg.vy, *SPEED)
+    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, *YAW_RATE)
+    return VesselState(time_s=time_s, x=x, y=y, psi=psi, u=u, v=v, r=r)
+
+
+def heading_of_odometry_q(quaternion: Any) -> float:
+    """The heading in (-pi, pi] of ODOMETRY's ``q``, checked finite, of unit norm and not
+    pitched to +-90 deg."""
+    q = [check_finite(f"ODOMETRY.q[{i}]", c, "-") for i, c in enumerate(quaternion)]
     norm = math.sqrt(sum(c * c for c in q))
     if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:
         raise MessageRejected(
@@ -349,10 +371,96 @@ def decode_odometry(msg: Any) -> VesselState:
         raise MessageRejected(
             "ODOMETRY.q", "heading undefined: the attitude is pitched to +-90 deg"
         )
-    u = check_magnitude("ODOMETRY.vx", msg.vx, *SPEED)
-    v = check_magnitude("ODOMETRY.vy", msg.vy, *SPEED)
-    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, *YAW_RATE)
-    return VesselState(time_s=time_s, x=x, y=y, psi=heading_from_quaternion(q), u=u, v=v, r=r)
+    return heading_from_quaternion(q)
+
+
+# Diagonal of a 6x6 covariance kept as its 21-element upper triangle, row by row: the variance of
+# x (vx), y (vy) and yaw (yawspeed) in ODOMETRY's pose (twist) covariance.
+_VARIANCE_INDEX = (0, 6, 20)
+_POSE, _TWIST = (0, 1, 2), (3, 4, 5)  # the reading's components in each
+
+
+def encode_reading(
+    mav: Any, reading: SensorReading, *, estimator_type: int = ODOMETRY_ESTIMATOR_TYPE
+) -> Any:
+    """Return the ODOMETRY message of a sensor *reading* (see `decode_reading`).
+
+    What is not measured is NaN (the heading: all of ``q``); each measured value's variance
+    sits on its covariance's diagonal, an unmeasured one's is infinite, ``z``, roll and pitch
+    are exact (0); a reading that does not say its noise has both covariances "unknown".
+    """
+    reading.validate()
+    v = [float32(c) for c in reading.values]
+    reading = replace(reading, values=(v[0], v[1], reading.values[2], v[3], v[4], v[5]))
+    reading.validate()
+    _check_int_range("ODOMETRY.estimator_type", estimator_type, 0, 255)
+    said = any(not math.isnan(sigma) for sigma in reading.sigma)
+    psi = reading.values[2]
+    q = [math.nan] * 4 if math.isnan(psi) else quaternion_from_heading(psi)
+    return mav.odometry_encode(
+        usec_from_seconds(reading.time_s), ODOMETRY_FRAME_ID, ODOMETRY_CHILD_FRAME_ID,
+        v[0], v[1], 0.0, [float32(c) for c in q], v[3], v[4], 0.0, 0.0, 0.0, v[5],
+        _covariance(reading, _POSE) if said else list(COVARIANCE_UNKNOWN),
+        _covariance(reading, _TWIST) if said else list(COVARIANCE_UNKNOWN),
+        0, estimator_type, ODOMETRY_QUALITY_BEST,
+    )  # fmt: skip
+
+
+def _covariance(reading: SensorReading, components: tuple[int, ...]) -> list[float]:
+    cov = [0.0] * 21
+    for i, index in zip(components, _VARIANCE_INDEX, strict=True):
+        sigma = reading.sigma[i]
+        cov[index] = math.inf if math.isnan(reading.values[i]) else float32(sigma * sigma)
+    return cov
+
+
+def decode_reading(msg: Any) -> SensorReading:
+    """Return the `SensorReading` of an ODOMETRY message, or raise `MessageRejected`.
+
+    As `decode_odometry`, but a NaN value (all of ``q`` for the heading) is not measured, and
+    the noise comes from the covariances' diagonals (the variance of x, y, yaw in
+    ``pose_covariance``, of vx, vy, yawspeed in ``velocity_covariance``; infinite where not
+    measured): a state with "unknown" covariances is a reading of everything, its noise not
+    said. An ODOMETRY that measures nothing gives only the vehicle's time.
+    """
+    _check_type(msg, "ODOMETRY")
+    time_s = _time_from_usec("ODOMETRY.time_usec", msg.time_usec)
+    _check_frame("ODOMETRY.frame_id", msg.frame_id, ODOMETRY_FRAME_ID)
+    _check_frame("ODOMETRY.child_frame_id", msg.child_frame_id, ODOMETRY_CHILD_FRAME_ID)
+    if msg.quality == ODOMETRY_QUALITY_FAILED:
+        raise MessageRejected(
+            "ODOMETRY.quality", "expected quality in [0, 100] %, got -1 (odometry has failed)"
+        )
+    nan = math.nan
+    x = check_magnitude_or_nan("ODOMETRY.x", msg.x, *POSITION)
+    y = check_magnitude_or_nan("ODOMETRY.y", msg.y, *POSITION)
+    psi = nan if all(math.isnan(c) for c in msg.q) else heading_of_odometry_q(msg.q)
+    u = check_magnitude_or_nan("ODOMETRY.vx", msg.vx, *SPEED)
+    v = check_magnitude_or_nan("ODOMETRY.vy", msg.vy, *SPEED)
+    r = check_magnitude_or_nan("ODOMETRY.yawspeed", msg.yawspeed, *YAW_RATE)
+    values = (x, y, psi, u, v, r)
+    sigma = [nan] * 6
+    for name, cov, components in (
+        ("pose_covariance", msg.pose_covariance, _POSE),
+        ("velocity_covariance", msg.velocity_covariance, _TWIST),
+    ):
+        if math.isnan(cov[0]):
+            continue  # unknown
+        for i, index in zip(components, _VARIANCE_INDEX, strict=True):
+            var, field = cov[index], f"ODOMETRY.{name}[{index}]"
+            if math.isnan(values[i]):
+                continue  # not measured: its variance says nothing
+            if not 0.0 <= var < math.inf:
+                raise MessageRejected(field, f"expected a finite variance >= 0, got {var!r}")
+            sigma[i] = math.sqrt(var)
+    s0, s1, s2, s3, s4, s5 = sigma
+    reading = SensorReading(time_s=time_s, values=values, sigma=(s0, s1, s2, s3, s4, s5))
+    said = [i for i in reading.measured if not math.isnan(sigma[i])]
+    if said and len(said) != len(reading.measured):
+        raise MessageRejected(
+            "ODOMETRY.pose_covariance", "unknown for one of pose and velocity, given for the other"
+        )
+    return reading
 
 
 # The flag bits as plain ints: IntFlag arithmetic costs microseconds a tick.

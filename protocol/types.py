@@ -265,6 +265,61 @@ class VesselState:
         check_fields(self, STATE_BOUNDS)
 
 
+STATE_FIELDS = ("x", "y", "psi", "u", "v", "r")  # a state's components, in order
+
+
+@dataclass(frozen=True, slots=True)
+class SensorReading:
+    """What a vehicle's sensors measured at one time: some of the state's components, each
+    with the standard deviation of its noise.
+
+    Parameters
+    ----------
+    time_s : float
+        When it was taken, on the vehicle's clock [s].
+    values : State
+        (x, y, psi, u, v, r) as in `VesselState`; NaN where not measured. A reading that
+        measures nothing says only the vehicle's time (the SITL vehicle's clock).
+    sigma : State
+        Standard deviation of each measured value's noise [m, rad, m/s, rad/s]; NaN where not
+        measured, or where the sender did not say (all of them, or none, are said).
+    """
+
+    time_s: float
+    values: State
+    sigma: State
+
+    @property
+    def measured(self) -> tuple[int, ...]:
+        """Which components it measures (indices of (x, y, psi, u, v, r))."""
+        return tuple(i for i, value in enumerate(self.values) if not math.isnan(value))
+
+    @property
+    def full(self) -> bool:
+        """It measures the whole state."""
+        return len(self.measured) == len(STATE_FIELDS)
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field out of range: a measured value beyond
+        its limit, a negative or unmeasured sigma, some sigmas said and others not."""
+        check_time("SensorReading.time_s", self.time_s)
+        said = [i for i in self.measured if not math.isnan(self.sigma[i])]
+        for i, name in enumerate(STATE_FIELDS):
+            value, sigma = self.values[i], self.sigma[i]
+            if not math.isnan(value):
+                check_magnitude(f"SensorReading.values.{name}", value, *STATE_BOUNDS[name])
+                if said and math.isnan(sigma):
+                    raise MessageRejected(
+                        f"SensorReading.sigma.{name}", "not said while others are"
+                    )
+            elif not math.isnan(sigma):
+                raise MessageRejected(f"SensorReading.sigma.{name}", "given for no measurement")
+            if not math.isnan(sigma) and not (0.0 <= sigma < math.inf):
+                raise MessageRejected(
+                    f"SensorReading.sigma.{name}", f"expected a finite sigma >= 0, got {sigma!r}"
+                )
+
+
 @dataclass(frozen=True, slots=True)
 class GuidanceContext:
     """What the guidance used and estimated at a tick, carried with its setpoint for logging.

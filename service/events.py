@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from protocol.constants import MavCmd
-from protocol.types import ForceSetpoint, GuidanceStatus, VesselState
+from protocol.types import ForceSetpoint, GuidanceStatus, SensorReading, VesselState
 from service.core.thrusters import RcOverride
 from service.node import TickOutput
 from service.timing import TickTiming
@@ -26,6 +26,7 @@ __all__ = [
     "OriginReceived",
     "Output",
     "PeerReport",
+    "ReadingReceived",
     "Rejected",
     "StateReceived",
     "Status",
@@ -52,6 +53,14 @@ class StateReceived:
     """A decoded, validated state of the target vehicle, in its own local frame."""
 
     state: VesselState
+
+
+@dataclass(frozen=True, slots=True)
+class ReadingReceived:
+    """A decoded, validated sensor reading of the target vehicle (a service with an estimator
+    takes its ODOMETRY as readings): what was measured, or only the vehicle's time."""
+
+    reading: SensorReading
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,6 +124,7 @@ class PeerReport:
 Event = (
     VehicleHeartbeat
     | StateReceived
+    | ReadingReceived
     | OriginReceived
     | CommandAck
     | TimesyncReceived

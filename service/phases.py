@@ -74,6 +74,7 @@ class Trigger(enum.Enum):
     HEARTBEAT = "the vehicle's HEARTBEAT"
     READY = "a valid state while the vehicle is armed (or arming is left to others)"
     STALE = "no fresh state for the state timeout"
+    UNMEASURED = "no sensor reading accepted for the estimator's gap limit"
     FRESH = "a fresh state"
     SILENT = "no HEARTBEAT for the heartbeat timeout"
     RESTARTED = "the vehicle's clock went back: a new vehicle process"
@@ -134,6 +135,7 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Transition] = {
         Transition(_P.CONFIGURING, _T.SILENT, _P.VEHICLE_LOST, (_E.LOST,)),
         Transition(_P.CONFIGURING, _T.RESTARTED, _P.CONFIGURING, (_E.RESTART,)),
         Transition(_P.TRACKING, _T.STALE, _P.FAILSAFE, (_E.FAILSAFE,)),
+        Transition(_P.TRACKING, _T.UNMEASURED, _P.FAILSAFE, (_E.FAILSAFE,)),
         Transition(_P.TRACKING, _T.SILENT, _P.VEHICLE_LOST, (_E.LOST,)),
         Transition(_P.TRACKING, _T.RESTARTED, _P.CONFIGURING, (_E.RESTART,)),
         Transition(_P.FAILSAFE, _T.FRESH, _P.TRACKING, (_E.RESUME,)),
@@ -145,14 +147,19 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Transition] = {
 }
 
 
-def tick_trigger(phase: Phase, *, fresh: bool, stale: bool, ready: bool) -> Trigger | None:
+def tick_trigger(
+    phase: Phase, *, fresh: bool, stale: bool, ready: bool, unmeasured: bool = False
+) -> Trigger | None:
     """What a tick fires in ``phase``: ``ready`` (a valid state while the vehicle is armed, or
     arming is left to others) starts tracking; ``stale`` (no fresh state for the state timeout)
-    fails tracking safe; ``fresh`` (a state newer than the last tick's) resumes it."""
+    or ``unmeasured`` (with an estimator: no reading accepted for its gap limit) fails tracking
+    safe; ``fresh`` (a state newer than the last tick's, and measured) resumes it."""
     if phase is Phase.CONFIGURING and ready:
         return Trigger.READY
     if phase is Phase.TRACKING and stale:
         return Trigger.STALE
-    if phase is Phase.FAILSAFE and fresh:
+    if phase is Phase.TRACKING and unmeasured:
+        return Trigger.UNMEASURED
+    if phase is Phase.FAILSAFE and fresh and not unmeasured:
         return Trigger.FRESH
     return None

@@ -123,7 +123,10 @@ class GuidanceService:
         self.session = GuidanceSession(
             config, options, codec_class.traits, target=target, logger=log, actuation=actuation
         )
-        self.codec = codec_class(self.link.mav, target, own, reports=self.session.reports)
+        self.codec = codec_class(
+            self.link.mav, target, own, reports=self.session.reports,
+            readings=config.estimator is not None,
+        )  # fmt: skip
         if self.peer is not None:
             self.session.peer_info = self._peer_info
         self.node = self.session.node

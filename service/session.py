@@ -31,9 +31,10 @@ from collections.abc import Callable
 from typing import Any
 
 from protocol.constants import MavState, Severity
-from protocol.types import GuidanceStatus
+from protocol.types import GuidanceStatus, VesselState
 from service.config.guidance import GuidanceConfig
 from service.core.actuation import Actuation
+from service.estimation import Estimation
 from service.events import (
     Actuate,
     Announce,
@@ -43,6 +44,7 @@ from service.events import (
     OriginReceived,
     Output,
     PeerReport,
+    ReadingReceived,
     Rejected,
     StateReceived,
     Status,
@@ -141,10 +143,16 @@ class GuidanceSession:
         )  # fmt: skip
         self.clock_watch = ClockWatch(self.clock, log, self.reports)
         self.clock_watch.on_went_back = self._clock_went_back
+        self.estimation = (
+            Estimation(config, config.estimator, self.reports)
+            if config.estimator is not None
+            else None
+        )
         self.ticker = Ticker(
             self.node, self.vehicle, self.schedule, self.clock, options, self.counters,
-            self.timing, self.reports,
+            self.timing, self.reports, self.estimation,
         )  # fmt: skip
+        self._trigger: Trigger | None = None  # the latest transition's (its effects say it)
         # () -> (peer address or None, changes, drops): set by a loop whose link has a peer rule
         self.peer_info: Callable[[], tuple[str | None, int, int]] | None = None
         if traits.needs_origin and config.origin is None:
@@ -152,6 +160,7 @@ class GuidanceSession:
         self._outbox: list[Output] = []
         self._handlers: dict[type, Callable[[Any, float], list[Output] | None]] = {
             VehicleHeartbeat: self._on_heartbeat, StateReceived: self._on_state,
+            ReadingReceived: self._on_reading,
             OriginReceived: self._on_origin, CommandAck: self.configurator.on_ack,
             TimesyncReceived: self.clock_watch.on_timesync, Rejected: self._on_rejected,
             Ignored: self.configurator.on_ignored, VehicleText: self.configurator.on_text,
@@ -230,7 +239,7 @@ class GuidanceSession:
         if transition is not None and trigger is not None:
             self.log.info("phase: %s -> %s (%s)", self.phase.value, transition.target.value,
                           trigger.value)  # fmt: skip
-            self.phase = transition.target
+            self.phase, self._trigger = transition.target, trigger
             for effect in transition.effects:
                 self._effects[effect]()
 
@@ -248,8 +257,11 @@ class GuidanceSession:
 
     def _failsafe(self) -> None:
         self.counters.failsafe_events += 1
-        n = self.options.state_timeout_ticks
-        self._announce(Severity.WARNING, f"failsafe, no new state for {n} ticks", "failsafe")
+        if self._trigger is Trigger.UNMEASURED and self.config.estimator is not None:
+            why = f"no sensor reading for {self.config.estimator.gap_limit:g} s"
+        else:
+            why = f"no new state for {self.options.state_timeout_ticks} ticks"
+        self._announce(Severity.WARNING, f"failsafe, {why}", "failsafe")
 
     def _resume(self) -> None:
         self.node.resume()
@@ -271,6 +283,8 @@ class GuidanceSession:
         )  # fmt: skip
         self.node.forget_vehicle(node_clock_went_back=not self.schedule.realtime)
         self.vehicle.forget()
+        if self.estimation is not None:
+            self.estimation.forget()
         self.clock.reset()
         self.schedule.restart()
         self.configurator.begin()
@@ -313,6 +327,25 @@ class GuidanceSession:
             self._outbox.append(due.actuate)
         elif due is not None:
             self._tick(due)
+
+    def _on_reading(self, event: ReadingReceived, now: float) -> None:
+        """A sensor reading to the estimator, at the time it was taken on our clock; one that
+        measures nothing, or everything, is also the vehicle's state stream (its clock)."""
+        reading, estimation = event.reading, self.estimation
+        if estimation is None:  # a codec gives readings only to a session that estimates
+            self.counters.count_rejected()
+            return
+        if reading.measured:
+            realtime, clock = self.schedule.realtime, self.clock
+            if not realtime:
+                taken_at = reading.time_s  # the node clock is the vehicle's
+            elif clock.synced and clock.keeps_time:
+                taken_at = clock.to_local(reading.time_s)
+            else:
+                taken_at = now  # until TIMESYNC says the offset: taken as it arrived
+            estimation.observe(reading, taken_at)
+        if not reading.measured or reading.full:
+            self._on_state(StateReceived(VesselState.of(reading.time_s, reading.values)), now)
 
     def _on_origin(self, event: OriginReceived, now: float) -> None:
         self.vehicle.set_origin(event.latitude, event.longitude, self.log)

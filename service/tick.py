@@ -13,7 +13,14 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from protocol.types import ForceSetpoint, GuidanceStatus, GuidanceStatusFlags, MessageRejected
+from protocol.types import (
+    ForceSetpoint,
+    GuidanceStatus,
+    GuidanceStatusFlags,
+    MessageRejected,
+    VesselState,
+)
+from service.estimation import Estimation
 from service.events import Actuate, Output, Ticked
 from service.node import GuidanceNode, TickOutput
 from service.options import ServiceOptions
@@ -60,8 +67,10 @@ class Ticker:
         counters: Counters,
         timing: TimingLog,
         reports: Reports,
+        estimation: Estimation | None = None,
     ) -> None:
         self.node, self.vehicle, self.schedule, self.clock = node, vehicle, schedule, clock
+        self.estimation = estimation
         self.options, self.counters, self.timing, self.reports = options, counters, timing, reports
         self.start_at = math.nan  # [s, node clock] where a reference that starts now starts
         self._fresh = False
@@ -70,7 +79,7 @@ class Ticker:
     def trigger(self, due: TickDue, phase: Phase) -> Trigger | None:
         """What this tick sees in ``phase``: the trigger to fire (None: none)."""
         self.counters.overruns += due.missed
-        vehicle = self.vehicle
+        vehicle, estimation = self.vehicle, self.estimation
         if vehicle.state is None or phase is Phase.NO_VEHICLE:
             return None
         self._fresh = vehicle.tick()
@@ -80,8 +89,10 @@ class Ticker:
         return tick_trigger(
             phase,
             fresh=self._fresh,
-            ready=vehicle.armed or not self.options.arm,
+            ready=(vehicle.armed or not self.options.arm)
+            and (estimation is None or estimation.ready),  # something measured to start from
             stale=vehicle.without_state >= self.options.state_timeout_ticks,
+            unmeasured=estimation is not None and estimation.unmeasured(due.node_now),
         )
 
     def send(self, due: TickDue, phase: Phase) -> list[Output]:
@@ -91,10 +102,18 @@ class Ticker:
         if state is None or phase is Phase.NO_VEHICLE:
             sends = Sends.NOTHING
         sampled_at, act_at = self._times
+        if self.estimation is not None and state is not None:
+            x = self.estimation.estimate(due.node_now)
+            if x is None:  # nothing measured yet: zero force (a lockstep vehicle steps on it)
+                sends = Sends.ZERO
+            else:  # the estimate at the tick, for the state the vehicle's clock said last
+                state = VesselState.of(state.time_s, x)
         if sends is Sends.LAW:
             assert state is not None
             vehicle.used_time = state.time_s
-            out = node.track(state, due.node_now, fresh=self._fresh, armed=vehicle.armed,
+            # An estimate is new at every tick: the observer moves on with it.
+            fresh = self._fresh or self.estimation is not None
+            out = node.track(state, due.node_now, fresh=fresh, armed=vehicle.armed,
                              sampled_at=sampled_at, act_at=act_at)  # fmt: skip
         elif sends is Sends.ZERO or (sends is Sends.ZERO_ONCE_STARTED and node.started):
             assert state is not None
@@ -102,7 +121,19 @@ class Ticker:
         else:
             self.schedule.answered(None, due.wake)
             return []
+        if self.estimation is not None:
+            tau = out.step.tau if out.step is not None else (0.0, 0.0, 0.0)
+            self.estimation.acted(tau, node.b_hat, self._next_tick(due))
         return self._emit(out, due)
+
+    def _next_tick(self, due: TickDue) -> float:
+        """When the next tick is due [s, node clock]: the schedule's next deadline in real
+        time, a period on in lockstep."""
+        if due.realtime:
+            wake = self.schedule.next_wakeup()
+            if math.isfinite(wake) and wake > due.node_now:
+                return wake
+        return due.node_now + self.node.config.period
 
     def _emit(self, out: TickOutput, due: TickDue) -> list[Output]:
         """A tick's setpoint, said once when the vehicle applies less, its timing recorded. A
@@ -139,6 +170,8 @@ class Ticker:
             return None, None
         if not clock.keeps_time:
             return None, None
+        if self.estimation is not None:  # the estimate is at the tick
+            return now, now + clock.one_way
         return clock.to_local(state.time_s), now + clock.one_way
 
     def age_and_time_to_act(self, now: float) -> tuple[float, float]:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 import plant_sim.__main__
 from plant_sim.scenario import load_scenario
@@ -191,13 +192,11 @@ def _variant(tmp_path, text: str, drop: str = "") -> Path:
 
 
 def test_sensors_that_miss_velocity_need_an_estimator_in_one_line(tmp_path):
-    estimator = (
-        "  estimator:                            # the EKF between the measurements and the law\n"
-    )
-    path = _variant(tmp_path, "", drop=estimator)
-    path.write_text(
-        path.read_text().replace("    accel_noise: [0.003, 0.003, 0.006]", "    # gone")
-    )
+    doc = yaml.safe_load(MOCAP.read_text())
+    doc["vessel"] = str(ROOT / "deploy" / "vessels" / "cybership2.yaml")
+    del doc["guidance"]["estimator"]
+    path = tmp_path / "no-estimator.yaml"
+    path.write_text(yaml.safe_dump(doc))
     with pytest.raises(ConfigError) as info:
         load_scenario(path)
     assert str(info.value).endswith(
@@ -207,12 +206,15 @@ def test_sensors_that_miss_velocity_need_an_estimator_in_one_line(tmp_path):
 
 
 def test_what_does_not_run_the_estimator_yet_says_so_in_one_line(capsys):
-    """The SITL and the service: one line and status 2, before any process starts."""
-    assert plant_sim.__main__.main(["sitl", "--scenario", str(MOCAP), "--out", "/nonexistent"]) == 2
+    """The ArduPilot runners: one line and status 2, before any process starts. The service
+    reads the estimator's settings (it runs it)."""
+    args = ["sitl", "--scenario", str(MOCAP), "--out", "/nonexistent", "--autopilot", "ardupilot"]
+    assert plant_sim.__main__.main(args) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "guidance.estimator: the SITL and the service do not run" in err
-    with pytest.raises(ConfigError, match="the service does not run the estimator yet"):
-        load_guidance(MOCAP)
+    assert err.count("\n") == 1
+    assert "guidance.estimator: the ArduPilot runners do not run the estimator yet" in err
+    settings = load_guidance(MOCAP).estimator
+    assert settings is not None and settings.accel_noise == (0.003, 0.003, 0.006)
 
 
 @pytest.mark.parametrize(

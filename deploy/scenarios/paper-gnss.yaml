@@ -6,7 +6,6 @@
 #     with it, not with the observer's b_hat. With b_hat as its input the filter and the
 #     observer feed each other between the 10 Hz fixes and the loop diverges (docs/sensors.md).
 #   - It misses the issue's gnss_imu targets (15 mm, 0.2 N a tick): see docs/sensors.md.
-# In process only for now: the SITL and the service do not run the estimator yet.
 name: paper-gnss
 vessel: ../vessels/cybership2.yaml      # the truth; also the controller's nominal model here
 

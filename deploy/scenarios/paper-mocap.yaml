@@ -9,7 +9,6 @@
 #   - accel_noise 0.003, 0.003, 0.006: the filter's trust in its model, the knob between
 #     tracking and chatter (yaw looser: its heading error halves for a yaw chatter still
 #     below 0.1 N m a tick).
-# In process only for now: the SITL and the service do not run the estimator yet.
 name: paper-mocap
 vessel: ../vessels/cybership2.yaml      # the truth; also the controller's nominal model here
 
@@ -39,6 +38,9 @@ guidance:
   # actuator_limits: {surge: 10.0, sway: 10.0, yaw: 5.0}   # [N, N, N m]; off in the paper
   estimator:                            # the EKF between the measurements and the law
     accel_noise: [0.003, 0.003, 0.006]  # [m/s^2, m/s^2, rad/s^2] per root second (see the top)
+    # The boat starts at rest: its first pose and zero velocity are good to a few mm and cm/s.
+    # The default (1 cm, 5 cm/s) lets the first readings kick the force up to 11 N.
+    initial_sigma: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01]   # [m, m, rad, m/s, m/s, rad/s]
 
 simulation:
   duration: 400.0                       # [s]

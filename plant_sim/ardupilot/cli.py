@@ -24,7 +24,7 @@ from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
 from plant_sim.ardupilot.server import PhysicsServer
 from plant_sim.ardupilot.sitl import add_dependent_argument
-from plant_sim.scenario import Scenario, check_runs_over_mavlink, load_scenario
+from plant_sim.scenario import Scenario, check_runs_through_ardupilot, load_scenario
 from service.config import fields as val
 from service.config.arguments import (
     ArgumentParser,
@@ -159,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="ardupilot-physics: %(message)s")
     scenario = load_scenario(args.scenario)
-    check_runs_over_mavlink(scenario)
+    check_runs_through_ardupilot(scenario)
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
         raise UsageError(f"--rate {args.rate}: must be a positive number of rows per second")
     if not 0 <= args.port <= 65535:

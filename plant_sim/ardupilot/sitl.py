@@ -596,10 +596,12 @@ def add_dependent_argument(parser: Any, flag: str, needs: str, *, text: str, **k
 
 def main_ardupilot_sitl(args: Any) -> int:
     """``plant_sim sitl --autopilot ardupilot``: run, print the summary; the exit status."""
-    from plant_sim.scenario import check_runs_over_mavlink, load_scenario
+    from plant_sim.scenario import check_runs_through_ardupilot, load_scenario
     from service.config.arguments import UsageError, output_dir
     from service.record.timeseries import format_summary
 
+    scenario = load_scenario(args.scenario)  # what the scenario asks first, then the binary
+    check_runs_through_ardupilot(scenario)
     binary = ardurover_binary(args.ardurover)
     if binary is None:
         raise UsageError("--ardurover: " + build_hint(args.ardurover))
@@ -608,8 +610,6 @@ def main_ardupilot_sitl(args: Any) -> int:
         raise UsageError(f"--speedup: expected a positive factor, got {speedup:g}")
     if args.realtime and speedup != 1.0:
         raise UsageError(f"--speedup {speedup:g}: the wall clock needs 1 (--realtime)")
-    scenario = load_scenario(args.scenario)
-    check_runs_over_mavlink(scenario)
     output_dir(args.out, "--out")
     mode = "real time" if args.realtime else f"lockstep on ArduPilot's clock, speedup {speedup:g}"
     print(f"{scenario.name}: ArduPilot Rover SITL + physics + guidance service ({mode})",

@@ -128,12 +128,6 @@ def load_guidance(path: Path) -> GuidanceConfig:
         val.check_keys(doc, "", ("guidance",), [k for k in TOP_LEVEL_KEYS if k != "guidance"])
         truth = doc_vessel(doc, path.parent)
         config = guidance_from_mapping(doc["guidance"], path.parent, truth)
-        if config.estimator is not None:
-            raise ConfigError(
-                "guidance.estimator",
-                "the service does not run the estimator yet: in-process runs only "
-                "(python -m plant_sim simulate)",
-            )
         return dataclasses.replace(
             config, frame=doc_frame(doc, path.parent), origin=doc_origin(doc)
         )
@@ -225,7 +219,8 @@ def _estimator(data: Any) -> EstimatorSettings | None:
         return None
     data = val.mapping(data, path)
     val.check_keys(data, path, (), ("accel_noise", "initial_sigma", "gate", "history",
-                                    "disturbance_noise", "initial_disturbance_sigma"))  # fmt: skip
+                                    "disturbance_noise", "initial_disturbance_sigma",
+                                    "gap_limit"))  # fmt: skip
     d = EstimatorSettings()
     own = data.get("disturbance_noise")
     return EstimatorSettings(
@@ -239,6 +234,8 @@ def _estimator(data: Any) -> EstimatorSettings | None:
         initial_sigma=_state6(data.get("initial_sigma", d.initial_sigma), f"{path}.initial_sigma"),
         gate=val.number(data.get("gate", d.gate), f"{path}.gate", positive=True, maximum=1.0),
         history=val.integer(data.get("history", d.history), f"{path}.history", minimum=1),
+        gap_limit=val.number(data.get("gap_limit", d.gap_limit), f"{path}.gap_limit",
+                             positive=True),
     )  # fmt: skip
 
 

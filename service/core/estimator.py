@@ -63,6 +63,7 @@ class EstimatorSettings:
     # with it instead (module notes).
     disturbance_noise: Vec3 | None = None
     initial_disturbance_sigma: Vec3 = (2.0, 2.0, 2.0)  # [N, N, N m]
+    gap_limit: float = 1.0  # [s] without a reading accepted: the service's failsafe
 
 
 class _Node(NamedTuple):
@@ -70,10 +71,11 @@ class _Node(NamedTuple):
     force over it, and the measurements taken within it, in order."""
 
     t: float  # [s] the tick
+    end: float  # [s] the next tick (the interval's end)
     x: np.ndarray  # the estimate at t before the interval's measurements, (6,)
     P: np.ndarray  # its covariance, (6, 6)
-    force: Vec3  # [N, N, N m] the known force over [t, t + T): tau, plus b_hat (module notes)
-    observations: tuple[Observation, ...]  # taken in [t, t + T)
+    force: Vec3  # [N, N, N m] the known force over [t, end): tau, plus b_hat (module notes)
+    observations: tuple[Observation, ...]  # taken in [t, end)
 
 
 def _taken_at(obs: Observation) -> float:
@@ -104,7 +106,7 @@ class StateEstimator:
     ) -> None:
         self.model, self.period = model, period
         self.settings = settings = settings if settings is not None else EstimatorSettings()
-        self.t = t0
+        self.t0, self.t = t0, t0
         own = settings.disturbance_noise
         self._own_disturbance = own is not None
         self.x = np.array([*x0, *((0.0,) * 3 * self._own_disturbance)], dtype=float)
@@ -166,18 +168,33 @@ class StateEstimator:
             self.x, self.P = self._update(self.x, self.P, obs, first=True)
             self._now.append(obs)
 
-    def advance(self, tau: Vec3, b_hat: Vec3) -> None:
+    def advance(self, tau: Vec3, b_hat: Vec3, until: float | None = None) -> None:
         """The tick's applied force ``tau`` and the observer's ``b_hat`` act until the next
-        tick: keep this tick, and predict to the next."""
+        tick, at ``until`` [s] (default a period on): keep this tick, and predict to the next."""
         if self._own_disturbance:
             force = tau
         else:
             force = (tau[0] + b_hat[0], tau[1] + b_hat[1], tau[2] + b_hat[2])
+        end = self.t + self.period if until is None else until
+        if not end > self.t:
+            raise ValueError(f"until: the next tick must come after {self.t!r} s, got {end!r}")
         prior_x, prior_P = self._prior
-        self._history.append(_Node(self.t, prior_x, prior_P, force, tuple(self._now)))
-        self.x, self.P = self._predict(self.x, self.P, force, self.period)
-        self.t += self.period
+        self._history.append(_Node(self.t, end, prior_x, prior_P, force, tuple(self._now)))
+        self.x, self.P = self._predict(self.x, self.P, force, end - self.t)
+        self.t = end
         self._prior, self._now = (self.x, self.P), []
+
+    def coast_to(self, t: float) -> None:
+        """The tick comes at ``t`` [s], later than the one predicted (a late tick in real time):
+        the last interval, its force held, runs on to ``t``."""
+        if t <= self.t or not self._history:
+            return
+        last = self._history[-1]
+        observations = tuple(sorted((*last.observations, *self._now), key=_taken_at))
+        self._history[-1] = last._replace(end=t, observations=observations)
+        self._now, self.t = [], t
+        kept = list(self._history)
+        self._replay(kept, len(kept) - 1, [])
 
     # Inside ---------------------------------------------------------------------------------
 
@@ -187,12 +204,12 @@ class StateEstimator:
         x, P = kept[start].x, kept[start].P
         queue = deque(late)
         for i in range(start, len(kept)):
-            node, end = kept[i], kept[i].t + self.period
+            node, end = kept[i], kept[i].end
             here = []
             while queue and queue[0].taken_at < end:
                 here.append(queue.popleft())
             observations = tuple(sorted((*node.observations, *here), key=_taken_at))
-            self._history[i - len(kept)] = _Node(node.t, x, P, node.force, observations)
+            self._history[i - len(kept)] = node._replace(x=x, P=P, observations=observations)
             t = node.t
             for obs in observations:
                 x, P = self._predict(x, P, node.force, obs.taken_at - t)

@@ -64,6 +64,8 @@ class VehicleCodec:
         Our system and component ids (a COMMAND_ACK for someone else is not ours).
     reports : Reports, optional
         Where the codec counts what it could not decode (the session's `Reports`).
+    readings : bool, optional
+        The service estimates the state: the vehicle's state messages are sensor readings.
 
     Subclasses set `traits`, add their state messages to `state_decoders` and implement
     `encode_actuate`; `actuation` builds the profile's model of what the vehicle applies.
@@ -83,8 +85,10 @@ class VehicleCodec:
         own: tuple[int, int],
         *,
         reports: Reports | None = None,
+        readings: bool = False,
     ) -> None:
         self.mav = mav
+        self.readings = readings
         self.target = target
         self.own = own
         self.reports = reports if reports is not None else Reports(logging.getLogger("guidance"))

@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from protocol.constants import MsgId
-from protocol.mapping import decode_odometry, encode_force_setpoint
-from service.events import Actuate, Event, Ignored, StateReceived
+from protocol.mapping import decode_odometry, decode_reading, encode_force_setpoint
+from service.events import Actuate, Event, Ignored, ReadingReceived, StateReceived
 from service.options import VehicleTraits
 from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
 
@@ -16,14 +16,16 @@ SITL_TRAITS = VehicleTraits(name="SITL vessel", state_streams=((MsgId.ODOMETRY, 
 
 
 class SitlVehicleCodec(VehicleCodec):
-    """ODOMETRY to `StateReceived`; `Actuate` to GUIDANCE_FORCE_SETPOINT (a resend reuses the
-    message already packed)."""
+    """ODOMETRY to `StateReceived` (to `ReadingReceived` with ``readings``); `Actuate` to
+    GUIDANCE_FORCE_SETPOINT (a resend reuses the message already packed)."""
 
     traits = SITL_TRAITS
 
     _last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint; set on use
 
     def state_decoders(self) -> dict[str, Decoder]:
+        if self.readings:  # the service estimates the state from what the vehicle measures
+            return {"ODOMETRY": lambda msg: (ReadingReceived(decode_reading(msg)),)}
         return {"ODOMETRY": lambda msg: (StateReceived(decode_odometry(msg)),)}
 
     def decode_foreign(self, msg: Any, kind: str) -> Sequence[Event]:
