@@ -27,9 +27,10 @@ from service.reporting import handler_on
 from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 
-def scenario_file(tmp_path: Path, name: str = "s.yaml", **changes: Any) -> Path:
-    """The paper's scenario with the vessel path made absolute and ``simulation`` overrides."""
-    doc = yaml.safe_load(PAPER.read_text())
+def scenario_file(tmp_path: Path, name: str = "s.yaml", base: Path = PAPER, **changes: Any) -> Path:
+    """The paper's scenario (or ``base``) with the vessel path made absolute and overrides
+    (``section__field=value``; None removes the field)."""
+    doc = yaml.safe_load(base.read_text())
     doc["vessel"] = str(CYBERSHIP2)
     for key, value in changes.items():
         section, _, field = key.partition("__")
@@ -42,22 +43,34 @@ def scenario_file(tmp_path: Path, name: str = "s.yaml", **changes: Any) -> Path:
     return path
 
 
-def near_reference(tmp_path: Path, duration: float, name: str = "s.yaml") -> Path:
-    """The paper's scenario started on the reference, at its velocity, with the observer at
-    b(0): the steady state within seconds (see tests/test_sitl.py)."""
+def near_reference(
+    tmp_path: Path,
+    duration: float,
+    name: str = "s.yaml",
+    base: Path = PAPER,
+    *,
+    at_rest: bool = False,
+    **changes: Any,
+) -> Path:
+    """The paper's scenario (or ``base``, the paper's with other sensors) started on the
+    reference, at its velocity (``at_rest``: still, as a boat whose estimator does not know
+    its velocity yet), with the observer at b(0): the steady state within seconds (see
+    tests/test_sitl.py)."""
     paper = load_scenario(PAPER)
     ref = paper.guidance.reference(0.0)
     nu = rotation(ref.pos[2]).T @ np.asarray(ref.vel)
     return scenario_file(
         tmp_path,
         name,
+        base,
         simulation__duration=duration,
         simulation__initial_state={
             "eta": [float(v) for v in ref.pos],
-            "nu": [float(v) for v in nu],
+            "nu": [0.0, 0.0, 0.0] if at_rest else [float(v) for v in nu],
         },
         guidance__initial_b_hat=[float(v) for v in paper.disturbance()(0.0)],
         simulation__steady_window=[min(10.0, duration / 2), duration],
+        **changes,
     )
 
 

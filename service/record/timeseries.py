@@ -242,7 +242,7 @@ def measurement_gaps(ts: Timeseries, position_error: np.ndarray) -> dict[str, An
     inside = [slice(a, min(b + 1, len(t))) for a, b in gaps]
     return {
         "count": len(gaps),
-        "longest_s": max(((b - a) * period for a, b in gaps), default=None),
+        "longest_s": max((float(b - a) * period for a, b in gaps), default=None),
         "max_estimate_error_m": max((float(estimate[s].max()) for s in inside), default=None),
         "max_position_error_m": max((float(position_error[s].max()) for s in inside), default=None),
     }
