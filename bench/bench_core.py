@@ -224,10 +224,13 @@ def bench_estimator(scenario: Scenario) -> list[Row]:
     force = (0.5, 0.2, 0.05)  # [N, N, N m]
     sigma = (0.001, 0.001, 0.0017)  # [m, m, rad]
 
-    def tick() -> None:
+    pose = [scenario.eta0]  # the pose seen at the previous tick: what the next reading says
+
+    def tick() -> None:  # as the service's tick: the readings in, the estimate, the force
+        est.fuse([Observation(est.t - 0.005, (0, 1, 2), pose[0], sigma)])
         x = est.state
-        est.fuse([Observation(est.t - 0.005, (0, 1, 2), (x[0], x[1], x[2]), sigma)])
-        est.advance(force)
+        pose[0] = (x[0], x[1], x[2])
+        est.advance(force, (0.0, 0.0, 0.0))
 
     median_us([tick], 20, 50)  # warm-up
     (t_tick,) = median_us([tick], 100, 50)

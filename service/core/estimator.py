@@ -31,13 +31,12 @@ import numpy as np
 from scipy.stats import chi2
 
 from protocol.types import State, Vec3
-from service.core.model import VesselParameters, coriolis_damping_force, vessel_derivative
+from service.core.model import VesselParameters, damping_coefficients, vessel_derivative
 
 __all__ = ["EstimatorSettings", "Observation", "StateEstimator"]
 
 _PSI = 2  # index of the heading in the state
 _SIGMA_FLOOR = 1e-6  # [m, rad, m/s, rad/s] an exact measurement is taken as this good
-_JACOBIAN_STEP = 1e-6  # [m/s, rad/s] finite-difference step of the hydrodynamic force
 
 
 class Observation(NamedTuple):
@@ -78,8 +77,45 @@ class _Node(NamedTuple):
     observations: tuple[Observation, ...]  # taken in [t, end)
 
 
+def _inverse(S: np.ndarray) -> np.ndarray:
+    """The inverse of an innovation covariance: by hand up to 3 x 3 (NumPy's call costs more
+    than the arithmetic), else `numpy.linalg.inv`."""
+    n = S.shape[0]
+    if n == 1:
+        return 1.0 / S
+    if n == 2:
+        (a, b), (c, d) = S.tolist()
+        det = a * d - b * c
+        return np.array([[d / det, -b / det], [-c / det, a / det]])
+    if n == 3:
+        (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+        A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+        det = a * A + b * B + c * C
+        return np.array([
+            [A, c * h - b * i, b * f - c * e],
+            [B, a * i - c * g, c * d - a * f],
+            [C, b * g - a * h, a * e - b * d],
+        ]) / det  # fmt: skip
+    return np.linalg.inv(S)
+
+
 def _taken_at(obs: Observation) -> float:
     return obs.taken_at
+
+
+def hydrodynamic_rows(p: VesselParameters, u: float, v: float, r: float) -> tuple[Vec3, ...]:
+    """d n / d(u, v, r) of the hydrodynamic force n(nu) = C(nu) nu + D(nu) nu (eqs. 5, 6;
+    `coriolis_damping_force`), row by row; |.| differentiates to its sign."""
+    su, sv, sr = math.copysign(1.0, u), math.copysign(1.0, v), math.copysign(1.0, r)
+    d11, d22, d23, d32, d33 = damping_coefficients(p, u, v, r)
+    m11, m22, m23 = p.m11, p.m22, p.m23
+    return (
+        (d11 - u * (p.X_uu * su + 2.0 * p.X_uuu * u), -m22 * r, -m22 * v - 2.0 * m23 * r),
+        (m11 * r, d22 - (p.Y_vv * v + p.Y_vr * r) * sv,
+         m11 * u + d23 - (p.Y_rv * v + p.Y_rr * r) * sr),
+        ((m22 - m11) * v + m23 * r, (m22 - m11) * u + d32 - (p.N_vv * v + p.N_vr * r) * sv,
+         m23 * u + d33 - (p.N_rv * v + p.N_rr * r) * sr),
+    )  # fmt: skip
 
 
 class StateEstimator:
@@ -109,12 +145,16 @@ class StateEstimator:
         self.t0, self.t = t0, t0
         own = settings.disturbance_noise
         self._own_disturbance = own is not None
-        self.x = np.array([*x0, *((0.0,) * 3 * self._own_disturbance)], dtype=float)
+        self._x = np.array([*x0, *((0.0,) * 3 * self._own_disturbance)], dtype=float)
         self._P0 = np.diag(np.square(
             (*settings.initial_sigma, *(settings.initial_disturbance_sigma if own else ()))
         ))  # fmt: skip
-        self.P = self._P0
-        self._prior = (self.x, self.P)  # the estimate at t before this tick's measurements
+        self._P = self._P0
+        self._prior = (self._x, self._P)  # the estimate at t before this tick's measurements
+        # The prediction to t, not yet made: (x, P, force, dt) from the previous tick. Made
+        # when the estimate is asked for, or at once by a replay (a late measurement), which
+        # would otherwise make it again.
+        self._unsettled: tuple[np.ndarray, np.ndarray, Vec3, float] | None = None
         self._now: list[Observation] = []  # this tick's measurements, in
         q = np.square(settings.accel_noise)
         qb = np.square(own) if own is not None else ()
@@ -134,6 +174,18 @@ class StateEstimator:
         self.last_accepted = -math.inf  # [s] when the newest used measurement was taken
 
     @property
+    def x(self) -> np.ndarray:
+        """The estimate at ``t``: (x, y, psi, u, v, r), then b if the filter carries it."""
+        self._settle()
+        return self._x
+
+    @property
+    def P(self) -> np.ndarray:
+        """Its covariance."""
+        self._settle()
+        return self._P
+
+    @property
     def state(self) -> State:
         """The estimate at ``t``."""
         x = self.x
@@ -144,6 +196,14 @@ class StateEstimator:
         """The filter's own disturbance estimate [N, N, N m], if it carries one."""
         x = self.x
         return (x[6], x[7], x[8]) if self._own_disturbance else None
+
+    def _settle(self) -> None:
+        """Make the prediction to ``t`` if it is still to be made."""
+        if self._unsettled is not None:
+            x, P, force, dt = self._unsettled
+            self._unsettled = None
+            self._x, self._P = self._predict(x, P, force, dt)
+            self._prior = (self._x, self._P)
 
     # The tick -------------------------------------------------------------------------------
 
@@ -162,10 +222,13 @@ class StateEstimator:
                 self.too_old += len(old)
                 late = late[len(old) :]
             if late:
-                start = max(i for i, node in enumerate(kept) if node.t <= late[0].taken_at)
+                start = len(kept) - 1  # the kept tick it was taken in: mostly the last
+                while kept[start].t > late[0].taken_at:
+                    start -= 1
                 self._replay(kept, start, late)
+        self._settle()
         for obs in (o for o in pending if o.taken_at >= self.t):  # this tick's
-            self.x, self.P = self._update(self.x, self.P, obs, first=True)
+            self._x, self._P = self._update(self._x, self._P, obs, first=True)
             self._now.append(obs)
 
     def advance(self, tau: Vec3, b_hat: Vec3, until: float | None = None) -> None:
@@ -178,11 +241,12 @@ class StateEstimator:
         end = self.t + self.period if until is None else until
         if not end > self.t:
             raise ValueError(f"until: the next tick must come after {self.t!r} s, got {end!r}")
+        self._settle()
         prior_x, prior_P = self._prior
         self._history.append(_Node(self.t, end, prior_x, prior_P, force, tuple(self._now)))
-        self.x, self.P = self._predict(self.x, self.P, force, end - self.t)
+        self._unsettled = (self._x, self._P, force, end - self.t)
         self.t = end
-        self._prior, self._now = (self.x, self.P), []
+        self._now = []
 
     def coast_to(self, t: float) -> None:
         """The tick comes at ``t`` [s], later than the one predicted (a late tick in real time):
@@ -201,6 +265,7 @@ class StateEstimator:
     def _replay(self, kept: list[_Node], start: int, late: list[Observation]) -> None:
         """Run again from kept tick ``start`` to now with the ``late`` measurements among
         those already in; then this tick's."""
+        self._unsettled = None  # the replay makes the last interval's prediction
         x, P = kept[start].x, kept[start].P
         queue = deque(late)
         for i in range(start, len(kept)):
@@ -219,7 +284,7 @@ class StateEstimator:
         self._prior = (x, P)
         for obs in self._now:
             x, P = self._update(x, P, obs)
-        self.x, self.P = x, P
+        self._x, self._P = x, P
 
     def _predict(
         self, x: np.ndarray, P: np.ndarray, force: Vec3, dt: float
@@ -243,36 +308,35 @@ class StateEstimator:
         return x_next, F @ P @ F.T + self._q * dt
 
     def _jacobian(self, x: list[float], dt: float) -> np.ndarray:
-        """I + dt d(x_dot)/dx of eqs. 1-2 at ``x`` (the force held)."""
+        """I + dt d(x_dot)/dx of eqs. 1-2 at ``x`` (the force held): eq. 1's rotation and
+        eq. 2's d(nu_dot)/d(nu) = -M^-1 dn/dnu, with n(nu) = C(nu) nu + D(nu) nu (eqs. 5, 6)
+        differentiated by hand (`hydrodynamic_jacobian`). In floats, one array at the end:
+        NumPy's calls cost more than the arithmetic at this size."""
         _, _, psi, u, v, r = x
         c, s = math.cos(psi), math.sin(psi)
-        m, h = self.model, _JACOBIAN_STEP
-        n0 = coriolis_damping_force(m, u, v, r)
-        cols = [
-            coriolis_damping_force(m, *nu) for nu in ((u + h, v, r), (u, v + h, r), (u, v, r + h))
-        ]
-        dn = np.array([[(col[i] - n0[i]) / h for col in cols] for i in range(3)])
-        dnu = self._m_inv @ dn  # d(nu_dot)/d(nu) = -M^-1 dn/dnu
+        m = self.model
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = hydrodynamic_rows(m, u, v, r)
+        a, b, e, f = dt * m.inv11, dt * m.inv22, dt * m.inv23, dt * m.inv33  # dt M^-1
         return np.array([
-            [1.0, 0.0, dt * (-s * u - c * v), dt * c, -dt * s, 0.0],
-            [0.0, 1.0, dt * (c * u - s * v), dt * s, dt * c, 0.0],
-            [0.0, 0.0, 1.0, 0.0, 0.0, dt],
-            [0.0, 0.0, 0.0, 1.0 - dt * dnu[0, 0], -dt * dnu[0, 1], -dt * dnu[0, 2]],
-            [0.0, 0.0, 0.0, -dt * dnu[1, 0], 1.0 - dt * dnu[1, 1], -dt * dnu[1, 2]],
-            [0.0, 0.0, 0.0, -dt * dnu[2, 0], -dt * dnu[2, 1], 1.0 - dt * dnu[2, 2]],
-        ])  # fmt: skip
+            1.0, 0.0, dt * (-s * u - c * v), dt * c, -dt * s, 0.0,
+            0.0, 1.0, dt * (c * u - s * v), dt * s, dt * c, 0.0,
+            0.0, 0.0, 1.0, 0.0, 0.0, dt,
+            0.0, 0.0, 0.0, 1.0 - a * j00, -a * j01, -a * j02,
+            0.0, 0.0, 0.0, -b * j10 - e * j20, 1.0 - b * j11 - e * j21, -b * j12 - e * j22,
+            0.0, 0.0, 0.0, -e * j10 - f * j20, -e * j11 - f * j21, 1.0 - e * j12 - f * j22,
+        ]).reshape(6, 6)  # fmt: skip
 
     def _update(
         self, x: np.ndarray, P: np.ndarray, obs: Observation, first: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """The Kalman update with one observation, unless its innovation is beyond the gate.
         ``first``: it has just arrived (counted; a replay puts it in again uncounted)."""
-        idx, R, heading = self._measurement_model(obs)
+        idx, block, R, heading = self._measurement_model(obs)
         y = np.array(obs.values) - x[idx]
         if heading is not None:  # a heading's innovation is an angle
             y[heading] = math.remainder(y[heading], 2.0 * math.pi)
-        S_inv = np.linalg.inv(P[np.ix_(idx, idx)] + R)
-        if float(y @ S_inv @ y) > self._gates[len(idx)]:
+        S_inv = _inverse(P[block] + R)
+        if float(y @ S_inv @ y) > self._gates[R.shape[0]]:
             if not first:
                 return x, P
             streak = self._rejected_in_a_row.get(obs.components, 0) + 1
@@ -296,12 +360,18 @@ class StateEstimator:
         P_next = P - K @ PHt.T
         return x + K @ y, 0.5 * (P_next + P_next.T)  # kept symmetric against rounding
 
-    def _measurement_model(self, obs: Observation) -> tuple[list[int], np.ndarray, int | None]:
-        """The components, noise covariance and heading position of ``obs``'s kind (kept)."""
+    def _measurement_model(self, obs: Observation) -> tuple[Any, Any, np.ndarray, int | None]:
+        """How ``obs``'s kind reads the state (kept): its components (a slice when they are
+        contiguous, as every stream's are: a view, not a copy), their block of P, the noise
+        covariance and the heading's position."""
         key = (obs.components, obs.sigma)
         model = self._models.get(key)
         if model is None:
-            idx = list(obs.components)
+            c = list(obs.components)
+            contiguous = c == list(range(c[0], c[0] + len(c)))
+            idx: Any = slice(c[0], c[0] + len(c)) if contiguous else c
+            block = (idx, idx) if contiguous else np.ix_(c, c)
             R = np.diag(np.square(np.maximum(obs.sigma, _SIGMA_FLOOR)))
-            model = self._models[key] = (idx, R, idx.index(_PSI) if _PSI in idx else None)
+            heading = c.index(_PSI) if _PSI in c else None
+            model = self._models[key] = (idx, block, R, heading)
         return model
