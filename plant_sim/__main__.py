@@ -141,6 +141,8 @@ def main_simulate(scenario_path: Path, out_dir: Path) -> int:
     for line in notes:
         print(line)
     print(scenario.delay_report())
+    if (report := scenario.estimator_report()) is not None:
+        print(report)
     return 0
 
 
@@ -248,6 +250,8 @@ def main_sitl(
     for line in notes:
         print(line)
     print(scenario.delay_report())  # after the run: a second of linear algebra
+    if (report := scenario.estimator_report()) is not None:
+        print(report)
     return 0
 
 

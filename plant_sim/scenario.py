@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from plant_sim.disturbance import Disturbance, disturbance_from_list
-from plant_sim.sensors import SensorConfig, sensors_from_mapping
+from plant_sim.sensors import QUANTITIES, SensorConfig, sensors_from_mapping
 from service.config import fields as val
 from service.config.fields import ConfigError
 from service.config.guidance import (
@@ -41,6 +41,7 @@ from service.config.guidance import (
     doc_vessel,
     guidance_from_mapping,
 )
+from service.core.estimated_loop import NOISE_MARGIN_LIMIT, ReadingPattern, noise_margin
 from service.core.model import VesselParameters
 from service.core.sample_rate import DelayLimits, delay_limits
 
@@ -88,6 +89,33 @@ class Scenario:
             f"{ms(lim.with_prediction)} with prediction (max_horizon "
             f"{lim.max_horizon * 1e3:.0f} ms; prediction is {active})"
         )
+
+    def estimator_report(self) -> str | None:
+        """One line: how much noisier than its sensors the loop with the estimator tolerates
+        (`service.core.estimated_loop`); None without an estimator."""
+        g = self.guidance
+        if g.estimator is None:
+            return None
+        sensors = self.sensors
+        if sensors is None or sensors.profile == "ideal":
+            return None  # the exact state, every step: nothing to margin against
+        readings = [
+            ReadingPattern(
+                tuple(QUANTITIES.index(q) for q in spec.measures),
+                spec.sigma,
+                max(1, round(g.rate / spec.rate)),
+            )
+            for spec in sensors.streams.values()
+        ]
+        margin = noise_margin(g.sampled_loop(self.truth), g.estimator, readings)
+        if margin == 0.0:
+            verdict = "UNSTABLE with these sensors (linearised at rest)"
+        elif math.isinf(margin):
+            verdict = f"stable up to {NOISE_MARGIN_LIMIT:g}x the sensors' noise and beyond"
+        else:
+            verdict = f"stable up to {margin:.2f}x the sensors' noise, unstable beyond"
+        own = "its own b" if g.estimator.disturbance_noise is not None else "the observer's b_hat"
+        return f"estimator margin (the filter predicting with {own}): {verdict}"
 
     def disturbance(self, seeds: Sequence[int] | None = None) -> Disturbance:
         """The true disturbance (a fresh instance; one Gauss-Markov seed per vessel if given)."""

@@ -11,8 +11,13 @@ from scipy.stats import chi2
 
 from plant_sim.integrator import rk4_step
 from service.config.vessel import load_vessel
-from service.core.estimator import EstimatorSettings, Observation, StateEstimator
-from service.core.model import vessel_derivative
+from service.core.estimator import (
+    EstimatorSettings,
+    Observation,
+    StateEstimator,
+    hydrodynamic_rows,
+)
+from service.core.model import coriolis_damping_force, vessel_derivative
 from tests.conftest import ROOT
 
 MODEL = load_vessel(ROOT / "deploy" / "vessels" / "cybership2.yaml")
@@ -196,3 +201,39 @@ def test_its_own_disturbance_estimate_finds_a_force_it_was_not_told_of():
             assert np.allclose(est.disturbance, b_true, atol=0.1), est.disturbance
     assert np.all(errors[True] < 0.003), errors  # RMS [m/s, m/s, rad/s]
     assert np.max(errors[False] / errors[True]) > 3.0, errors
+
+
+@pytest.mark.parametrize("nu", [(0.1, 0.05, 0.02), (-0.2, 0.03, -0.1), (0.3, -0.1, 0.05)])
+def test_the_hand_derived_hydrodynamic_jacobian_is_the_model_s(nu):
+    """hydrodynamic_rows against central differences of coriolis_damping_force (eqs. 5, 6)."""
+    h = 1e-6
+    columns = []
+    for e in np.eye(3):
+        plus = np.array(coriolis_damping_force(MODEL, *(np.array(nu) + h * e)))
+        minus = np.array(coriolis_damping_force(MODEL, *(np.array(nu) - h * e)))
+        columns.append((plus - minus) / (2 * h))
+    np.testing.assert_allclose(hydrodynamic_rows(MODEL, *nu), np.column_stack(columns),
+                               rtol=0, atol=1e-7)  # fmt: skip
+
+
+def test_a_late_tick_coasts_as_the_ticks_it_missed_would_have():
+    """A tick three periods after the one before (two deadlines missed, the force held), with
+    the readings of the gap put in late: the estimate of ticking through, to the integration
+    error of the longer steps."""
+    rng = np.random.default_rng(2)
+    truth = truth_run(60)
+    readings = [pose(x, k * T, rng) for k, x in enumerate(truth)]
+    through, coasting = estimator(), estimator()
+    for k in range(40):
+        through.fuse([readings[k]])
+        through.advance(FORCE, NO_B)
+    for k in range(37):
+        coasting.fuse([readings[k]])
+        coasting.advance(FORCE, NO_B)
+    coasting.coast_to(39 * T)  # ticks 37 and 38 missed: their readings come late
+    coasting.fuse(readings[37:40])
+    coasting.advance(FORCE, NO_B)
+    for est in (through, coasting):
+        est.fuse([readings[40]])
+    np.testing.assert_allclose(coasting.state, through.state, rtol=0, atol=1e-6)
+    assert coasting.t == pytest.approx(through.t)
