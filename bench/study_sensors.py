@@ -30,12 +30,13 @@ sys.path.insert(0, str(ROOT))
 from plant_sim.closed_loop import run_scenario, tick_count  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.sensors import SensorConfig  # noqa: E402
-from plant_sim.simulate import TimeseriesRecorder, estimation_of  # noqa: E402
+from plant_sim.simulate import TimeseriesRecorder, estimation_of, simulate  # noqa: E402
 from service.core.estimator import EstimatorSettings  # noqa: E402
 from service.record.timeseries import summary  # noqa: E402
 
 SCENARIOS = ROOT / "deploy" / "scenarios"
 PROFILES = {"mocap": SCENARIOS / "paper-mocap.yaml", "gnss_imu": SCENARIOS / "paper-gnss.yaml"}
+IDEAL = SCENARIOS / "paper.yaml"  # the exact state and the paper's gains: the yardstick
 SCALES = (0.5, 1.0, 2.0, 4.0)
 # The noise on the whole state with the estimator off, per profile at 1x: the issue's outside
 # check (position [m], heading [rad], u and v [m/s], r [rad/s]).
@@ -82,6 +83,10 @@ def _noisy(sigma: tuple[float, ...], seed: int) -> Callable[[Any], Any]:
 
 def run(case: Case, seconds: float, window: tuple[float, float]) -> Result:
     """One case of the study, in process."""
+    if case.profile == "ideal":
+        ts = simulate(load_scenario(IDEAL))
+        s = summary(ts, window) if seconds >= window[1] else summary(ts)
+        return _result(case, s, 0)
     scenario: Scenario = load_scenario(PROFILES[case.profile])
     assert scenario.sensors is not None and scenario.guidance.estimator is not None
     scenario = dataclasses.replace(scenario, sensors=_scaled(scenario.sensors, case.scale))
@@ -107,6 +112,10 @@ def run(case: Case, seconds: float, window: tuple[float, float]) -> Result:
         for m in measured:
             run_length = 0 if m else run_length + 1
             gaps += run_length == round(settings_used.gap_limit / scenario.guidance.period)
+    return _result(case, s, gaps)
+
+
+def _result(case: Case, s: dict[str, Any], gaps: int) -> Result:
     chatter = s["steady_tau_change_rms"]
     tau = s["max_abs_tau"]
     return Result(
@@ -131,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     seconds, window = (150.0, (100.0, 150.0)) if args.quick else (400.0, (200.0, 400.0))
-    cases = [Case(p, k, e) for p in PROFILES for k in SCALES for e in (True, False)]
+    cases = [Case("ideal", 1.0, False)]
+    cases += [Case(p, k, e) for p in PROFILES for k in SCALES for e in (True, False)]
     cases += [Case("mocap", 1.0, True, q) for q in MOCAP_TUNING]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run, cases, [seconds] * len(cases), [window] * len(cases)))
@@ -141,7 +151,33 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         print(_row(r))
+    print()
+    for line in _targets(results):
+        print(line)
     return 0
+
+
+def _targets(results: list[Result]) -> list[str]:
+    """Issue 18's targets at 1x with the estimator, against the ideal run of this invocation
+    (the ideal run's figures are over 200-400 s of its own 400 s)."""
+    ideal = next(r for r in results if r.case.profile == "ideal")
+    at = {r.case.profile: r for r in results
+          if r.case.scale == 1.0 and r.case.estimator and r.case.accel_noise is None}  # fmt: skip
+    mocap, gnss = at["mocap"], at["gnss_imu"]
+
+    def ok(good: bool) -> str:
+        return "met" if good else "MISSED"
+
+    return [
+        f"ideal: {ideal.rms_mm:.2f} mm, max |tau| " + ", ".join(f"{v:.2f}" for v in ideal.max_tau),
+        f"mocap RMS {mocap.rms_mm:.2f} mm <= 1.25 x {ideal.rms_mm:.2f}: "
+        + ok(mocap.rms_mm <= 1.25 * ideal.rms_mm),
+        f"mocap chatter {max(mocap.chatter):.3f} <= 0.1: " + ok(max(mocap.chatter) <= 0.1),
+        "mocap max |tau| <= 1.5 x ideal's: "
+        + ok(all(m <= 1.5 * i for m, i in zip(mocap.max_tau, ideal.max_tau, strict=True))),
+        f"gnss RMS {gnss.rms_mm:.2f} mm <= 15: " + ok(gnss.rms_mm <= 15.0),
+        f"gnss chatter {max(gnss.chatter):.3f} <= 0.2: " + ok(max(gnss.chatter) <= 0.2),
+    ]
 
 
 if __name__ == "__main__":
