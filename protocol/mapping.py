@@ -337,6 +337,18 @@ def decode_odometry(msg: Any) -> VesselState:
     pitched to +-90 deg (where the heading is undefined). The returned ``psi``
     lies in (-pi, pi].
     """
+    time_s = _odometry_time(msg)
+    x = check_magnitude("ODOMETRY.x", msg.x, *POSITION)
+    y = check_magnitude("ODOMETRY.y", msg.y, *POSITION)
+    psi = heading_of_odometry_q(msg.q)
+    u = check_magnitude("ODOMETRY.vx", msg.vx, *SPEED)
+    v = check_magnitude("ODOMETRY.vy", msg.vy, *SPEED)
+    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, *YAW_RATE)
+    return VesselState(time_s=time_s, x=x, y=y, psi=psi, u=u, v=v, r=r)
+
+
+def _odometry_time(msg: Any) -> float:
+    """An ODOMETRY's time [s], after the checks of its type, frames and quality."""
     _check_type(msg, "ODOMETRY")
     time_s = _time_from_usec("ODOMETRY.time_usec", msg.time_usec)
     _check_frame("ODOMETRY.frame_id", msg.frame_id, ODOMETRY_FRAME_ID)
@@ -345,13 +357,7 @@ def decode_odometry(msg: Any) -> VesselState:
         raise MessageRejected(
             "ODOMETRY.quality", "expected quality in [0, 100] %, got -1 (odometry has failed)"
         )
-    x = check_magnitude("ODOMETRY.x", msg.x, *POSITION)
-    y = check_magnitude("ODOMETRY.y", msg.y, *POSITION)
-    psi = heading_of_odometry_q(msg.q)
-    u = check_magnitude("ODOMETRY.vx", msg.vx, *SPEED)
-    v = check_magnitude("ODOMETRY.vy", msg.vy, *SPEED)
-    r = check_magnitude("ODOMETRY.yawspeed", msg.yawspeed, *YAW_RATE)
-    return VesselState(time_s=time_s, x=x, y=y, psi=psi, u=u, v=v, r=r)
+    return time_s
 
 
 def heading_of_odometry_q(quaternion: Any) -> float:
@@ -423,14 +429,7 @@ def decode_reading(msg: Any) -> SensorReading:
     measured): a state with "unknown" covariances is a reading of everything, its noise not
     said. An ODOMETRY that measures nothing gives only the vehicle's time.
     """
-    _check_type(msg, "ODOMETRY")
-    time_s = _time_from_usec("ODOMETRY.time_usec", msg.time_usec)
-    _check_frame("ODOMETRY.frame_id", msg.frame_id, ODOMETRY_FRAME_ID)
-    _check_frame("ODOMETRY.child_frame_id", msg.child_frame_id, ODOMETRY_CHILD_FRAME_ID)
-    if msg.quality == ODOMETRY_QUALITY_FAILED:
-        raise MessageRejected(
-            "ODOMETRY.quality", "expected quality in [0, 100] %, got -1 (odometry has failed)"
-        )
+    time_s = _odometry_time(msg)
     nan = math.nan
     x = check_magnitude_or_nan("ODOMETRY.x", msg.x, *POSITION)
     y = check_magnitude_or_nan("ODOMETRY.y", msg.y, *POSITION)
