@@ -206,12 +206,14 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
 
 
 def check_runs_through_ardupilot(scenario: Scenario) -> None:
-    """Raise `ConfigError` (naming the file) for what the ArduPilot runners do not run yet."""
-    if scenario.guidance.estimator is not None:
+    """Raise `ConfigError` (naming the file) for what the ArduPilot runners cannot run: sensor
+    models (ArduPilot simulates its own sensors and its EKF gives the state; the estimator may
+    smooth that state, ``guidance.estimator.reading_sigma``)."""
+    if scenario.sensors is not None and scenario.sensors.profile != "ideal":
         raise ConfigError(
-            "guidance.estimator",
-            "the ArduPilot runners do not run the estimator yet (ArduPilot's EKF gives the "
-            "state): python -m plant_sim simulate, sitl or serve",
+            "sensors.profile",
+            f"{scenario.sensors.profile}: the ArduPilot runners simulate ArduPilot's own "
+            "sensors; with guidance.estimator the service smooths its EKF's state",
         ).in_file(scenario.path)
 
 

@@ -54,13 +54,15 @@ class Estimation:
         return self.filter is not None or all(i in self._seen for i in _POSE)
 
     def observe(self, reading: SensorReading, taken_at: float) -> None:
-        """A reading taken at ``taken_at`` [s, node clock]; an unsaid sigma is taken as exact
-        (the filter's floor): a full state sent as it is."""
+        """A reading taken at ``taken_at`` [s, node clock]; a sigma it does not say is the
+        settings' ``reading_sigma``, or exact (the filter's floor) without one."""
         measured = reading.measured
         if not measured:
             return
         values = tuple(reading.values[i] for i in measured)
-        sigma = tuple(0.0 if math.isnan(s) else s for s in (reading.sigma[i] for i in measured))
+        unsaid = self.settings.reading_sigma or (0.0,) * len(STATE_FIELDS)
+        sigma = tuple(unsaid[i] if math.isnan(reading.sigma[i]) else reading.sigma[i]
+                      for i in measured)  # fmt: skip
         if self.filter is None:
             self._seen.update(zip(measured, values, strict=True))
         self._pending.append(Observation(taken_at, measured, values, sigma))

@@ -26,6 +26,7 @@ the vehicle's (``VesselState.time_s``) in lockstep; heartbeats, status and armin
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -335,6 +336,11 @@ class GuidanceSession:
         if estimation is None:  # a codec gives readings only to a session that estimates
             self.counters.count_rejected()
             return
+        framed = self.vehicle.framed(VesselState.of(reading.time_s, reading.values))
+        if framed is None:
+            return  # no reference frame yet: the vehicle's frame origin is not known
+        v = framed
+        reading = dataclasses.replace(reading, values=(v.x, v.y, v.psi, v.u, v.v, v.r))
         if reading.measured:
             realtime, clock = self.schedule.realtime, self.clock
             if not realtime:
@@ -345,7 +351,7 @@ class GuidanceSession:
                 taken_at = now  # until TIMESYNC says the offset: taken as it arrived
             estimation.observe(reading, taken_at)
         if not reading.measured or reading.full:
-            self._on_state(StateReceived(VesselState.of(reading.time_s, reading.values)), now)
+            self._on_state(StateReceived(VesselState.of(reading.time_s, event.reading.values)), now)
 
     def _on_origin(self, event: OriginReceived, now: float) -> None:
         self.vehicle.set_origin(event.latitude, event.longitude, self.log)

@@ -15,13 +15,21 @@ from pymavlink import mavutil
 
 from protocol.constants import MavCmd, MsgId
 from protocol.mavlink import dialect
-from protocol.types import ForceSetpoint, VesselState
+from protocol.types import ForceSetpoint, SensorReading, VesselState
 from service.config.frame import load_frame
 from service.config.guidance import load_guidance
 from service.core.actuation import OmniFrameActuation
+from service.core.estimator import EstimatorSettings
 from service.core.geodesy import LOCATION_SCALING_FACTOR, ne_offset
 from service.core.thrusters import force_from_rc, rc_override_for_force
-from service.events import Actuate, Command, OriginReceived, StateReceived, VehicleHeartbeat
+from service.events import (
+    Actuate,
+    Command,
+    OriginReceived,
+    ReadingReceived,
+    StateReceived,
+    VehicleHeartbeat,
+)
 from service.options import ServiceOptions
 from service.session import SCALED, GuidanceSession
 from service.vehicles import profile
@@ -237,3 +245,42 @@ def test_heartbeat_from_the_autopilot_component_is_the_vehicles() -> None:
     )  # fmt: skip
     (event,) = c.decode(link.from_vehicle(hb))
     assert event.armed and event.custom_mode == 0  # type: ignore[union-attr]
+
+
+def test_for_an_estimating_service_the_ekf_state_is_a_reading_of_everything() -> None:
+    link = Link()
+    c = ArduPilotRoverCodec(link.ours, TARGET, OWN, readings=True)
+    c.decode(position(link, 1000, 1.0, 2.0, 0.3, 0.4))
+    (event,) = c.decode(attitude(link, 1000, math.pi / 2, 0.1))
+    assert isinstance(event, ReadingReceived)
+    reading = event.reading
+    assert reading.full and all(math.isnan(s) for s in reading.sigma)  # the EKF says no noise
+    assert reading.values == pytest.approx((1.0, 2.0, math.pi / 2, 0.4, -0.3, 0.1), abs=1e-6)
+
+
+def test_the_smoother_takes_the_ekf_state_in_the_references_frame_with_its_set_noise() -> None:
+    """The estimator smoothing ArduPilot's state: each reading shifted by the EKF origin's
+    offset as a state is, its noise the settings' reading_sigma."""
+    sigma = (0.01, 0.01, 0.005, 0.02, 0.02, 0.02)
+    config = dataclasses.replace(
+        load_guidance(PAPER), estimator=EstimatorSettings(reading_sigma=sigma)
+    )
+    session = GuidanceSession(config, ServiceOptions(arm=False, status_rate=0.0),
+                              ARDUPILOT_TRAITS, target=TARGET,
+                              actuation=OmniFrameActuation(FRAME))  # fmt: skip
+    session.start(0.0)
+    session.receive(VehicleHeartbeat(armed=True), 0.0)
+    dlat = 1.0 / (LOCATION_SCALING_FACTOR * 1e7)
+    dlon = 1.0 / (LOCATION_SCALING_FACTOR * 1e7 * math.cos(math.radians(ORIGIN[0])))
+    session.receive(OriginReceived(ORIGIN[0] + dlat, ORIGIN[1] + dlon), 0.001)
+    values = (-1.0, -1.0, 0.0, 0.0, 0.0, 0.0)
+    session.receive(ReadingReceived(SensorReading(0.005, values, (math.nan,) * 6)), 0.005)
+    assert [o for o in session.poll(0.01) if isinstance(o, Actuate)], "no tick on the estimate"
+    estimation = session.estimation
+    assert estimation is not None and estimation.filter is not None
+    first = estimation.filter._history[0]  # started from the first reading, framed
+    assert first.x[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+    session.receive(ReadingReceived(SensorReading(0.015, values, (math.nan,) * 6)), 0.015)
+    session.poll(0.02)
+    (obs,) = [o for node in estimation.filter._history for o in node.observations]
+    assert obs.values[:2] == pytest.approx((0.0, 0.0), abs=1e-6) and obs.sigma == sigma

@@ -206,13 +206,13 @@ def test_sensors_that_miss_velocity_need_an_estimator_in_one_line(tmp_path):
 
 
 def test_what_does_not_run_the_estimator_yet_says_so_in_one_line(capsys):
-    """The ArduPilot runners: one line and status 2, before any process starts. The service
-    reads the estimator's settings (it runs it)."""
+    """The ArduPilot runners, which simulate ArduPilot's own sensors: one line and status 2,
+    before any process starts. The service reads the estimator's settings (it runs it)."""
     args = ["sitl", "--scenario", str(MOCAP), "--out", "/nonexistent", "--autopilot", "ardupilot"]
     assert plant_sim.__main__.main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1
-    assert "guidance.estimator: the ArduPilot runners do not run the estimator yet" in err
+    assert "sensors.profile: mocap: the ArduPilot runners simulate ArduPilot's own sensors" in err
     settings = load_guidance(MOCAP).estimator
     assert settings is not None and settings.accel_noise == (0.003, 0.003, 0.006)
 

@@ -220,10 +220,11 @@ def _estimator(data: Any) -> EstimatorSettings | None:
     data = val.mapping(data, path)
     val.check_keys(data, path, (), ("accel_noise", "initial_sigma", "gate", "history",
                                     "disturbance_noise", "initial_disturbance_sigma",
-                                    "gap_limit"))  # fmt: skip
+                                    "gap_limit", "reading_sigma"))  # fmt: skip
     d = EstimatorSettings()
-    own = data.get("disturbance_noise")
+    own, said = data.get("disturbance_noise"), data.get("reading_sigma")
     return EstimatorSettings(
+        reading_sigma=None if said is None else _state6(said, f"{path}.reading_sigma"),
         disturbance_noise=None if own is None else val.vec3(
             own, f"{path}.disturbance_noise", positive=True),
         initial_disturbance_sigma=val.vec3(

@@ -63,6 +63,9 @@ class EstimatorSettings:
     disturbance_noise: Vec3 | None = None
     initial_disturbance_sigma: Vec3 = (2.0, 2.0, 2.0)  # [N, N, N m]
     gap_limit: float = 1.0  # [s] without a reading accepted: the service's failsafe
+    # [m, m, rad, m/s, m/s, rad/s] the noise of a reading that does not say it (an autopilot's
+    # filtered state: the estimator then smooths it); None: such a reading is exact
+    reading_sigma: State | None = None
 
 
 class _Node(NamedTuple):

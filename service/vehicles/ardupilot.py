@@ -43,11 +43,11 @@ from collections.abc import Sequence
 from typing import Any
 
 from protocol.constants import MS_PER_S, MsgId
-from protocol.types import VesselState, wrap_angle
+from protocol.types import SensorReading, VesselState, wrap_angle
 from service.config.guidance import GuidanceConfig
 from service.core.actuation import Actuation, OmniFrameActuation
 from service.core.geodesy import DEG_TO_E7
-from service.events import Actuate, Event, OriginReceived, StateReceived
+from service.events import Actuate, Event, OriginReceived, ReadingReceived, StateReceived
 from service.options import VehicleTraits
 from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
 
@@ -56,6 +56,7 @@ PAIR_WINDOW = 5  # [ms] LOCAL_POSITION_NED and ATTITUDE this close in time_boot_
 PAIR_HOLD = 20  # [ms] at most this far apart they still pair, the heading carried by the yaw rate
 RC_IGNORE = 65535  # [-] RC_CHANNELS_OVERRIDE: leave this channel as it is
 RC_RELEASE = 0  # [-] RC_CHANNELS_OVERRIDE ch1-8: back to the RC radio
+UNSAID = (math.nan,) * 6  # the EKF's messages carry no covariance: the noise is not said
 
 ARDUPILOT_TRAITS = VehicleTraits(
     name="ArduPilot Rover",
@@ -121,7 +122,11 @@ class ArduPilotRoverCodec(VehicleCodec):
         if pos is None or att is None or abs(pos.time_boot_ms - att.time_boot_ms) > window:
             return NO_EVENTS
         self._position = None  # each position once; the attitude may serve the next one
-        return (StateReceived(state_from_ekf(pos, att)),)
+        state = state_from_ekf(pos, att)
+        if self.readings:  # the service's estimator smooths the EKF's state
+            values = (state.x, state.y, state.psi, state.u, state.v, state.r)
+            return (ReadingReceived(SensorReading(state.time_s, values, UNSAID)),)
+        return (StateReceived(state),)
 
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         rc, system, component = output.command, *self.target
