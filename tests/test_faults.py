@@ -188,6 +188,7 @@ def test_relay_is_deterministic_for_a_seed():
     assert v1 != v3
 
 
+@pytest.mark.exclusive  # it times the relay's delays to the millisecond on the wall clock
 def test_relay_delays_with_jitter_in_one_direction_only():
     config = RelayConfig(to_vehicle=Impairments(delay=0.030, jitter=0.010), seed=1)
     at_vehicle: list[tuple[float, bytes]] = []
