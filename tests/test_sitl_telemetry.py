@@ -26,9 +26,10 @@ def _free_tcp_port() -> int:
 
 
 RUN = 10.0  # [s] on the wall clock
-# Samples of each stream the client must see: 3 s at 100 Hz. The client joins once the
-# service answers its config query, 1-4 s into the run on a busy machine.
-WANTED = 300
+# Samples of each stream the client must see: 2 s at 100 Hz. The client joins once the
+# service answers its config query: 1-4 s into the run on a busy machine, 7 s seen once under
+# CI's two workers (it then got 298 of 300 before the run ended).
+WANTED = 200
 
 
 @pytest.mark.slow  # real-time SITL with zenoh
