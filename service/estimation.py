@@ -89,6 +89,12 @@ class Estimation:
         self._rejected = f.rejected
         return f.state
 
+    @property
+    def newest_reading(self) -> float | None:
+        """When the newest reading accepted was taken [s, node clock]; None before one."""
+        f = self.filter
+        return f.last_accepted if f is not None and math.isfinite(f.last_accepted) else None
+
     def acted(self, tau: Vec3, b_hat: Vec3, until: float) -> None:
         """The tick's force sent and ``b_hat`` act until the next tick, at ``until`` [s]."""
         f = self.filter

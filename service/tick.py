@@ -176,16 +176,21 @@ class Ticker:
 
     def age_and_time_to_act(self, now: float) -> tuple[float, float]:
         """[s] the latest state's age at ``now`` (since it was sampled once the clocks are
-        synced, since it came before; 0 in lockstep, where the node clock is its time) and from
-        ``now`` to the moment a setpoint acts (NaN unsynced, 0 in lockstep)."""
+        synced, since it came before; 0 in lockstep, where the node clock is its time; with an
+        estimator, since the newest reading it accepted was taken) and from ``now`` to the
+        moment a setpoint acts (NaN unsynced, 0 in lockstep)."""
         if self.vehicle.state is None:
             return math.nan, math.nan
         if not self.schedule.realtime:
             return 0.0, 0.0
         sampled_at, act_at = self.sample_and_act_times(now)
+        to_act = math.nan if act_at is None else act_at - now
+        newest = self.estimation.newest_reading if self.estimation is not None else None
+        if newest is not None:  # the estimate is the tick's: the age of what it last took in
+            return max(0.0, now - newest), to_act
         if sampled_at is None or act_at is None:
             return max(0.0, now - self.vehicle.received), math.nan
-        return max(0.0, now - sampled_at), act_at - now
+        return max(0.0, now - sampled_at), to_act
 
     def status(self, now: float, phase: Phase, peer: tuple[str | None, int, int]) -> GuidanceStatus:
         """The GUIDANCE_STATUS as of ``now`` [s, wall] in ``phase``; ``peer``: the link's peer

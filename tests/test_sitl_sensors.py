@@ -4,6 +4,7 @@ service estimates the state from it (issue 18)."""
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -101,3 +102,6 @@ def test_realtime_mocap_through_the_service_tracks_within_the_core_bounds(tmp_pa
     assert all(v < 0.1 for v in s["steady_tau_change_rms"].values()), s
     log = (tmp_path / "rt" / "service.log").read_text()
     assert "failsafe, " not in log, log  # none announced
+    # The state's age is the newest reading's: taken 5 ms before it came, and a tick or so.
+    age = re.search(r"state age p50 ([0-9.]+) /", log)
+    assert age is not None and 5.0 <= float(age.group(1)) < 30.0, log
