@@ -54,7 +54,7 @@ def test_the_shipped_scenarios_margins():
     assert noise_margin(k0, on_b_hat, readings) == 0.0
 
 
-@pytest.mark.slow  # two 250 s runs in process
+@pytest.mark.slow  # two 150 s runs in process
 def test_the_simulation_crosses_the_margin_where_the_analysis_puts_it():
     """mocap's sensors twice as noisy track; four times (beyond the 2.6x margin) diverge."""
     sc = load_scenario(SCENARIOS / "paper-mocap.yaml")
@@ -66,7 +66,7 @@ def test_the_simulation_crosses_the_margin_where_the_analysis_puts_it():
             for n, s in sc.sensors.streams.items()
         }
         noisy = dataclasses.replace(
-            sc, sensors=dataclasses.replace(sc.sensors, streams=streams), duration=250.0
+            sc, sensors=dataclasses.replace(sc.sensors, streams=streams), duration=150.0
         )
-        rms[factor] = summary(simulate(noisy), (150.0, 250.0))["steady_rms"]["position_m"]
+        rms[factor] = summary(simulate(noisy), (100.0, 150.0))["steady_rms"]["position_m"]
     assert rms[2.0] < 0.05 and rms[4.0] > 0.2, rms
