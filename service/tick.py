@@ -105,7 +105,7 @@ class Ticker:
         if self.estimation is not None and state is not None:
             x = self.estimation.estimate(due.node_now)
             if x is None:  # nothing measured yet: zero force (a lockstep vehicle steps on it)
-                sends = Sends.ZERO
+                sends = Sends.NOTHING if sends is Sends.NOTHING else Sends.ZERO
             else:  # the estimate at the tick, for the state the vehicle's clock said last
                 state = VesselState.of(state.time_s, x)
         if sends is Sends.LAW:
