@@ -43,7 +43,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from protocol.constants import EstimatorType
-from protocol.types import SensorReading, StateLike
+from protocol.types import STATE_FIELDS, SensorReading, StateLike
 from service.config import fields as val
 
 __all__ = [
@@ -56,7 +56,7 @@ __all__ = [
     "sensors_from_mapping",
 ]
 
-QUANTITIES = ("x", "y", "psi", "u", "v", "r")  # what a stream may measure, in state order
+QUANTITIES = STATE_FIELDS  # what a stream may measure, in state order (protocol.types)
 _INDEX = {q: i for i, q in enumerate(QUANTITIES)}
 _STEP_SLACK = 1e-9  # [s] a sample due within this of a step is taken at it (float steps)
 
