@@ -65,6 +65,7 @@ def _parser() -> ArgumentParser:
     s = sub.add_parser("simulate", help="run a scenario in one process")
     s.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     s.add_argument("--out", required=True, type=Path, help="output directory")
+    _add_no_figures(s)
     _add_serve_parser(sub.add_parser("serve", help="be a MAVLink vehicle on a link"))
     _add_sitl_parser(
         sub.add_parser("sitl", help="vehicle + guidance service over MAVLink on 127.0.0.1")
@@ -102,6 +103,12 @@ def _add_serve_parser(v: ArgumentParser) -> None:
     add_session_arguments(v)
 
 
+def _add_no_figures(p: ArgumentParser) -> None:
+    p.add_argument(
+        "--no-figures", action="store_true", help="no PNG figures (about 2 s saved a run)"
+    )
+
+
 def _add_sitl_parser(t: ArgumentParser) -> None:
     t.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
     t.add_argument("--out", required=True, type=Path, help="output directory")
@@ -114,12 +121,13 @@ def _add_sitl_parser(t: ArgumentParser) -> None:
         "watch with: python -m service.telemetry watch --connect ENDPOINT",
     )
     t.add_argument("--no-telemetry", action="store_true", help="no zenoh telemetry")
+    _add_no_figures(t)
     add_signing_key(t, "both processes sign with it")
     add_autopilot_arguments(t)
 
 
-def main_simulate(scenario_path: Path, out_dir: Path) -> int:
-    """Run a scenario in process and write its outputs."""
+def main_simulate(scenario_path: Path, out_dir: Path, figures: bool = True) -> int:
+    """Run a scenario in process and write its outputs (``figures``: the PNG figures too)."""
     scenario = load_scenario(scenario_path)
     output_dir(out_dir, "--out")  # before the run, not after it
     warning = scenario.guidance.rate_warning()
@@ -133,7 +141,8 @@ def main_simulate(scenario_path: Path, out_dir: Path) -> int:
     finally:
         bar.close()
     wall = time.perf_counter() - start
-    s, notes = write_outputs(ts, out_dir, scenario, {"mode": "in-process", "wall_time_s": wall})
+    extra = {"mode": "in-process", "wall_time_s": wall}
+    s, notes = write_outputs(ts, out_dir, scenario, extra, figures=figures)
     print(
         f"{scenario.name}: {scenario.duration:g} s at {scenario.guidance.rate:g} Hz in {wall:.2f} s"
     )
@@ -205,10 +214,11 @@ def main_sitl(
     realtime: bool,
     telemetry: str | None = SITL_TELEMETRY,
     signing_key: Path | None = None,
+    figures: bool = True,
 ) -> int:
     """Run the two-process SITL and print its summary; ``telemetry`` is the zenoh endpoint the
     service listens on and the vehicle connects to (None: no telemetry); with ``signing_key``
-    (a key file) both sign their MAVLink."""
+    (a key file) both sign their MAVLink; ``figures``: the PNG figures too."""
     from plant_sim.processes import SitlError
     from plant_sim.sitl import run_sitl
 
@@ -241,6 +251,7 @@ def main_sitl(
             realtime=realtime,
             extra_service=extra_service,
             extra_vehicle=extra_vehicle,
+            figures=figures,
         )
     except SitlError as exc:
         print(f"error: sitl: {exc}", file=sys.stderr)
@@ -265,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "simulate":
-        return main_simulate(args.scenario, args.out)
+        return main_simulate(args.scenario, args.out, not args.no_figures)
     if args.command == "serve":
         return main_serve(args)
     if args.command == "sitl" and args.autopilot == "ardupilot":
@@ -279,6 +290,7 @@ def _main(argv: Sequence[str] | None) -> int:
             args.realtime,
             None if args.no_telemetry else args.telemetry,
             signing_key=args.signing_key,
+            figures=not args.no_figures,
         )
     if args.command == "relay":
         with stop_on_signals() as stop:

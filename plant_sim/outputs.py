@@ -18,9 +18,11 @@ def write_outputs(
     extra: dict[str, Any] | None = None,
     *,
     write_csv: bool = True,
+    figures: bool = True,
 ) -> tuple[dict[str, Any], list[str]]:
     """Write the outputs of a run into ``out_dir`` (``write_csv=False`` when the timeseries is
-    already there, as the SITL vehicle streams it).
+    already there, as the SITL vehicle streams it; ``figures=False``: no PNG figures, which
+    take about 2 s to draw).
 
     Returns
     -------
@@ -47,6 +49,8 @@ def write_outputs(
     }
     write_summary(s, out_dir / "summary.json")
     notes = [f"wrote {out_dir / 'timeseries.csv'} and {out_dir / 'summary.json'}"]
+    if not figures:
+        return s, notes
     missing = matplotlib_missing()
     if missing:
         notes.append(missing)

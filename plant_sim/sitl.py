@@ -144,8 +144,10 @@ def run_sitl(
     extra_vehicle: list[str] | None = None,
     timeout: float | None = None,
     relay: RelayConfig | None = None,
+    figures: bool = True,
 ) -> tuple[dict[str, Any], list[str]]:
-    """Run the SITL and write its outputs; returns the summary and notes to print.
+    """Run the SITL and write its outputs (``figures``: the PNG figures too); returns the
+    summary and notes to print.
 
     With ``relay``, a fault-injecting relay process (:mod:`plant_sim.relay`) sits between the
     service and the vehicle; its counts go to ``relay_stats.json`` and the summary's
@@ -190,7 +192,7 @@ def run_sitl(
         with contextlib.suppress(OSError, ValueError):
             extra["relay"] = json.loads(relay_stats.read_text())
     ts = Timeseries.read_csv(out_dir / "timeseries.csv")
-    s, notes = write_outputs(ts, out_dir, scenario, extra, write_csv=False)
+    s, notes = write_outputs(ts, out_dir, scenario, extra, write_csv=False, figures=figures)
     notes.insert(0, f"logs: {out_dir / 'vehicle.log'}, {out_dir / 'service.log'}, "
                     f"tlog: {out_dir / 'vehicle.tlog'}")  # fmt: skip
     return s, notes

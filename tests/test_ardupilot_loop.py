@@ -135,6 +135,8 @@ def test_the_paper_ellipse_through_ardupilot_in_lockstep_tracks_against_the_trut
     assert np.sqrt(np.mean(estimation**2)) < 0.05, s
     assert s["ardupilot"]["failsafe_events"] == 0
     assert s["mode"] == "ardupilot-lockstep"
+    for name in ("fig1_track", "fig3_inputs", "fig5_ardupilot_tracks"):  # the paper's and ours
+        assert (tmp_path / f"{name}.png").stat().st_size > 1000
     # The observer, fed the force the frame applies, tracks the disturbance as on the direct
     # run (ideal actuators, the same window); fed the force asked for it was 5.7 N m off in yaw.
     late = (paper_run["t"] >= scenario.observer_after) & (paper_run["t"] <= DURATION)
@@ -149,7 +151,7 @@ def test_the_loop_through_ardupilot_closes_on_the_wall_clock(
 ) -> None:
     s, _ = run_ardupilot_sitl(
         paper, tmp_path, ardurover_binary(), speedup=1.0, realtime=True,
-        duration=REALTIME_DURATION,
+        duration=REALTIME_DURATION, figures=False,
     )  # fmt: skip
     truth, tracking, estimation = _errors(tmp_path, 0.0)
     ardupilot = s["ardupilot"]

@@ -23,7 +23,7 @@ from service.record.timeseries import Timeseries
 from tests.sitl_helpers import near_reference
 
 DELAY = 0.05  # [s] each way
-RUN = 15.0  # [s] on the wall clock
+RUN = 10.0  # [s] on the wall clock: 5 s steady after the transient
 STEADY_FROM = 5.0  # [s] the transient of a near-converged start is over by then
 # [m] position RMS bound: the undelayed loop holds ~6 mm on this scenario; the study's target
 # with prediction at 50 ms each way is within 2x of that in process. On the wall clock the
@@ -47,6 +47,7 @@ def test_realtime_sitl_through_50_ms_each_way_tracks_with_prediction(tmp_path: P
         extra_service=["--no-telemetry", "--stats", str(svc)],
         extra_vehicle=["--no-telemetry", "--stats", str(veh)],
         timeout=RUN + 60.0,
+        figures=False,
     )
     s, v = json.loads(svc.read_text()), json.loads(veh.read_text())
     ts = Timeseries.read_csv(out / "timeseries.csv")

@@ -440,6 +440,7 @@ def test_tracks_within_2_cm_at_20_percent_loss_both_ways(tmp_path):
         extra_service=[*NO_TELEMETRY, "--stats", str(out / "service_stats.json")],
         extra_vehicle=[*NO_TELEMETRY, "--stats", str(out / "vehicle_stats.json")],
         timeout=LOSSY_SECONDS + 60.0,
+        figures=False,
     )
     counts = s["relay"]["counts"]
     for name in ("to_vehicle", "to_service"):

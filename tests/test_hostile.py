@@ -31,6 +31,7 @@ link) cannot be told from the real one without MAVLink 2 signing (`protocol.sign
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -1029,12 +1030,12 @@ def _stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGINT) -> int:
     return processes.stop(proc, sig, 10.0)
 
 
-DURATION = 100.0  # [s] simulated: 10^4 lockstep ticks, 3-30 s of wall time
+DURATION = 50.0  # [s] simulated: 5000 lockstep ticks, 3-15 s of wall time, the blast 1-2 s
 RUN_BOUND = 80.0  # [s] wall: the run (startup included) must end within this, blast and all
 BLAST_EXAMPLES = 150  # hypothesis examples of 10-30 datagrams: about 2500 datagrams
-BLAST_UNTIL = 0.8  # [-] fraction of the run after which no more is sent (it ends clean)
 
 
+@functools.cache  # derandomized: the same blast for both parameters, drawn once
 def _hostile_batches() -> list[list[Datagram]]:
     """The blast, drawn by hypothesis before the run (drawing is slower than the loop)."""
     batches: list[list[Datagram]] = []

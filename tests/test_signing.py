@@ -483,7 +483,7 @@ def test_signed_lockstep_sitl_runs_and_tracks(tmp_path):
     out = tmp_path / "sitl"
     proc = subprocess.run(
         [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scen), "--out", str(out),
-         "--no-telemetry", "--signing-key", str(key)],
+         "--no-telemetry", "--no-figures", "--signing-key", str(key)],
         capture_output=True, text=True, timeout=120, cwd=ROOT,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from plant_sim.__main__ import main as plant_main
 from plant_sim.closed_loop import plant_rhs, run_closed_loop
 from plant_sim.integrator import integrate
 from plant_sim.simulate import simulate
 from service.record.timeseries import COLUMNS, Timeseries, summary, tracking_errors
 from tests.conftest import PAPER, ROOT
+from tests.sitl_helpers import scenario_file
 
 
 def test_paper_converges_and_tracks_at_millimetres(paper_run):
@@ -178,3 +180,12 @@ def test_without_matplotlib_figures_are_skipped_with_a_note(tmp_path):
     ts = Timeseries.read_csv(tmp_path / "o" / "timeseries.csv")
     assert len(ts) == 501, f"timeseries rows without matplotlib: {len(ts)}"
     assert ts["t"][-1] == pytest.approx(5.0)
+
+
+def test_no_figures_writes_the_run_without_them(tmp_path, capsys):
+    short = scenario_file(tmp_path, simulation__duration=2.0, simulation__steady_window=[1.0, 2.0])
+    assert plant_main(["simulate", "--scenario", str(short), "--out", str(tmp_path / "o"),
+                       "--no-figures"]) == 0  # fmt: skip
+    assert not list((tmp_path / "o").glob("*.png"))
+    assert "\nfigures: " not in capsys.readouterr().out
+    assert len(Timeseries.read_csv(tmp_path / "o" / "timeseries.csv")) == 201

@@ -16,7 +16,7 @@ from service.record.timeseries import Timeseries, summary
 from tests.conftest import PAPER, ROOT
 from tests.sitl_helpers import near_reference, scenario_file
 
-pytestmark = pytest.mark.slow  # SITL subprocesses, lockstep 400 s and real-time runs
+pytestmark = pytest.mark.slow  # SITL subprocesses, lockstep 120 s and real-time runs
 
 # Lockstep against in-process: the only differences are the wire's float32 fields. The controller
 # sees positions rounded by at most 2.4e-7 m (float32 at 4 m) and the vehicle applies forces
@@ -37,14 +37,26 @@ def _sitl(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
     )
 
 
+# The paper's scenario through its transient and past settling (58.6 s) in lockstep: 12000 ticks
+# of the 40000 the README's run takes; the in-process run over the same 120 s is its twin.
+LOCKSTEP_RUN = 120.0  # [s]
+LOCKSTEP_STEADY = (90.0, 120.0)  # [s] in-process: position RMS 6.4 mm (6.5 mm over 200-400 s)
+
+
 def test_lockstep_sitl_matches_in_process_simulation(tmp_path, paper_run):
     out = tmp_path / "sitl"
-    proc = _sitl("--scenario", str(PAPER), "--out", str(out), timeout=240)
+    scen = scenario_file(
+        tmp_path,
+        simulation__duration=LOCKSTEP_RUN,
+        simulation__steady_window=list(LOCKSTEP_STEADY),
+    )
+    proc = _sitl("--scenario", str(scen), "--out", str(out), timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "steady RMS" in proc.stdout
     sitl = Timeseries.read_csv(out / "timeseries.csv")
-    ref = paper_run
-    assert len(sitl) == len(ref) == 40001
+    rows = round(LOCKSTEP_RUN * 100) + 1
+    assert len(paper_run) == 40001 and len(sitl) == rows
+    ref = Timeseries(paper_run.data[:rows], paper_run.columns)
     np.testing.assert_allclose(sitl["t"], ref["t"], atol=1e-9)
     for col in ("x", "y"):
         assert np.max(np.abs(sitl[col] - ref[col])) < LOCKSTEP_POSITION_BOUND
@@ -74,7 +86,7 @@ def test_realtime_sitl_tracks_within_the_core_bounds(tmp_path):
     scen = near_reference(tmp_path, REALTIME_RUN, "steady.yaml")
     proc = subprocess.Popen(
         [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scen), "--out",
-         str(tmp_path / "steady"), "--realtime", "--no-telemetry"],
+         str(tmp_path / "steady"), "--realtime", "--no-telemetry", "--no-figures"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
     )  # fmt: skip
     try:

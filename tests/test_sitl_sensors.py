@@ -28,7 +28,7 @@ RUN = 20.0  # [s] simulated, started on the reference: the steady state within s
 def _sitl(scenario: Path, out: Path, *extra: str, timeout: float) -> str:
     proc = subprocess.run(
         [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scenario), "--out",
-         str(out), "--no-telemetry", *extra],
+         str(out), "--no-telemetry", "--no-figures", *extra],
         capture_output=True, text=True, cwd=ROOT, timeout=timeout,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr

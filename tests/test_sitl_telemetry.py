@@ -30,6 +30,7 @@ RUN = 10.0  # [s] on the wall clock
 # service answers its config query: 1-4 s into the run on a busy machine, 7 s seen once under
 # CI's two workers (it then got 298 of 300 before the run ended).
 WANTED = 200
+LATE = 1.5  # [s] of tracking: the observer's transient, 5 N exp(-K0 t), below its band after
 
 
 @pytest.mark.slow  # real-time SITL with zenoh
@@ -39,24 +40,31 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     scen = scenario_file(tmp_path, simulation__duration=RUN, simulation__steady_window=[4.0, RUN])
     proc = subprocess.Popen(
         [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scen), "--out",
-         str(tmp_path / "out"), "--realtime", "--telemetry", endpoint],
+         str(tmp_path / "out"), "--realtime", "--telemetry", endpoint, "--no-figures"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
     got: dict[str, list[dict]] = {"telemetry": [], "status": [], "state": [], "disturbance": []}
     alive: list[str] = []
+    late_samples = [0]  # telemetry samples past LATE
     arrived = threading.Condition()
 
     def on(kind: str):
         def cb(sample: zenoh.Sample) -> None:
             with arrived:
                 got[kind].append(json.loads(sample.payload.to_bytes()))
+                if kind == "telemetry" and got[kind][-1]["t_ref"] > LATE:
+                    late_samples[0] += 1
                 arrived.notify_all()
 
         return cb
 
     def enough() -> bool:  # WANTED samples of each stream, the last status tracking
-        return all(len(got[k]) > WANTED for k in ("telemetry", "state", "disturbance")) and bool(
-            got["status"] and got["status"][-1]["mode"] == "TRACKING"
+        # and, for the observer's band below, half of them past the transient (a client that
+        # joined at once had its WANTED samples by 2 s: 84 of them after 1.5 s, seen in CI)
+        return (
+            all(len(got[k]) > WANTED for k in ("telemetry", "state", "disturbance"))
+            and late_samples[0] > WANTED // 2
+            and bool(got["status"] and got["status"][-1]["mode"] == "TRACKING")
         )
 
     conf = zenoh.Config()
@@ -113,8 +121,8 @@ def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
     # decays as exp(-K0 t_ref); what is left is the filter error of the paper's sinusoids, at
     # most sum A w / sqrt(K0^2 + w^2) per axis (0.095 N, 0.243 N, 0.065 N m); a state up to a
     # period old adds little. Band: the transient plus 1.5 times the filter error.
-    late = [s for s in tel if s["t_ref"] > 1.5]
-    assert len(late) > 100, f"too few telemetry samples after 1.5 s: {len(late)}"
+    late = [s for s in tel if s["t_ref"] > LATE]
+    assert len(late) > WANTED // 2, f"too few telemetry samples after {LATE} s: {len(late)}"
     b_at = ind.paper_disturbance(np.array([s["t"] for s in late]))
     transient = 5.0 * np.exp(-2.0 * np.array([s["t_ref"] for s in late]))
     for i, (axis, bound) in enumerate((("surge", 0.095), ("sway", 0.243), ("yaw", 0.065))):

@@ -292,7 +292,7 @@ def test_a_lockstep_vehicle_with_the_service_on_its_timer_is_its_in_process_twin
     answers to its own ticks and stretched the period by 2 %, and the clock sync aged the
     states by the lag. Now it tracks within 3 mm of the twin (the in-process loop from the
     record's first guided state)."""
-    duration = 15.0
+    duration = 10.0  # [s] the old drift: 6 mm by then, twice the bound
     scen = scenario_file(tmp_path, simulation__duration=duration,
                          simulation__steady_window=[0.0, duration])  # fmt: skip
     port = free_udp_port()

@@ -171,8 +171,10 @@ def run_ardupilot_sitl(
     realtime: bool = False,
     duration: float | None = None,
     instance: int | None = None,
+    figures: bool = True,
 ) -> tuple[dict[str, Any], list[str]]:
-    """Run the scenario through ArduPilot and write its outputs; returns the summary and notes.
+    """Run the scenario through ArduPilot and write its outputs (``figures``: the PNG figures
+    too); returns the summary and notes.
 
     ``instance``: ArduPilot's ``-I`` (its ports; default the first free one from 3), so that a
     caller knows where a ground station attaches (`GCS_PORT` + 10 instance).
@@ -212,7 +214,7 @@ def run_ardupilot_sitl(
     finally:
         run.close()
     wall = time.perf_counter() - start
-    return _outputs(run, service, recorder, wall)
+    return _outputs(run, service, recorder, wall, figures)
 
 
 def _rover_defaults(binary: Path) -> Path:
@@ -432,9 +434,10 @@ def _interp(t: np.ndarray, tt: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def _outputs(
-    run: _Run, service: GuidanceService, recorder: Recorder, wall: float
+    run: _Run, service: GuidanceService, recorder: Recorder, wall: float, figures: bool
 ) -> tuple[dict[str, Any], list[str]]:
-    """The summary over the truth at the service's ticks, and the estimate's errors."""
+    """The summary over the truth at the service's ticks, and the estimate's errors
+    (``figures``: and the PNG figures)."""
     out_dir = run.out_dir
     truth = Timeseries.read_csv(out_dir / "timeseries.csv")
     est = Timeseries.read_csv(out_dir / "estimate.csv")
@@ -450,10 +453,12 @@ def _outputs(
         **_error_figures(run.scenario, est, at_ticks),
         "service_timing": service.timing.figures(),
     }
-    s, notes = write_outputs(at_ticks, out_dir, run.scenario, extra, write_csv=False)
+    s, notes = write_outputs(
+        at_ticks, out_dir, run.scenario, extra, write_csv=False, figures=figures
+    )
     notes.insert(0, f"physics truth: {out_dir / 'timeseries.csv'}; the service's view: "
                     f"{out_dir / 'estimate.csv'}; logs: physics.log, ardurover.log")  # fmt: skip
-    figure = _tracks_figure(at_ticks, est, out_dir)
+    figure = _tracks_figure(at_ticks, est, out_dir) if figures else None
     if figure is not None:
         notes.append(f"wrote {figure}")
     return s, notes
@@ -616,8 +621,9 @@ def main_ardupilot_sitl(args: Any) -> int:
           flush=True)  # fmt: skip
     try:
         s, notes = run_ardupilot_sitl(
-            scenario, args.out, binary, speedup=speedup, realtime=args.realtime
-        )
+            scenario, args.out, binary, speedup=speedup, realtime=args.realtime,
+            figures=not args.no_figures,
+        )  # fmt: skip
     except SitlError as exc:
         print(f"error: sitl: {exc}", file=sys.stderr)
         return 1

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.stats import chi2
 
 from protocol.types import State, Vec3
 from service.core.model import VesselParameters, damping_coefficients, vessel_derivative
@@ -168,7 +167,12 @@ class StateEstimator:
             [[m.inv11, 0.0, 0.0], [0.0, m.inv22, m.inv23], [0.0, m.inv23, m.inv33]]
         )
         self._models: dict[tuple[tuple[int, ...], tuple[float, ...]], Any] = {}
-        self._gates = {n: float(chi2.ppf(settings.gate, n)) for n in range(1, 7)}
+        # The chi-square quantile at `gate` for n degrees of freedom (chdtri: its inverse
+        # survival). Imported here: scipy.special costs a process 0.3 s, scipy.stats 0.8-1.4 s,
+        # and only a run with sensors needs it.
+        from scipy.special import chdtri
+
+        self._gates = {n: float(chdtri(n, 1.0 - settings.gate)) for n in range(1, 7)}
         self.accepted = 0  # measurements used
         self.rejected = 0  # beyond the gate
         self.too_old = 0  # taken before the history kept

@@ -129,6 +129,7 @@ def _slowest_stable_rate(
     return hi
 
 
+@functools.lru_cache(maxsize=64)  # a config check, repeated for every load of the same gains
 def rate_limits(model: VesselParameters, C1: Mat3, C2: Mat3, K0: Mat3) -> RateLimits:
     """Slowest stable rates with the state fresh and with it one period old [Hz]."""
     return RateLimits(
