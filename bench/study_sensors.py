@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from plant_sim.closed_loop import run_scenario, tick_count  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
-from plant_sim.sensors import SensorConfig  # noqa: E402
+from plant_sim.sensors import SensorConfig, StreamSpec  # noqa: E402
 from plant_sim.simulate import TimeseriesRecorder, estimation_of, simulate  # noqa: E402
 from service.core.estimator import EstimatorSettings  # noqa: E402
 from service.record.timeseries import summary  # noqa: E402
@@ -45,6 +45,10 @@ STATE_NOISE = {
     "gnss_imu": (0.01, 0.01, math.radians(0.5), 0.02, 0.02, 0.005),
 }
 MOCAP_TUNING = (0.001, 0.003, 0.01, 0.03, 0.1)  # accel_noise, surge and sway [m/s^2/sqrt(s)]
+GNSS_OUTPUT_TAU = (0.0, 0.05, 0.1, 0.2, 0.5)  # [s] gnss tuning; 0: corrections passed at once
+# gnss with a body-velocity stream added (10 Hz, 50 ms late, as a receiver's Doppler velocity):
+# (its noise [m/s], output_tau [s])
+GNSS_VELOCITY = ((0.005, 0.0), (0.005, 0.1), (0.02, 0.0), (0.02, 0.1))
 
 
 class Case(NamedTuple):
@@ -54,6 +58,8 @@ class Case(NamedTuple):
     scale: float
     estimator: bool
     accel_noise: float | None = None  # mocap tuning: surge and sway, yaw twice it
+    output_tau: float | None = None  # [s] None: as shipped; 0: none
+    velocity_sigma: float | None = None  # [m/s] a body-velocity stream added to the profile
 
 
 class Result(NamedTuple):
@@ -90,6 +96,19 @@ def run(case: Case, seconds: float, window: tuple[float, float]) -> Result:
     scenario: Scenario = load_scenario(PROFILES[case.profile])
     assert scenario.sensors is not None and scenario.guidance.estimator is not None
     scenario = dataclasses.replace(scenario, sensors=_scaled(scenario.sensors, case.scale))
+    if case.velocity_sigma is not None:
+        s = case.velocity_sigma
+        streams = {**scenario.sensors.streams,  # type: ignore[union-attr]
+                   "velocity": StreamSpec(("u", "v"), 10.0, (s, s), latency=0.05)}  # fmt: skip
+        scenario = dataclasses.replace(
+            scenario, sensors=dataclasses.replace(scenario.sensors, streams=streams)
+        )
+    if case.output_tau is not None:
+        tau = case.output_tau or None
+        settings = dataclasses.replace(scenario.guidance.estimator, output_tau=tau)
+        scenario = dataclasses.replace(
+            scenario, guidance=dataclasses.replace(scenario.guidance, estimator=settings)
+        )
     if case.accel_noise is not None:
         q = case.accel_noise
         settings = dataclasses.replace(scenario.guidance.estimator, accel_noise=(q, q, 2 * q))
@@ -130,7 +149,11 @@ def _row(r: Result) -> str:
     chatter = ", ".join(f"{v:.3f}" for v in r.chatter)
     tau = ", ".join(f"{v:.1f}" for v in r.max_tau)
     label = f"accel_noise {c.accel_noise:g}" if c.accel_noise is not None else f"{c.scale:g}x"
+    if c.velocity_sigma is not None:
+        label += f", velocity {1e3 * c.velocity_sigma:g} mm/s"
     est = "on" if c.estimator else "off"
+    if c.output_tau is not None:
+        est += f", output_tau {c.output_tau:g} s" if c.output_tau else ", no output_tau"
     return f"| {c.profile} | {label} | {est} | {r.rms_mm:.2f} | {chatter} | {tau} | {r.long_gaps} |"
 
 
@@ -143,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     cases = [Case("ideal", 1.0, False)]
     cases += [Case(p, k, e) for p in PROFILES for k in SCALES for e in (True, False)]
     cases += [Case("mocap", 1.0, True, q) for q in MOCAP_TUNING]
+    cases += [Case("gnss_imu", 1.0, True, output_tau=tau) for tau in GNSS_OUTPUT_TAU]
+    cases += [Case("gnss_imu", 1.0, True, output_tau=tau, velocity_sigma=s)
+              for s, tau in GNSS_VELOCITY]  # fmt: skip
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run, cases, [seconds] * len(cases), [window] * len(cases)))
     print(f"steady {window[0]:g}-{window[1]:g} s of {seconds:g} s runs, in process (one seed)\n")
@@ -162,7 +188,8 @@ def _targets(results: list[Result]) -> list[str]:
     (the ideal run's figures are over 200-400 s of its own 400 s)."""
     ideal = next(r for r in results if r.case.profile == "ideal")
     at = {r.case.profile: r for r in results
-          if r.case.scale == 1.0 and r.case.estimator and r.case.accel_noise is None}  # fmt: skip
+          if r.case.scale == 1.0 and r.case.estimator and r.case.accel_noise is None
+          and r.case.output_tau is None and r.case.velocity_sigma is None}  # fmt: skip
     mocap, gnss = at["mocap"], at["gnss_imu"]
 
     def ok(good: bool) -> str:

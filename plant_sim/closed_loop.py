@@ -148,7 +148,7 @@ class Estimation:
         self.measured = (pose[0], pose[1], pose[2])
         self.estimator.fuse(self._arrived)
         self._arrived = []
-        return self.estimator.state
+        return self.estimator.output
 
     def advance(self, out: StepOutput) -> None:
         """The tick's applied force and disturbance estimate act until the next tick."""

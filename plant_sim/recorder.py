@@ -11,6 +11,7 @@ from pathlib import Path
 from plant_sim.truth import SimTruthPublisher
 from protocol.tlog import TlogWriter
 from service.record.timeseries import (
+    COLUMNS,
     DISTURBANCE_COLUMNS,
     STATE_COLUMNS,
     TAU_COLUMNS,
@@ -44,12 +45,13 @@ class VehicleRecord:
         telemetry: SessionSettings | None,
         sysid: int,
         decimation: int = 1,
+        columns: tuple[str, ...] = COLUMNS,
     ) -> None:
         self.writer: TimeseriesWriter | None = None
         self.tlog: TlogWriter | None = None
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
-            self.writer = TimeseriesWriter(out_dir / "timeseries.csv")
+            self.writer = TimeseriesWriter(out_dir / "timeseries.csv", columns=columns)
             self.tlog = TlogWriter(out_dir / "vehicle.tlog")
         self.truth: SimTruthPublisher | None = None
         if telemetry is not None:

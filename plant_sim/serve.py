@@ -49,7 +49,7 @@ from plant_sim.codec import AUTOPILOT_COMPONENT, SitlVehicleLink
 from plant_sim.recorder import VehicleRecord
 from plant_sim.scenario import Scenario
 from plant_sim.session import LOCKSTEP_RESEND, VehicleSession
-from plant_sim.vehicle import SimulatedVessel
+from plant_sim.vehicle import SimulatedVessel, record_columns
 from protocol.mavlink import GUIDANCE_COMPONENT, dialect, open_link, peer_binding
 from protocol.peer import DEFAULT_PEER_TIMEOUT, PeerRule, format_address
 from protocol.signing import enable_signing, signature_counts
@@ -101,8 +101,9 @@ class VehicleServer:
         self.origin = GeodeticOrigin(*scenario.origin)
         self.origin.validate()
         self.record = VehicleRecord(
-            settings.out_dir, settings.telemetry, self.sysid, settings.telemetry_decimation
-        )
+            settings.out_dir, settings.telemetry, self.sysid, settings.telemetry_decimation,
+            record_columns(scenario),
+        )  # fmt: skip
         self.tlog = self.record.tlog
         self.vessel = SimulatedVessel(scenario, row_sink=self.record.row_sink)
         self.session = VehicleSession(

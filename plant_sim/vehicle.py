@@ -39,7 +39,7 @@ from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import Measurement, SensorSuite
 from protocol.types import ForceSetpoint, GuidanceContext, Vec3, VesselState
-from service.record.timeseries import NAN3, row
+from service.record.timeseries import COLUMNS, ESTIMATION_COLUMNS, NAN3, row
 
 ZERO: Vec3 = (0.0, 0.0, 0.0)
 RowSink = Callable[[Sequence[float]], None]
@@ -74,6 +74,16 @@ class VehicleTransition:
 
 
 _V, _VT = VehiclePhase, VehicleTrigger
+
+
+def record_columns(scenario: Scenario) -> tuple[str, ...]:
+    """The vessel's rows: :data:`COLUMNS`, and with an estimator in the guidance
+    :data:`ESTIMATION_COLUMNS` too (the newest pose measured since the last row, and the state
+    the guidance's setpoint was computed from, from its context)."""
+    return COLUMNS + (ESTIMATION_COLUMNS if scenario.guidance.estimator else ())
+
+
+_POSE_INDEX = {"x": 0, "y": 1, "psi": 2}  # a measurement's quantities in ESTIMATION_COLUMNS' pose
 
 TRANSITIONS: dict[tuple[VehiclePhase, VehicleTrigger], VehicleTransition] = {
     (t.source, t.trigger): t
@@ -147,6 +157,8 @@ class SimulatedVessel:
             sensors.suite() if sensors is not None and sensors.profile != "ideal" else None
         )
         self._delivered: list[Measurement] = []  # sensor readings arrived, not yet taken
+        self.columns = record_columns(scenario)
+        self._pose_measured = list(NAN3)  # x, y, psi since the last row
 
     # Commands ---------------------------------------------------------------------------
 
@@ -233,7 +245,12 @@ class SimulatedVessel:
     def _sense(self, t: float) -> None:
         """The sensors at a physics step (a stream takes nothing twice at one time)."""
         if self.sensors is not None:
-            self._delivered += self.sensors.step(t, self.x)
+            arrived = self.sensors.step(t, self.x)
+            for m in arrived:
+                for name, value in zip(m.measures, m.values, strict=True):
+                    if name in _POSE_INDEX:
+                        self._pose_measured[_POSE_INDEX[name]] = value
+            self._delivered += arrived
 
     def take_readings(self) -> list[Measurement]:
         """The sensor readings that arrived since the last call, in order."""
@@ -260,7 +277,12 @@ class SimulatedVessel:
         c = self._context
         ref = (c.ref_x, c.ref_y, c.ref_psi) if c else NAN3
         b_hat = (c.bhat_surge, c.bhat_sway, c.bhat_yaw) if c else NAN3
-        self._rows.append(row(t=t, state=self.x, reference=ref, tau=tau, b=b, b_hat=b_hat))
+        line = row(t=t, state=self.x, reference=ref, tau=tau, b=b, b_hat=b_hat)
+        if len(self.columns) > len(COLUMNS):
+            estimate = c.estimate if c else NAN3 + NAN3
+            line = (*line, *self._pose_measured, *estimate)
+            self._pose_measured = list(NAN3)
+        self._rows.append(line)
 
     def flush_rows(self) -> None:
         """Hand recorded rows to the sink. Kept apart from :meth:`advance` so a lockstep vehicle

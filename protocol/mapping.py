@@ -84,6 +84,7 @@ from protocol.mavlink import dialect
 from protocol.types import (
     ANGLE_WRAP_TOLERANCE,
     CONTEXT_BOUNDS,
+    ESTIMATE_BOUNDS,
     FORCE,
     FORCE_BOUNDS,
     MOMENT,
@@ -570,7 +571,8 @@ def decode_force_setpoint(
     )
 
 
-_CONTEXT_FIELDS = tuple(CONTEXT_BOUNDS)  # GuidanceContext's fields, the message's names too
+# GuidanceContext's fields, the message's names too
+_CONTEXT_FIELDS = (*CONTEXT_BOUNDS, *ESTIMATE_BOUNDS)
 _CONTEXT_VALUES = operator.attrgetter(*_CONTEXT_FIELDS)
 
 
@@ -579,8 +581,10 @@ _NO_CONTEXT = (math.nan,) * len(_CONTEXT_FIELDS)
 _WIRE_CHECKS = (
     *((f"ForceSetpoint.{name}", bound) for name, bound in FORCE_BOUNDS.items()),
     *((f"GuidanceContext.{name}", bound) for name, bound in CONTEXT_BOUNDS.items()),
+    *((f"GuidanceContext.{name}", bound) for name, bound in ESTIMATE_BOUNDS.items()),
 )
 _FLOAT32S = {n: struct.Struct(f"<{n}f") for n in (3, len(_WIRE_CHECKS))}
+_NAN_OK = {f"GuidanceContext.{name}" for name in ESTIMATE_BOUNDS}  # the context's state
 
 
 def _on_the_wire(values: tuple[float, ...]) -> tuple[float, ...]:
@@ -589,13 +593,14 @@ def _on_the_wire(values: tuple[float, ...]) -> tuple[float, ...]:
     packer = _FLOAT32S[len(values)]
     rounded: tuple[float, ...] = packer.unpack(packer.pack(*values))
     for (field, (limit, unit)), value in zip(_WIRE_CHECKS, rounded, strict=False):
-        if not abs(value) < limit:
+        if not abs(value) < limit and not (math.isnan(value) and field in _NAN_OK):
             check_magnitude(field, value, limit, unit)
     return rounded
 
 
 def _decode_context(msg: Any) -> GuidanceContext:
-    """The context extension, present when the CONTEXT flag is set: all six fields valid."""
+    """The context extension, present when the CONTEXT flag is set: the reference and b_hat
+    valid, the state valid or NaN."""
     values = [getattr(msg, f) for f in _CONTEXT_FIELDS]
     context = GuidanceContext(*values)
     try:

@@ -59,6 +59,8 @@ STATE_BOUNDS = {"x": POSITION, "y": POSITION, "psi": HEADING, "u": SPEED, "v": S
 FORCE_BOUNDS = {"surge": FORCE, "sway": FORCE, "yaw": MOMENT}
 BHAT = {"bhat_surge": FORCE, "bhat_sway": FORCE, "bhat_yaw": MOMENT}
 CONTEXT_BOUNDS = {"ref_x": POSITION, "ref_y": POSITION, "ref_psi": HEADING, **BHAT}
+# The context's state (NaN where the sender does not say), as STATE_BOUNDS
+ESTIMATE_BOUNDS = {f"est_{name}": bound for name, bound in STATE_BOUNDS.items()}
 
 
 def wrap_angle(a: Any) -> Any:
@@ -334,6 +336,9 @@ class GuidanceContext:
         Disturbance estimate along body x and y [N].
     bhat_yaw : float
         Disturbance estimate about body z [N.m].
+    est_x, est_y, est_psi, est_u, est_v, est_r : float, optional
+        The state the force was computed from (the guidance's estimate when it runs a state
+        estimator), as `VesselState`'s; NaN (the default) where the sender does not say.
     """
 
     ref_x: float
@@ -342,10 +347,23 @@ class GuidanceContext:
     bhat_surge: float
     bhat_sway: float
     bhat_yaw: float
+    est_x: float = math.nan
+    est_y: float = math.nan
+    est_psi: float = math.nan
+    est_u: float = math.nan
+    est_v: float = math.nan
+    est_r: float = math.nan
+
+    @property
+    def estimate(self) -> State:
+        """``(est_x, ..., est_r)``."""
+        return (self.est_x, self.est_y, self.est_psi, self.est_u, self.est_v, self.est_r)
 
     def validate(self) -> None:
-        """Raise `MessageRejected` naming the first field that is non-finite or out of range."""
+        """Raise `MessageRejected` naming the first field that is non-finite or out of range
+        (the state's fields may be NaN)."""
         check_fields(self, CONTEXT_BOUNDS)
+        check_fields(self, ESTIMATE_BOUNDS, nan_ok=True)
 
 
 @dataclass(frozen=True, slots=True)

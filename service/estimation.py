@@ -87,7 +87,7 @@ class Estimation:
         for n in range(self._rejected + 1, f.rejected + 1):  # each counted, the first said
             self.reports.add(OUTLIER, f"{n} so far, {f.restarts} restarts of the estimate")
         self._rejected = f.rejected
-        return f.state
+        return f.output
 
     @property
     def newest_reading(self) -> float | None:

@@ -263,7 +263,8 @@ class GuidanceNode:
         (rx, ry, rpsi), b_hat = ref.pos, step.b_hat
         context = GuidanceContext(
             ref_x=rx, ref_y=ry, ref_psi=rpsi, bhat_surge=b_hat[0], bhat_sway=b_hat[1],
-            bhat_yaw=b_hat[2],
+            bhat_yaw=b_hat[2], est_x=state.x, est_y=state.y, est_psi=state.psi, est_u=state.u,
+            est_v=state.v, est_r=state.r,
         )  # fmt: skip
         surge, sway, yaw = applied.force
         setpoint = ForceSetpoint(

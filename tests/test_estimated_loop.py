@@ -70,3 +70,17 @@ def test_the_simulation_crosses_the_margin_where_the_analysis_puts_it():
         )
         rms[factor] = summary(simulate(noisy), (100.0, 150.0))["steady_rms"]["position_m"]
     assert rms[2.0] < 0.05 and rms[4.0] > 0.2, rms
+
+
+def test_the_analysis_holds_corrections_back_as_the_filter_does():
+    """``output_tau`` enters the linearised loop: a tiny one is none at all, and on gnss fed
+    the observer's b_hat with K0 5 (unstable, above) it moves the radius."""
+    sc, loop, readings = _loop_and_readings("paper-gnss.yaml")
+    on_b_hat = dataclasses.replace(sc.guidance.estimator, disturbance_noise=None)
+    k0 = dataclasses.replace(loop, K0=as_mat3(np.diag([5.0, 5.0, 5.0])))
+    radius = {
+        tau: estimated_loop_radius(k0, dataclasses.replace(on_b_hat, output_tau=tau), readings)
+        for tau in (None, 1e-6, 0.2)
+    }
+    assert radius[1e-6] == pytest.approx(radius[None], rel=1e-9)
+    assert abs(radius[0.2] - radius[None]) > 1e-4, radius

@@ -237,3 +237,40 @@ def test_a_late_tick_coasts_as_the_ticks_it_missed_would_have():
         est.fuse([readings[40]])
     np.testing.assert_allclose(coasting.state, through.state, rtol=0, atol=1e-6)
     assert coasting.t == pytest.approx(through.t)
+
+
+def test_output_tau_passes_a_correction_on_over_its_time_constant():
+    """A 10 Hz fix moves the filter's estimate at once; with ``output_tau`` the law's estimate
+    follows by exp(-t / tau), the filter's own estimate unchanged; without it the two are one."""
+    tau, offset = 0.1, 0.02  # [s], [m] the boat is 2 cm from where the filter thinks
+    plain, smooth = estimator(), estimator(output_tau=tau)
+    x = X0
+    fix = Observation(0.0, POSE, (x[0] + offset, x[1], x[2]), POSE_SIGMA)
+    for est in (plain, smooth):
+        est.fuse([fix])
+    jump = smooth.state[0] - X0[0]
+    assert jump > 0.5 * offset  # the filter took most of it
+    assert plain.output == plain.state
+    assert smooth.state == plain.state and smooth.output[0] == X0[0]  # none passed on yet
+    for k in range(1, 21):  # 0.2 s of ticks without fixes: both filters predict alike
+        for est in (plain, smooth):
+            est.advance(FORCE, NO_B)
+            est.fuse([])
+        held = np.subtract(smooth.state, smooth.output)
+        assert held[0] == pytest.approx(jump * math.exp(-k * T / tau), rel=1e-9)
+        assert smooth.state == plain.state and plain.output == plain.state
+
+
+def test_output_tau_passes_a_restart_on_at_once():
+    """Outliers in a row restart the estimate: it was off, and the law gets the new one now."""
+    rng = np.random.default_rng(5)
+    truth = truth_run(100)
+    est = estimator(accel_noise=(0.01, 0.01, 0.01), rejections_before_reset=5, output_tau=0.5)
+    for k, x in enumerate(truth[:-1]):
+        moved = (x[0] + 1.0, *x[1:]) if k >= 50 else x
+        est.fuse([pose(moved, k * T, rng)])
+        if est.restarts:
+            break
+        est.advance(FORCE, NO_B)
+    assert est.restarts == 1
+    assert est.output == est.state

@@ -202,6 +202,12 @@ def test_every_guidance_field_is_documented_with_units_on_floats() -> None:
         "bhat_surge": "N",
         "bhat_sway": "N",
         "bhat_yaw": "N.m",
+        "est_x": "m",
+        "est_y": "m",
+        "est_psi": "rad",
+        "est_u": "m/s",
+        "est_v": "m/s",
+        "est_r": "rad/s",
     }
 
 
@@ -851,11 +857,24 @@ def test_setpoint_context_round_trips_and_is_optional() -> None:
     from protocol.types import GuidanceContext
 
     mav = new_mav(1, 191)
-    ctx = GuidanceContext(0.0, 2.5, 7.0, 1.25, -0.875, 0.0)  # exact in float32
+    ctx = GuidanceContext(0.0, 2.5, 7.0, 1.25, -0.875, 0.0, 1.5, -2.0, 0.25, 0.125, 0.0, -0.5)
     sp = ForceSetpoint(1.0, 0.99, 3, 1.0, 2.0, 3.0, failsafe=False, context=ctx)
     msg = encode_force_setpoint(mav, sp, target_system=1, target_component=1)
     parsed = new_mav(1, 1).parse_char(msg.pack(mav))
-    assert decode_force_setpoint(parsed).context == ctx
+    assert decode_force_setpoint(parsed).context == ctx  # exact in float32
+    # The state is optional: NaN where the sender does not say, the rest as sent.
+    unsaid = GuidanceContext(0.0, 2.5, 7.0, 1.25, -0.875, 0.0)
+    sp = ForceSetpoint(1.0, 0.99, 3, 1.0, 2.0, 3.0, failsafe=False, context=unsaid)
+    msg = encode_force_setpoint(mav, sp, target_system=1, target_component=1)
+    got = decode_force_setpoint(new_mav(1, 1).parse_char(msg.pack(mav))).context
+    assert got is not None and all(math.isnan(v) for v in got.estimate)
+    assert (got.ref_x, got.ref_y, got.bhat_yaw) == (0.0, 2.5, 0.0)
+    with pytest.raises(MessageRejected, match=r"GuidanceContext\.est_u"):
+        encode_force_setpoint(
+            mav, ForceSetpoint(1.0, 0.99, 3, 1.0, 2.0, 3.0, failsafe=False,
+                               context=GuidanceContext(0, 0, 0, 0, 0, 0, 0, 0, 0, math.inf)),
+            target_system=1, target_component=1,
+        )  # fmt: skip
     bare = ForceSetpoint(1.0, 0.99, 4, 1.0, 2.0, 3.0, failsafe=False)
     msg = encode_force_setpoint(mav, bare, target_system=1, target_component=1)
     assert decode_force_setpoint(new_mav(1, 1).parse_char(msg.pack(mav))).context is None

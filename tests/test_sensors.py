@@ -224,6 +224,7 @@ def test_what_does_not_run_the_estimator_yet_says_so_in_one_line(capsys):
          "guidance.estimator.disturbance_noise[1]: must be positive, got -1"),
         ("    initial_disturbance_sigma: [1.0, 1.0]\n",
          "guidance.estimator.initial_disturbance_sigma: expected 3 numbers, got 2"),
+        ("    output_tau: 0\n", "guidance.estimator.output_tau: must be positive, got 0"),
     ],
 )  # fmt: skip
 def test_bad_estimator_settings_are_one_line_naming_the_field(tmp_path, line, message):
@@ -240,3 +241,4 @@ def test_the_gnss_scenario_loads_with_its_own_disturbance_estimate():
     assert scenario.sensors is not None and scenario.sensors.profile == "gnss_imu"
     settings = scenario.guidance.estimator
     assert settings is not None and settings.disturbance_noise == (3.0, 3.0, 3.0)
+    assert settings.output_tau == 0.2

@@ -15,7 +15,7 @@ from pymavlink import mavutil
 
 from plant_sim.scenario import load_scenario
 from plant_sim.simulate import simulate
-from service.record.timeseries import Timeseries, summary
+from service.record.timeseries import ESTIMATION_COLUMNS, Timeseries, summary
 from tests.conftest import ROOT
 from tests.sitl_helpers import near_reference
 
@@ -63,6 +63,18 @@ def test_lockstep_mocap_through_the_service_is_its_in_process_twin(tmp_path):
     assert rms_sitl == pytest.approx(rms_twin, rel=0.1) and rms_sitl < 0.01
     chatter = summary(sitl, window)["steady_tau_change_rms"]
     assert all(v < 0.1 for v in chatter.values()), chatter
+    # The record beside the truth: the pose the vehicle measured (mocap, 1 mm) and the state the
+    # service computed each setpoint from (its estimate, from the setpoint's context), as the
+    # in-process twin records them.
+    assert sitl.columns == twin.columns and sitl.columns[-9:] == ESTIMATION_COLUMNS
+    late = sitl["t"] >= window[0]
+    measured = np.isfinite(sitl["x_m"])
+    assert measured[late].mean() > 0.9
+    assert np.abs(sitl["x_m"] - sitl["x"])[measured].max() < 0.006  # 5 sigma and a tick's motion
+    for name in ("x", "y"):
+        off = np.abs(sitl[f"{name}_hat"] - sitl[name])[late]
+        assert 0.0 < off.max() < 0.005, (name, off.max())  # an estimate, near the truth
+        assert np.abs(sitl[f"{name}_hat"] - twin[f"{name}_hat"])[late].max() < 2e-3
     # The wire: mocap poses (x, y, psi, 1 mm, 1 mm, 0.1 deg) and the clock; no velocity.
     sent = _odometry(tmp_path / "sitl" / "vehicle.tlog")
     poses = [m for m in sent if not math.isnan(m.x)]

@@ -5,7 +5,10 @@
 #   - disturbance_noise: the filter carries its own disturbance (a random walk) and predicts
 #     with it, not with the observer's b_hat. With b_hat as its input the filter and the
 #     observer feed each other between the 10 Hz fixes and the loop diverges (docs/sensors.md).
-#   - It misses the issue's gnss_imu targets (15 mm, 0.2 N a tick): see docs/sensors.md.
+#   - output_tau: each 10 Hz fix moves the filter's velocity estimate at once, and the paper's
+#     C2 = 120 makes that a force step (1.29 N a tick); spread over 0.2 s it is 0.19.
+#   - It meets the issue's chatter target (0.2 N a tick), not its 15 mm: 28.5 mm (docs/sensors.md,
+#     with the trade-off of output_tau and what a velocity measurement would give).
 name: paper-gnss
 vessel: ../vessels/cybership2.yaml      # the truth; also the controller's nominal model here
 
@@ -36,6 +39,7 @@ guidance:
   estimator:                            # the EKF between the measurements and the law
     accel_noise: [0.01, 0.01, 0.01]     # [m/s^2, m/s^2, rad/s^2] per root second
     disturbance_noise: [3.0, 3.0, 3.0]  # [N, N, N m per root second] its own b (see the top)
+    output_tau: 0.2                     # [s] corrections reach the law over this (see the top)
 
 simulation:
   duration: 400.0                       # [s]

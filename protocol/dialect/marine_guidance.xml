@@ -82,6 +82,12 @@
       <field type="float" name="bhat_surge" units="N" invalid="NaN">Disturbance estimate along body x that this force compensates.</field>
       <field type="float" name="bhat_sway" units="N" invalid="NaN">Disturbance estimate along body y that this force compensates.</field>
       <field type="float" name="bhat_yaw" units="N.m" invalid="NaN">Disturbance estimate about body z that this force compensates.</field>
+      <field type="float" name="est_x" units="m" invalid="NaN">The state this force was computed from (the guidance's estimate when it runs a state estimator, else the state as received): x (north) of the local NED frame. Valid only with GUIDANCE_SETPOINT_FLAGS_CONTEXT; NaN when the sender does not say.</field>
+      <field type="float" name="est_y" units="m" invalid="NaN">The state this force was computed from: y (east) of the local NED frame.</field>
+      <field type="float" name="est_psi" units="rad" invalid="NaN">The state this force was computed from: heading, continuous (not wrapped).</field>
+      <field type="float" name="est_u" units="m/s" invalid="NaN">The state this force was computed from: surge velocity.</field>
+      <field type="float" name="est_v" units="m/s" invalid="NaN">The state this force was computed from: sway velocity.</field>
+      <field type="float" name="est_r" units="rad/s" invalid="NaN">The state this force was computed from: yaw rate.</field>
     </message>
     <message id="52101" name="GUIDANCE_STATUS">
       <description>Health and tracking status of the guidance service, sent periodically to the ground station and the vehicle. A float field that is not available (for example the tracking error before the first valid state) is NaN.</description>

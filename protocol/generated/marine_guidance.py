@@ -6584,22 +6584,22 @@ class MAVLink_guidance_force_setpoint_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_GUIDANCE_FORCE_SETPOINT
     msgname = "GUIDANCE_FORCE_SETPOINT"
-    fieldnames = ["time_usec", "state_time_usec", "target_system", "target_component", "seq", "surge", "sway", "yaw", "flags", "ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw"]
-    ordered_fieldnames = ["time_usec", "state_time_usec", "seq", "surge", "sway", "yaw", "target_system", "target_component", "flags", "ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw"]
-    fieldtypes = ["uint64_t", "uint64_t", "uint8_t", "uint8_t", "uint32_t", "float", "float", "float", "uint8_t", "float", "float", "float", "float", "float", "float"]
+    fieldnames = ["time_usec", "state_time_usec", "target_system", "target_component", "seq", "surge", "sway", "yaw", "flags", "ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw", "est_x", "est_y", "est_psi", "est_u", "est_v", "est_r"]
+    ordered_fieldnames = ["time_usec", "state_time_usec", "seq", "surge", "sway", "yaw", "target_system", "target_component", "flags", "ref_x", "ref_y", "ref_psi", "bhat_surge", "bhat_sway", "bhat_yaw", "est_x", "est_y", "est_psi", "est_u", "est_v", "est_r"]
+    fieldtypes = ["uint64_t", "uint64_t", "uint8_t", "uint8_t", "uint32_t", "float", "float", "float", "uint8_t", "float", "float", "float", "float", "float", "float", "float", "float", "float", "float", "float", "float"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
     fieldenums_by_name: Dict[str, str] = {"flags": "GUIDANCE_SETPOINT_FLAGS"}
-    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "state_time_usec": "us", "surge": "N", "sway": "N", "yaw": "N.m", "ref_x": "m", "ref_y": "m", "ref_psi": "rad", "bhat_surge": "N", "bhat_sway": "N", "bhat_yaw": "N.m"}
-    native_format = bytearray(b"<QQIfffBBBffffff")
-    orders = [0, 1, 6, 7, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13, 14]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "state_time_usec": "us", "surge": "N", "sway": "N", "yaw": "N.m", "ref_x": "m", "ref_y": "m", "ref_psi": "rad", "bhat_surge": "N", "bhat_sway": "N", "bhat_yaw": "N.m", "est_x": "m", "est_y": "m", "est_psi": "rad", "est_u": "m/s", "est_v": "m/s", "est_r": "rad/s"}
+    native_format = bytearray(b"<QQIfffBBBffffffffffff")
+    orders = [0, 1, 6, 7, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
     crc_extra = 98
-    unpacker = struct.Struct("<QQIfffBBBffffff")
+    unpacker = struct.Struct("<QQIfffBBBffffffffffff")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, state_time_usec: int, target_system: int, target_component: int, seq: int, surge: float, sway: float, yaw: float, flags: int, ref_x: float = 0, ref_y: float = 0, ref_psi: float = 0, bhat_surge: float = 0, bhat_sway: float = 0, bhat_yaw: float = 0):
+    def __init__(self, time_usec: int, state_time_usec: int, target_system: int, target_component: int, seq: int, surge: float, sway: float, yaw: float, flags: int, ref_x: float = 0, ref_y: float = 0, ref_psi: float = 0, bhat_surge: float = 0, bhat_sway: float = 0, bhat_yaw: float = 0, est_x: float = 0, est_y: float = 0, est_psi: float = 0, est_u: float = 0, est_v: float = 0, est_r: float = 0):
         MAVLink_message.__init__(self, MAVLink_guidance_force_setpoint_message.id, MAVLink_guidance_force_setpoint_message.msgname)
         self._fieldnames = MAVLink_guidance_force_setpoint_message.fieldnames
         self._instance_field = MAVLink_guidance_force_setpoint_message.instance_field
@@ -6619,9 +6619,15 @@ class MAVLink_guidance_force_setpoint_message(MAVLink_message):
         self.bhat_surge = bhat_surge
         self.bhat_sway = bhat_sway
         self.bhat_yaw = bhat_yaw
+        self.est_x = est_x
+        self.est_y = est_y
+        self.est_psi = est_psi
+        self.est_u = est_u
+        self.est_v = est_v
+        self.est_r = est_r
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.state_time_usec, self.seq, self.surge, self.sway, self.yaw, self.target_system, self.target_component, self.flags, self.ref_x, self.ref_y, self.ref_psi, self.bhat_surge, self.bhat_sway, self.bhat_yaw), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.state_time_usec, self.seq, self.surge, self.sway, self.yaw, self.target_system, self.target_component, self.flags, self.ref_x, self.ref_y, self.ref_psi, self.bhat_surge, self.bhat_sway, self.bhat_yaw, self.est_x, self.est_y, self.est_psi, self.est_u, self.est_v, self.est_r), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17363,7 +17369,7 @@ class MAVLink(object):
         m._header = MAVLink_header(msgId, incompat_flags, compat_flags, mlen, seq, srcSystem, srcComponent)
         return m
 
-    def guidance_force_setpoint_encode(self, time_usec: int, state_time_usec: int, target_system: int, target_component: int, seq: int, surge: float, sway: float, yaw: float, flags: int, ref_x: float = 0, ref_y: float = 0, ref_psi: float = 0, bhat_surge: float = 0, bhat_sway: float = 0, bhat_yaw: float = 0) -> MAVLink_guidance_force_setpoint_message:
+    def guidance_force_setpoint_encode(self, time_usec: int, state_time_usec: int, target_system: int, target_component: int, seq: int, surge: float, sway: float, yaw: float, flags: int, ref_x: float = 0, ref_y: float = 0, ref_psi: float = 0, bhat_surge: float = 0, bhat_sway: float = 0, bhat_yaw: float = 0, est_x: float = 0, est_y: float = 0, est_psi: float = 0, est_u: float = 0, est_v: float = 0, est_r: float = 0) -> MAVLink_guidance_force_setpoint_message:
         """
         Body-frame (FRD) force and moment setpoint from the guidance service
         to the vehicle. The receiver rejects a setpoint whose seq is
@@ -17385,11 +17391,17 @@ class MAVLink(object):
         bhat_surge                : Disturbance estimate along body x that this force compensates. [N] (type:float)
         bhat_sway                 : Disturbance estimate along body y that this force compensates. [N] (type:float)
         bhat_yaw                  : Disturbance estimate about body z that this force compensates. [N.m] (type:float)
+        est_x                     : The state this force was computed from (the guidance's estimate when it runs a state estimator, else the state as received): x (north) of the local NED frame. Valid only with GUIDANCE_SETPOINT_FLAGS_CONTEXT; NaN when the sender does not say. [m] (type:float)
+        est_y                     : The state this force was computed from: y (east) of the local NED frame. [m] (type:float)
+        est_psi                   : The state this force was computed from: heading, continuous (not wrapped). [rad] (type:float)
+        est_u                     : The state this force was computed from: surge velocity. [m/s] (type:float)
+        est_v                     : The state this force was computed from: sway velocity. [m/s] (type:float)
+        est_r                     : The state this force was computed from: yaw rate. [rad/s] (type:float)
 
         """
-        return MAVLink_guidance_force_setpoint_message(time_usec, state_time_usec, target_system, target_component, seq, surge, sway, yaw, flags, ref_x, ref_y, ref_psi, bhat_surge, bhat_sway, bhat_yaw)
+        return MAVLink_guidance_force_setpoint_message(time_usec, state_time_usec, target_system, target_component, seq, surge, sway, yaw, flags, ref_x, ref_y, ref_psi, bhat_surge, bhat_sway, bhat_yaw, est_x, est_y, est_psi, est_u, est_v, est_r)
 
-    def guidance_force_setpoint_send(self, time_usec: int, state_time_usec: int, target_system: int, target_component: int, seq: int, surge: float, sway: float, yaw: float, flags: int, ref_x: float = 0, ref_y: float = 0, ref_psi: float = 0, bhat_surge: float = 0, bhat_sway: float = 0, bhat_yaw: float = 0, force_mavlink1: bool = False) -> None:
+    def guidance_force_setpoint_send(self, time_usec: int, state_time_usec: int, target_system: int, target_component: int, seq: int, surge: float, sway: float, yaw: float, flags: int, ref_x: float = 0, ref_y: float = 0, ref_psi: float = 0, bhat_surge: float = 0, bhat_sway: float = 0, bhat_yaw: float = 0, est_x: float = 0, est_y: float = 0, est_psi: float = 0, est_u: float = 0, est_v: float = 0, est_r: float = 0, force_mavlink1: bool = False) -> None:
         """
         Body-frame (FRD) force and moment setpoint from the guidance service
         to the vehicle. The receiver rejects a setpoint whose seq is
@@ -17411,9 +17423,15 @@ class MAVLink(object):
         bhat_surge                : Disturbance estimate along body x that this force compensates. [N] (type:float)
         bhat_sway                 : Disturbance estimate along body y that this force compensates. [N] (type:float)
         bhat_yaw                  : Disturbance estimate about body z that this force compensates. [N.m] (type:float)
+        est_x                     : The state this force was computed from (the guidance's estimate when it runs a state estimator, else the state as received): x (north) of the local NED frame. Valid only with GUIDANCE_SETPOINT_FLAGS_CONTEXT; NaN when the sender does not say. [m] (type:float)
+        est_y                     : The state this force was computed from: y (east) of the local NED frame. [m] (type:float)
+        est_psi                   : The state this force was computed from: heading, continuous (not wrapped). [rad] (type:float)
+        est_u                     : The state this force was computed from: surge velocity. [m/s] (type:float)
+        est_v                     : The state this force was computed from: sway velocity. [m/s] (type:float)
+        est_r                     : The state this force was computed from: yaw rate. [rad/s] (type:float)
 
         """
-        self.send(self.guidance_force_setpoint_encode(time_usec, state_time_usec, target_system, target_component, seq, surge, sway, yaw, flags, ref_x, ref_y, ref_psi, bhat_surge, bhat_sway, bhat_yaw), force_mavlink1=force_mavlink1)
+        self.send(self.guidance_force_setpoint_encode(time_usec, state_time_usec, target_system, target_component, seq, surge, sway, yaw, flags, ref_x, ref_y, ref_psi, bhat_surge, bhat_sway, bhat_yaw, est_x, est_y, est_psi, est_u, est_v, est_r), force_mavlink1=force_mavlink1)
 
     def guidance_status_encode(self, time_usec: int, mode: int, flags: int, err_x: float, err_y: float, err_psi: float, bhat_surge: float, bhat_sway: float, bhat_yaw: float, overruns: int, state_age: float, ticks: int, rejected: int) -> MAVLink_guidance_status_message:
         """

@@ -220,10 +220,12 @@ def _estimator(data: Any) -> EstimatorSettings | None:
     data = val.mapping(data, path)
     val.check_keys(data, path, (), ("accel_noise", "initial_sigma", "gate", "history",
                                     "disturbance_noise", "initial_disturbance_sigma",
-                                    "gap_limit", "reading_sigma"))  # fmt: skip
+                                    "gap_limit", "reading_sigma", "output_tau"))  # fmt: skip
     d = EstimatorSettings()
     own, said = data.get("disturbance_noise"), data.get("reading_sigma")
+    tau = data.get("output_tau")
     return EstimatorSettings(
+        output_tau=None if tau is None else val.number(tau, f"{path}.output_tau", positive=True),
         reading_sigma=None if said is None else _state6(said, f"{path}.reading_sigma"),
         disturbance_noise=None if own is None else val.vec3(
             own, f"{path}.disturbance_noise", positive=True),

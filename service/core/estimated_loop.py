@@ -12,6 +12,8 @@ This module linearises that loop at rest, as the implemented code runs it:
   ``K_k``. The readings come in a pattern that repeats (a 10 Hz fix every tenth 100 Hz tick),
   and the gains are those the filter settles to on that pattern: its covariance iterated over
   the pattern until it repeats;
+* with ``output_tau``, the corrections held back from the law's estimate: of them and each
+  tick's new ones, ``exp(-T / output_tau)`` stays held;
 * the observer (eqs. 7-8) and the law (eqs. 21-26) on the estimate.
 
 The loop is periodic with the pattern; it is stable when the spectral radius of its map over
@@ -102,24 +104,31 @@ def estimated_loop_radius(
     sigma0 = (*settings.initial_sigma, *(settings.initial_disturbance_sigma if own else ()))
     gains = _settled_gains(phi_f, Q, Hs, Rs, np.diag(np.square(sigma0)))
 
-    # Loop state z = (x, x_hat (after the tick's readings), beta): 6 + nf + 3.
-    n = 6 + nf + 3
-    X, XH, B = slice(0, 6), slice(6, 6 + nf), slice(6 + nf, n)
+    # Loop state z = (x, x_hat (after the tick's readings), held back, beta): 6 + nf + nh + 3.
+    nh = 0 if settings.output_tau is None else 6
+    decay = 0.0 if settings.output_tau is None else math.exp(-period / settings.output_tau)
+    n = 6 + nf + nh + 3
+    X, XH = slice(0, 6), slice(6, 6 + nf)
+    HB, B = slice(6 + nf, 6 + nf + nh), slice(6 + nf + nh, n)
     monodromy = np.eye(n)
     for k in range(length):
-        x_hat = np.zeros((nf, n))
-        x_hat[:, XH] = np.eye(nf)
-        beta = np.zeros((3, n))
-        beta[:, B] = np.eye(3)
-        nu_hat = x_hat[3:6]
+        x_hat = _pick(n, XH)
+        beta = _pick(n, B)
+        held = _pick(n, HB)
+        out = x_hat[:6] - held if nh else x_hat[:6]  # what the law and the observer get
+        nu_hat = out[3:6]
         b_hat = beta + k0m @ nu_hat
-        tau = lx @ x_hat[:6] + lb @ b_hat
+        tau = lx @ out + lb @ b_hat
         x_next = phi @ _pick(n, X) + gam @ tau
         prior = phi_f @ x_hat + gam_f @ (tau if own else tau + b_hat)
         H, K = Hs[(k + 1) % length], gains[(k + 1) % length]
-        x_hat_next = prior + K @ (H[:, :6] @ x_next - H @ prior) if H.shape[0] else prior
+        correction = K @ (H[:, :6] @ x_next - H @ prior) if H.shape[0] else np.zeros_like(prior)
+        x_hat_next = prior + correction
         beta_next = og[:, :3] @ beta + og[:, 3:6] @ nu_hat + og[:, 6:9] @ tau
-        step = np.vstack([x_next, x_hat_next, beta_next])
+        rows = [x_next, x_hat_next]
+        if nh:
+            rows.append(decay * (held + correction[:6]))
+        step = np.vstack([*rows, beta_next])
         monodromy = step @ monodromy
     radius = float(np.max(np.abs(np.linalg.eigvals(monodromy))))
     return radius ** (1.0 / length)

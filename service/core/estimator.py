@@ -18,6 +18,14 @@ covariance the outlier gate needs. Its prediction is the same nominal model the 
 The filter's state is ``(x, y, psi, u, v, r)``; process noise is white acceleration on
 ``(u, v, r)`` (`EstimatorSettings.accel_noise`), the knob that trades tracking against force
 chatter.
+
+With ``output_tau`` the law does not get the filter's estimate but `output`: the filter's
+less the corrections the measurements made that are still held back. Of what is held back and
+each tick's new corrections, ``exp(-dt / output_tau)`` stays held, so a correction reaches
+the law over about ``output_tau`` instead of in the tick it is made (ArduPilot's EKF3 spreads
+its corrections over its output predictor in the same spirit). Sparse fixes (10 Hz GNSS) each
+move the velocity estimate, which the paper's C2 = 120 turns into a force step; spread, they
+are a ramp. The filter itself is unchanged by it; a restart passes on at once.
 """
 
 from __future__ import annotations
@@ -65,6 +73,10 @@ class EstimatorSettings:
     # [m, m, rad, m/s, m/s, rad/s] the noise of a reading that does not say it (an autopilot's
     # filtered state: the estimator then smooths it); None: such a reading is exact
     reading_sigma: State | None = None
+    # [s] None: the law gets the filter's estimate. Otherwise each correction the measurements
+    # make reaches the law's estimate (`StateEstimator.output`) spread over this time constant,
+    # not in one tick (module notes).
+    output_tau: float | None = None
 
 
 class _Node(NamedTuple):
@@ -179,6 +191,10 @@ class StateEstimator:
         self.restarts = 0  # times the estimate started again from a measurement (see _update)
         self._rejected_in_a_row: dict[tuple[int, ...], int] = {}  # per kind of measurement
         self.last_accepted = -math.inf  # [s] when the newest used measurement was taken
+        # The filter's estimate minus the law's (`output`): the corrections not yet passed on,
+        # as of the tick at `_passed_at` [s].
+        self._held_back = np.zeros(6)
+        self._passed_at = t0
 
     @property
     def x(self) -> np.ndarray:
@@ -196,6 +212,13 @@ class StateEstimator:
     def state(self) -> State:
         """The estimate at ``t``."""
         x = self.x
+        return (x[0], x[1], x[2], x[3], x[4], x[5])
+
+    @property
+    def output(self) -> State:
+        """The estimate the law uses: ``state`` less the corrections still held back (all of
+        them passed on at once without ``output_tau``)."""
+        x = self.x[:6] - self._held_back
         return (x[0], x[1], x[2], x[3], x[4], x[5])
 
     @property
@@ -217,7 +240,22 @@ class StateEstimator:
     def fuse(self, observations: list[Observation]) -> None:
         """Put in what arrived since the last tick, each at the time it was taken: a late one
         from the kept tick it was taken in, predicting forward again after with the forces
-        that acted and the measurements already in."""
+        that acted and the measurements already in. Called each tick (with none, too): with
+        ``output_tau`` it passes the corrections on to `output`."""
+        tau = self.settings.output_tau
+        if tau is None:
+            self._fuse(observations)
+            return
+        before, restarts = self.x[:6].copy(), self.restarts
+        self._fuse(observations)
+        if self.restarts != restarts:
+            self._held_back[:] = 0.0  # passed on at once (a restart: the estimate was off)
+        else:  # of what is held back and this tick's corrections, 1 - exp(-dt / tau) passes
+            kept = math.exp(-(self.t - self._passed_at) / tau)
+            self._held_back = kept * (self._held_back + (self._x[:6] - before))
+        self._passed_at = self.t
+
+    def _fuse(self, observations: list[Observation]) -> None:
         if not observations:
             return
         pending = sorted(observations, key=_taken_at)
