@@ -21,11 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.closed_loop import TickRecord, run_scenario
+from plant_sim.closed_loop import Estimation, TickRecord, run_scenario
 from plant_sim.disturbance import Disturbance, disturbance_from_list
 from plant_sim.scenario import Scenario
-from protocol.types import wrap_angle
+from plant_sim.simulate import estimation_of
+from protocol.types import StateLike, wrap_angle
 from service.config.fields import ConfigError
+from service.core.controller import StepOutput
 from service.record.timeseries import POSITION_TOLERANCE
 
 AXES = ("surge", "sway", "yaw")
@@ -232,6 +234,44 @@ def _seed_array(seeds: Sequence[int]) -> np.ndarray:
     return seeds_arr
 
 
+def sensor_seed(scenario: Scenario, seed: int) -> int:
+    """The sensors' seed of the batch's vessel with disturbance seed ``seed``: drawn from the
+    scenario's ``sensors.seed`` and it, so that each vessel's noise is its own and
+    reproducible (run it alone with this as its ``sensors.seed`` to see the same)."""
+    base = scenario.sensors.seed if scenario.sensors is not None else 0
+    return int(np.random.SeedSequence([base, seed]).generate_state(1)[0])
+
+
+class VesselEstimations:
+    """The sensors and the estimator of each vessel of a batch, as :class:`Estimation` runs
+    them for one (the filter is not vectorised: about 0.1 ms a vessel and tick)."""
+
+    def __init__(self, each: list[Estimation]) -> None:
+        self.each = each
+        nan = np.full(len(each), math.nan)
+        self.measured: tuple[np.ndarray, ...] = (nan, nan, nan)
+
+    def sample(self, t: float, x: StateLike) -> None:
+        """The sensors at physics step ``t`` [s] of the vessels' true states ``x``."""
+        for i, e in enumerate(self.each):
+            e.sample(t, tuple(float(c[i]) for c in x))
+
+    def estimate(self) -> StateLike:
+        """Each vessel's estimate for the tick, as arrays over the vessels."""
+        rows = np.array([e.estimate() for e in self.each])
+        self.measured = tuple(np.array([e.measured for e in self.each]).T)
+        return tuple(rows.T)
+
+    def advance(self, out: StepOutput) -> None:
+        """The tick's applied force and disturbance estimate, per vessel."""
+        tau, b_hat = np.asarray(out.tau), np.asarray(out.b_hat)
+        for i, e in enumerate(self.each):
+            e.estimator.advance(
+                (float(tau[0, i]), float(tau[1, i]), float(tau[2, i])),
+                (float(b_hat[0, i]), float(b_hat[1, i]), float(b_hat[2, i])),
+            )
+
+
 def batch_run(
     scenario: Scenario,
     seeds: Sequence[int],
@@ -256,16 +296,16 @@ def batch_run(
     BatchResult
         Settling time, steady-window sums and peak force per vessel.
     """
-    if scenario.guidance.estimator is not None:  # the estimator is not vectorised
-        raise ConfigError("guidance.estimator", "batch runs do not run the estimator yet").in_file(
-            scenario.path
-        )
     seeds_arr = _seed_array(seeds)
     n = int(seeds_arr.size)
     disturbance = batch_disturbance(scenario, [int(s) for s in seeds_arr], extra_gauss_markov)
     x0 = tuple(np.full(n, float(c)) for c in (*scenario.eta0, *scenario.nu0))
     recorder = StreamingRecorder(n, scenario.steady_window)
-    run_scenario(scenario, recorder, disturbance=disturbance, x0=x0)
+    estimation = None
+    if scenario.guidance.estimator is not None:
+        each = [estimation_of(scenario, sensor_seed(scenario, int(s))) for s in seeds_arr]
+        estimation = VesselEstimations([e for e in each if e is not None])  # all of them
+    run_scenario(scenario, recorder, disturbance=disturbance, x0=x0, estimation=estimation)
     period, ticks = scenario.guidance.period, recorder.ticks
     last = recorder.last_above.copy()
     settle = np.where(last + 1 >= ticks, np.nan, (last + 1) * period)

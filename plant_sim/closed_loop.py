@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import integrate, rk4_step
@@ -43,6 +43,17 @@ Recorder = Callable[[TickRecord], None]
 Measurement = Callable[[StateLike], StateLike]
 
 
+class Estimating(Protocol):
+    """What the loop sees the vessel through: :class:`Estimation` for one vessel, one per
+    vessel for a batch (``plant_sim.batch``)."""
+
+    measured: Any  # the tick's newest x, y, psi measured (NaN where none)
+
+    def sample(self, t: float, x: StateLike) -> None: ...
+    def estimate(self) -> StateLike: ...
+    def advance(self, out: StepOutput) -> None: ...
+
+
 def plant_rhs(
     truth: VesselParameters, disturbance: Disturbance, tau: tuple[Any, Any, Any]
 ) -> Callable[[float, StateLike], StateLike]:
@@ -67,7 +78,7 @@ def run_closed_loop(
     *,
     substeps: int = 1,
     measure: Measurement | None = None,
-    estimation: Estimation | None = None,
+    estimation: Estimating | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``ticks`` control ticks (``t = 0 .. (ticks - 1) T``) and return the state after.
@@ -168,7 +179,7 @@ def run_scenario(
     disturbance: Disturbance | None = None,
     x0: StateLike | None = None,
     measure: Measurement | None = None,
-    estimation: Estimation | None = None,
+    estimation: Estimating | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``scenario``'s closed loop for ``seconds`` (default its duration) and return the

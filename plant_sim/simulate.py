@@ -8,7 +8,7 @@ import numpy as np
 
 from plant_sim.closed_loop import Estimation, Measurement, TickRecord, run_scenario, tick_count
 from plant_sim.scenario import Scenario
-from plant_sim.sensors import PROFILES, SensorConfig
+from plant_sim.sensors import PROFILES, SensorConfig, SensorSuite
 from service.core.estimator import StateEstimator
 from service.record.timeseries import COLUMNS, ESTIMATION_COLUMNS, Timeseries, row
 
@@ -54,13 +54,13 @@ def simulate(
     return recorder.timeseries()
 
 
-def estimation_of(scenario: Scenario) -> Estimation | None:
-    """The scenario's sensors and its guidance's estimator, fresh; None without an estimator."""
+def estimation_of(scenario: Scenario, seed: int | None = None) -> Estimation | None:
+    """The scenario's sensors (seeded with ``seed``, default ``sensors.seed``) and its
+    guidance's estimator, fresh; None without an estimator."""
     g = scenario.guidance
     if g.estimator is None:
         return None
     sensors = scenario.sensors if scenario.sensors is not None else IDEAL
+    suite = sensors.suite() if seed is None else SensorSuite(sensors.streams, seed)
     x0 = (*scenario.eta0, *scenario.nu0)
-    return Estimation(
-        sensors.suite(), StateEstimator(g.nominal, g.period, x0, settings=g.estimator)
-    )
+    return Estimation(suite, StateEstimator(g.nominal, g.period, x0, settings=g.estimator))

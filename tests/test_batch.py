@@ -7,11 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant_sim.batch import BatchResult, batch_run
-from plant_sim.scenario import Scenario
+from plant_sim.batch import BatchResult, batch_run, sensor_seed
+from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.simulate import simulate
 from service.config.fields import ConfigError
 from service.record.timeseries import summary
+from tests.conftest import ROOT
 
 DURATION = 60.0  # [s]: long enough to settle below 5 cm, short enough for a quick test
 WINDOW = (30.0, 60.0)  # [s]
@@ -81,3 +82,20 @@ def test_bad_extra_part_names_the_field(short: Scenario) -> None:
         batch_run(short, [0], {"time_constant": GM_TC, "sigma": -1.0})
     with pytest.raises(ValueError, match="seeds"):
         batch_run(short, [])
+
+
+@pytest.mark.slow  # three vessels through the estimator: seconds
+def test_a_batch_sees_each_vessel_through_its_own_sensors_and_estimator() -> None:
+    """With ``sensors:`` and ``guidance.estimator`` (paper-mocap), each vessel has its own
+    noise, drawn from the scenario's seed and its own (`sensor_seed`), and is the
+    single-vessel run with that as its ``sensors.seed``."""
+    mocap = load_scenario(ROOT / "deploy" / "scenarios" / "paper-mocap.yaml")
+    assert mocap.sensors is not None
+    short = dataclasses.replace(mocap, duration=20.0, steady_window=(10.0, 20.0))
+    result = batch_run(short, [5, 5, 7])
+    assert result.steady_ss_x[0] == result.steady_ss_x[1]  # same seed, same noise
+    assert result.steady_ss_x[0] != result.steady_ss_x[2]
+    alone = dataclasses.replace(
+        short, sensors=dataclasses.replace(short.sensors, seed=sensor_seed(short, 7))
+    )
+    assert_matches_single(result, 2, summary(simulate(alone), alone.steady_window))
