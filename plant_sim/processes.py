@@ -9,6 +9,7 @@ with SIGINT, then SIGTERM, then SIGKILL, each after a grace period.
 from __future__ import annotations
 
 import os
+import random
 import select
 import signal
 import socket
@@ -32,6 +33,9 @@ __all__ = [
 POLL = 0.01  # [s] how often a supervisor looks at its children
 STOP_GRACE = 5.0  # [s] after SIGINT before SIGTERM, and after SIGTERM before SIGKILL
 READY_TIMEOUT = 20.0  # [s] for a child to open its link (imports, config, bind)
+_FIRST_UNPRIVILEGED = 1024  # [-] ports below need privileges
+_PORT_SPAN = 12000  # [-] ports drawn from, just below the ephemeral range
+_PORT_TRIES = 64  # [-] draws before leaving it to the kernel
 
 
 class SitlError(RuntimeError):
@@ -39,10 +43,47 @@ class SitlError(RuntimeError):
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port that is free on ``host`` now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    """A UDP port that is free on ``host`` now (`free_port`)."""
+    return free_port(host, socket.SOCK_DGRAM)
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``host`` now (`free_port`): a zenoh endpoint's."""
+    return free_port(host, socket.SOCK_STREAM)
+
+
+def free_port(host: str, kind: int) -> int:
+    """A port of socket type ``kind`` free on ``host`` now, drawn below the kernel's
+    ephemeral range.
+
+    Not ``bind(0)``: that port comes from the ephemeral range, where every socket that sends
+    without binding (a ``udpout:`` link, a DNS query) gets its own; released for the child that
+    will bind it, it can be handed to one of those first ("Address already in use", seen with
+    two test workers; a TCP client's socket likewise). Below the range only another picker can
+    take it.
+    """
+    low = _ephemeral_low()
+    pick = random.SystemRandom()
+    for _ in range(_PORT_TRIES):
+        port = pick.randrange(max(_FIRST_UNPRIVILEGED, low - _PORT_SPAN), low)
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, kind) as s:  # all taken: the kernel's
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def _ephemeral_low() -> int:
+    """The first port of the kernel's ephemeral range (Linux; the IANA 49152 elsewhere)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range", encoding="ascii") as fh:
+            return int(fh.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152
 
 
 def start_ready(

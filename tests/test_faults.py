@@ -685,3 +685,14 @@ def test_sigint_and_sigterm_stop_either_process_with_its_outputs_whole(
     if first == "service":
         # The service's last word was a failsafe setpoint: zero force at once, no timeout.
         assert zero_force(ts)[-1]
+
+
+def test_a_free_port_comes_from_below_the_ephemeral_range():
+    """Ports for the children are drawn where no unbound sender's socket gets one (a
+    ``udpout:`` link's is in the ephemeral range): the vehicle once found its port taken."""
+    with open("/proc/sys/net/ipv4/ip_local_port_range", encoding="ascii") as fh:
+        low = int(fh.read().split()[0])
+    ports = {free_udp_port() for _ in range(20)}
+    assert all(1024 <= p < low for p in ports) and len(ports) > 1
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # and it is free
+        s.bind(("127.0.0.1", ports.pop()))

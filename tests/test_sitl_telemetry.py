@@ -4,7 +4,6 @@ guidance service's samples, status, config and liveliness, and the simulator's t
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -13,17 +12,11 @@ import numpy as np
 import pytest
 import zenoh
 
+from plant_sim.processes import free_tcp_port
 from service.telemetry.client import query_config
 from tests import independent as ind
 from tests.conftest import ROOT
 from tests.sitl_helpers import scenario_file
-
-
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 RUN = 10.0  # [s] on the wall clock
 # Samples of each stream the client must see: 2 s at 100 Hz. The client joins once the
@@ -35,7 +28,7 @@ LATE = 1.5  # [s] of tracking: the observer's transient, 5 N exp(-K0 t), below i
 
 @pytest.mark.slow  # real-time SITL with zenoh
 def test_realtime_sitl_publishes_telemetry_a_client_can_watch(tmp_path):
-    port = _free_tcp_port()
+    port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     scen = scenario_file(tmp_path, simulation__duration=RUN, simulation__steady_window=[4.0, RUN])
     proc = subprocess.Popen(

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from plant_sim.processes import free_tcp_port
 from plant_sim.scenario import Scenario
 from plant_sim.truth import SimTruthPublisher
 from protocol.types import VesselState
@@ -60,9 +60,7 @@ RATE = 100.0  # [Hz]
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_tcp_port()
 
 
 @pytest.fixture

@@ -19,7 +19,6 @@ from __future__ import annotations
 import itertools
 import json
 import shutil
-import socket
 import subprocess
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -32,6 +31,7 @@ import pytest
 import trustme
 import zenoh
 
+from plant_sim.processes import free_tcp_port
 from service.telemetry import schema
 from service.telemetry.__main__ import main
 from service.telemetry.client import Event, Watcher, query_config
@@ -90,9 +90,7 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_tcp_port()
 
 
 @pytest.fixture
