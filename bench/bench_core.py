@@ -36,6 +36,8 @@ from plant_sim.closed_loop import TickRecord, run_scenario, tick_count  # noqa: 
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import simulate  # noqa: E402
 from protocol.types import wrap_angle  # noqa: E402
+from service.config.actuators import load_actuator_set  # noqa: E402
+from service.core.allocation import Allocator  # noqa: E402
 from service.core.controller import GuidanceController, StepOutput  # noqa: E402
 from service.core.estimator import Observation, StateEstimator  # noqa: E402
 from service.core.model import (  # noqa: E402
@@ -49,6 +51,8 @@ from service.core.reference import ReferencePoint  # noqa: E402
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
 STEP_TARGET_US = 10.0  # [us] per controller step
 ESTIMATOR_TARGET_US = 50.0  # [us] per estimator tick (issue 18)
+ALLOCATION_TARGET_US = 200.0  # [us] per allocation tick (issue 19)
+ACTUATORS = ROOT / "deploy" / "actuators"
 SPEEDUP_TARGET = 2.0  # over the NumPy matrix-form baseline
 SCENARIO_TARGET_S = 2.0  # [s] wall time of the paper's 400 s scenario
 BATCH_TARGET_S = 60.0  # [s] wall time of 1000 vessels x 400 s
@@ -244,6 +248,36 @@ def bench_estimator(scenario: Scenario) -> list[Row]:
     ]
 
 
+def bench_allocation(scenario: Scenario) -> list[Row]:
+    """One allocation tick per shipped actuator set, fed the paper's force of each tick of
+    its in-process run (the rates and the changing request as a run gives them): median and
+    worst of the ticks."""
+    ts = simulate(dataclasses.replace(scenario, duration=60.0))
+    taus = list(zip(ts["tau_surge"], ts["tau_sway"], ts["tau_yaw"], strict=True))
+    rows = []
+    for name in ("cybership2-as-built", "four-azimuth-dp"):
+        alloc = Allocator(load_actuator_set(ACTUATORS / f"{name}.yaml"), scenario.guidance.period)
+        for tau in taus[:200]:  # warm-up
+            alloc.allocate(tau)
+        alloc.reset()
+        times = []
+        clock = time.perf_counter_ns
+        for tau in taus:
+            start = clock()
+            alloc.allocate(tau)
+            times.append((clock() - start) / 1000.0)
+        median, worst = statistics.median(times), max(times)
+        rows.append(
+            Row(
+                f"allocation tick, {name} (Allocator.allocate, median; worst {worst:.0f} us)",
+                f"{median:.1f} us",
+                f"<= {ALLOCATION_TARGET_US:g} us",
+                _status(median <= ALLOCATION_TARGET_US),
+            )
+        )
+    return rows
+
+
 def bench_scenario(scenario: Scenario, judged: bool) -> list[Row]:
     """Wall time of ``simulate`` for the scenario, median of 3."""
     walls = []
@@ -382,6 +416,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     rows = bench_step(scenario)
     rows += bench_estimator(scenario)
+    rows += bench_allocation(scenario)
     rows += bench_scenario(scenario, judged)
     growth: list[str] = []
     if args.skip_batch:

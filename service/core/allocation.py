@@ -1,0 +1,233 @@
+"""Constrained thrust allocation: the law's force, as the actuators can make it this tick.
+
+Each tick, a quadratic programme over the actuators' force components ``v`` (one along a fixed
+propeller or tunnel thruster; two for an azimuth, ``(F_x, F_y)``; two for a propeller with
+rudder, thrust and lift)::
+
+    minimise   (tau - B v)' W (tau - B v) + v' R v
+    subject to each actuator's reach this tick
+
+``B`` maps the components to ``(X, Y, N)`` (`service.core.actuators`), ``W`` weighs the axes'
+force error and ``R`` the effort. An actuator's reach this tick is its limits intersected with
+what its rates allow from its last command over one period:
+
+* thrust within ``[-max_astern, max_forward]`` and ``thrust_rate`` of the last;
+* a rudder's lift, linearised about the thrust it can have this tick: ``L`` within
+  ``lift_slope * T_0 * [delta_lo, delta_hi]``, the rudder angles reachable this tick, ``T_0`` the
+  last thrust moved as far toward more as its rate allows (none astern);
+* an azimuth's force within the sector of directions it can turn to this tick (``angle_rate``),
+  cut where a forbidden sector begins (it does not turn through one), and within its thrust
+  (an 8-sided polygon inside the circle ``|F| <= T_max``: at most 7.6 % of the reach lost
+  between the corners); its spin-down as a floor on the force along its present direction.
+
+The solver is DAQP (a dual active-set method for small dense QPs, ``daqp``). The actuators'
+commands come from the solution (thrust, rudder angle ``L / (lift_slope T)``, azimuth angle
+``atan2(F_y, F_x)``) and the **achieved force** is what those commands make
+(`ActuatorSet.force`): that, not the force asked for, is what the hull gets and what the
+observer (eq. 8) must be fed. Where the force asked for is out of reach, the allocation says
+which axes it gave up and by how much (`Allocated.shortfall`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from protocol.types import Vec3
+from service.core.actuators import Actuator, ActuatorCommand, ActuatorKind, ActuatorSet, wrap_pi
+
+__all__ = ["Allocated", "AllocationSettings", "Allocator"]
+
+_POLYGON = 8  # [-] sides of the polygon inside an azimuth's thrust circle
+_TINY_THRUST = 1e-6  # [N] below it an azimuth keeps its angle, a rudder its lift is none
+
+
+@dataclass(frozen=True)
+class AllocationSettings:
+    """The allocation's weights: the force error per axis against the effort."""
+
+    axis_weight: Vec3 = (1.0, 1.0, 1.0)  # [1/N^2, 1/N^2, 1/(N m)^2]
+    effort_weight: float = 1e-3  # [1/N^2] on each force component
+    shortfall_tolerance: Vec3 = (0.01, 0.01, 0.01)  # [N, N, N m] a larger error is given up
+
+
+class Allocated(NamedTuple):
+    """One tick's allocation."""
+
+    commands: tuple[ActuatorCommand, ...]  # one per actuator, in the set's order
+    achieved: Vec3  # [N, N, N m] what the commands make
+    shortfall: Vec3  # [N, N, N m] requested - achieved where beyond tolerance, else 0
+    iterations: int  # the solver's
+
+
+class Allocator:
+    """The allocation for one actuator set at one control period (module notes).
+
+    Parameters
+    ----------
+    actuators : ActuatorSet
+    period : float
+        The control period [s]: how far the rates let each actuator move in a tick.
+    settings : AllocationSettings, optional
+    """
+
+    def __init__(
+        self, actuators: ActuatorSet, period: float, settings: AllocationSettings | None = None
+    ) -> None:
+        import daqp  # the solver; imported here so that a service without actuators needs none
+
+        self._solve = daqp.solve
+        self.actuators, self.period = actuators, period
+        self.settings = settings if settings is not None else AllocationSettings()
+        self._columns: list[tuple[int, ...]] = []  # each actuator's components' indices
+        n = 0
+        for act in actuators.actuators:
+            width = 1 if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL) else 2
+            self._columns.append(tuple(range(n, n + width)))
+            n += width
+        self.n = n
+        self._W = np.diag(self.settings.axis_weight)
+        self.last: tuple[ActuatorCommand, ...] = actuators.at_rest()
+
+    def reset(self, commands: Sequence[ActuatorCommand] | None = None) -> None:
+        """Start from ``commands`` (default: at rest), as after a restart of the vehicle."""
+        self.last = tuple(commands) if commands is not None else self.actuators.at_rest()
+
+    def allocate(self, tau: Vec3, surge_speed: float = 0.0) -> Allocated:
+        """The commands for ``tau`` [N, N, N m] this tick at forward speed ``surge_speed``
+        [m/s], from the last ones; they become the last."""
+        B = np.zeros((3, self.n))
+        lower, upper = np.zeros(self.n), np.zeros(self.n)
+        rows: list[tuple[int, int, tuple[float, float], float]] = []  # (i, j, a, bound): a v <= b
+        for act, cols, last in zip(self.actuators.actuators, self._columns, self.last,
+                                   strict=True):  # fmt: skip
+            self._reach(act, cols, last, surge_speed, B, lower, upper, rows)
+        W, R = self._W, self.settings.effort_weight * np.eye(self.n)
+        H = 2.0 * (B.T @ W @ B + R)
+        f = -2.0 * (B.T @ W @ np.asarray(tau, dtype=float))
+        A = np.zeros((len(rows), self.n))
+        b_up = np.empty(len(rows))
+        for k, (i, j, (ai, aj), bound) in enumerate(rows):
+            A[k, i], A[k, j], b_up[k] = ai, aj, bound
+        bupper = np.concatenate([upper, b_up])
+        blower = np.concatenate([lower, np.full(len(rows), -1e30)])
+        v, _, flag, info = self._solve(H, f, A, bupper, blower)
+        if flag < 1:  # not solved (it should not happen: the box always holds v = its centre)
+            v = np.zeros(self.n)
+        v = np.clip(v, lower, upper)  # the solver's tolerance (1e-6) must not pass a bound
+        commands = tuple(
+            self._command(act, cols, last, np.asarray(v)[list(cols)], surge_speed)
+            for act, cols, last in zip(
+                self.actuators.actuators, self._columns, self.last, strict=True
+            )
+        )
+        achieved = self.actuators.force(commands, surge_speed)
+        tol = self.settings.shortfall_tolerance
+        shortfall = tuple(
+            (r - a) if abs(r - a) > t else 0.0 for r, a, t in zip(tau, achieved, tol, strict=True)
+        )
+        self.last = commands
+        return Allocated(
+            commands, achieved, (shortfall[0], shortfall[1], shortfall[2]),
+            int(info.get("iterations", 0)) if isinstance(info, dict) else 0,
+        )  # fmt: skip
+
+    # Each actuator ----------------------------------------------------------------------
+
+    def _thrust_range(self, act: Actuator, last: float) -> tuple[float, float]:
+        step = act.thrust_rate * self.period
+        return max(-act.max_astern, last - step), min(act.max_forward, last + step)
+
+    def _angle_range(self, act: Actuator, last: float) -> tuple[float, float]:
+        step = act.angle_rate * self.period
+        if act.kind is ActuatorKind.PROPELLER_RUDDER:
+            return max(-act.angle_limit, last - step), min(act.angle_limit, last + step)
+        step = min(step, 0.49 * math.pi)  # the cone stays convex (below half a turn)
+        lo, hi = last - step, last + step
+        for f_lo, f_hi in act.forbidden:  # stop where a forbidden sector begins
+            ahead = (f_lo - last) % (2.0 * math.pi)  # its start, turning up from here
+            if ahead < hi - last:
+                hi = last + ahead
+            behind = (last - f_hi) % (2.0 * math.pi)  # its end, turning down from here
+            if behind < last - lo:
+                lo = last - behind
+        return lo, hi
+
+    def _reach(
+        self,
+        act: Actuator,
+        cols: tuple[int, ...],
+        last: ActuatorCommand,
+        surge_speed: float,
+        B: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        rows: list[tuple[int, int, tuple[float, float], float]],
+    ) -> None:
+        t_lo, t_hi = self._thrust_range(act, last.thrust)
+        x, y = act.x, act.y
+        if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
+            (i,) = cols
+            c, s = math.cos(act.angle), math.sin(act.angle)
+            gain = act.effectiveness(surge_speed)  # v is the effective thrust
+            B[:, i] = (c, s, x * s - y * c)
+            lower[i], upper[i] = gain * t_lo, gain * t_hi
+            return
+        i, j = cols
+        B[:, i] = (1.0, 0.0, -y)  # F_x
+        B[:, j] = (0.0, 1.0, x)  # F_y
+        if act.kind is ActuatorKind.PROPELLER_RUDDER:
+            d_lo, d_hi = self._angle_range(act, last.angle)
+            t0 = max(t_hi if last.thrust >= 0.0 else last.thrust, 0.0)
+            lower[i], upper[i] = t_lo, t_hi
+            k = act.lift_slope * t0
+            lower[j], upper[j] = k * d_lo, k * d_hi
+            return
+        # Azimuth: no astern (it turns instead); the cone of directions and the polygon, and
+        # its spin-down: along its present direction at least what the rate leaves of the last
+        # thrust (a half-plane, which keeps |F| above it too).
+        if t_lo > 0.0:
+            c0, s0 = math.cos(last.angle), math.sin(last.angle)
+            rows.append((i, j, (-c0, -s0), -t_lo))
+        t_hi = max(t_hi, 0.0)
+        lower[i] = lower[j] = -t_hi
+        upper[i] = upper[j] = t_hi
+        a_lo, a_hi = self._angle_range(act, last.angle)
+        rows.append((i, j, (math.sin(a_lo), -math.cos(a_lo)), 0.0))  # left of a_lo's ray
+        rows.append((i, j, (-math.sin(a_hi), math.cos(a_hi)), 0.0))  # right of a_hi's ray
+        inside = t_hi * math.cos(math.pi / _POLYGON)
+        for k in range(_POLYGON):
+            phi = 2.0 * math.pi * (k + 0.5) / _POLYGON
+            rows.append((i, j, (math.cos(phi), math.sin(phi)), inside))
+
+    def _command(
+        self,
+        act: Actuator,
+        cols: tuple[int, ...],
+        last: ActuatorCommand,
+        v: np.ndarray,
+        surge_speed: float,
+    ) -> ActuatorCommand:
+        if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
+            gain = act.effectiveness(surge_speed)  # v is the effective thrust (see _reach)
+            return ActuatorCommand(float(v[0]) / gain, 0.0)
+        fx, fy = float(v[0]), float(v[1])
+        if act.kind is ActuatorKind.PROPELLER_RUDDER:
+            d_lo, d_hi = self._angle_range(act, last.angle)
+            if fx > _TINY_THRUST:
+                delta = min(max(fy / (act.lift_slope * fx), d_lo), d_hi)
+            else:
+                delta = min(max(last.angle, d_lo), d_hi)
+            return ActuatorCommand(fx, delta)
+        thrust = math.hypot(fx, fy)
+        if thrust < _TINY_THRUST:
+            return ActuatorCommand(0.0, last.angle)
+        a_lo, a_hi = self._angle_range(act, last.angle)
+        angle = last.angle + min(max(wrap_pi(math.atan2(fy, fx) - last.angle), a_lo - last.angle),
+                                 a_hi - last.angle)  # fmt: skip
+        t_lo, t_hi = self._thrust_range(act, last.thrust)  # (the solver's tolerance again)
+        return ActuatorCommand(min(max(thrust, t_lo, 0.0), t_hi), angle)

@@ -1,0 +1,218 @@
+"""Constrained allocation (`service.core.allocation`) and the actuator models it allocates to
+(`service.core.actuators`): against a brute-force reference, within bounds, rates and sectors,
+and honest about what it cannot give."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from service.config.actuators import load_actuator_set
+from service.config.fields import ConfigError
+from service.core.actuators import (
+    Actuator,
+    ActuatorCommand,
+    ActuatorKind,
+    ActuatorSet,
+    speed_for_thrust,
+    thrust_for_speed,
+)
+from service.core.allocation import AllocationSettings, Allocator
+from service.core.errors import ParameterError
+from tests.conftest import ROOT
+
+K = ActuatorKind
+DEG = math.pi / 180.0
+T = 0.01  # [s] the control period
+
+FIXED = ActuatorSet("three fixed", (
+    Actuator("port", K.PROPELLER, -0.5, -0.1, 2.0, 1.0),
+    Actuator("stbd", K.PROPELLER, -0.5, 0.1, 2.0, 1.0),
+    Actuator("bow", K.TUNNEL, 0.5, 0.0, 1.0, 1.0, angle=90 * DEG),
+))  # fmt: skip
+RUDDERS = ActuatorSet("mains with rudders and a bow tunnel", (
+    Actuator("port", K.PROPELLER_RUDDER, -0.5, -0.1, 2.0, 1.0, thrust_rate=20.0,
+             angle_limit=35 * DEG, angle_rate=300 * DEG, lift_slope=1.0),
+    Actuator("stbd", K.PROPELLER_RUDDER, -0.5, 0.1, 2.0, 1.0, thrust_rate=20.0,
+             angle_limit=35 * DEG, angle_rate=300 * DEG, lift_slope=1.0),
+    Actuator("bow", K.TUNNEL, 0.5, 0.0, 1.0, 1.0, thrust_rate=20.0, angle=90 * DEG,
+             speed_half=0.3),
+))  # fmt: skip
+# Four azimuths; each must not push so that its wash runs along the hull into another: the
+# forward pair not ahead (its wash aft), the aft pair not astern (its wash forward).
+AZIMUTHS = ActuatorSet("four azimuths", tuple(
+    Actuator(f"az{i}", K.AZIMUTH, x, y, 3.0, 0.0, thrust_rate=30.0, angle=rest * DEG,
+             angle_rate=60 * DEG, forbidden=(((f - 20) * DEG, (f + 20) * DEG),))
+    for i, (x, y, rest, f) in enumerate(
+        ((0.5, 0.12, 90.0, 0.0), (0.5, -0.12, -90.0, 0.0), (-0.5, 0.12, 0.0, 180.0),
+         (-0.5, -0.12, 0.0, 180.0))
+    )
+))  # fmt: skip
+
+
+def _settle(alloc: Allocator, tau, ticks: int = 300):
+    """The allocation after ``ticks`` ticks of the same request (the rates let it arrive)."""
+    out = alloc.allocate(tau)
+    for _ in range(ticks - 1):
+        out = alloc.allocate(tau)
+    return out
+
+
+def test_three_fixed_thrusters_match_a_brute_force_minimiser():
+    """Same cost, same bounds (no rates): the QP and scipy's L-BFGS-B agree on the optimum."""
+    s = AllocationSettings()
+    for tau in ((1.0, 0.3, 0.1), (3.5, 0.0, 0.0), (-0.5, -0.8, 0.2), (1.0, 2.0, 1.0)):
+        got = Allocator(FIXED, T, s).allocate(tau)
+        B = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.1, -0.1, 0.5]])
+
+        def cost(v: np.ndarray, tau=tau, B=B) -> float:
+            e = np.asarray(tau) - B @ v
+            return float(e @ e + s.effort_weight * v @ v)
+
+        ref = minimize(cost, np.zeros(3), bounds=[(-1.0, 2.0), (-1.0, 2.0), (-1.0, 1.0)],
+                       method="L-BFGS-B", options={"ftol": 1e-15, "gtol": 1e-12})  # fmt: skip
+        thrusts = np.array([c.thrust for c in got.commands])
+        np.testing.assert_allclose(thrusts, ref.x, atol=1e-4, err_msg=str(tau))
+        np.testing.assert_allclose(got.achieved, B @ thrusts, atol=1e-12)
+
+
+def test_an_out_of_reach_request_is_given_up_on_its_axis_and_said():
+    """3.5 N of surge from two 2 N mains: 4 N is all; 6 N asked gives up 2 N of surge, not
+    sway or yaw."""
+    got = Allocator(FIXED, T).allocate((6.0, 0.0, 0.0))
+    assert got.achieved[0] == pytest.approx(4.0, abs=0.01)
+    assert got.shortfall[0] == pytest.approx(2.0, abs=0.01)
+    assert got.shortfall[1] == got.shortfall[2] == 0.0
+    assert Allocator(FIXED, T).allocate((1.0, 0.2, 0.05)).shortfall == (0.0, 0.0, 0.0)
+
+
+def test_a_tunnel_thruster_loses_its_thrust_with_speed():
+    act = RUDDERS.actuators[2]
+    assert act.effectiveness(0.0) == 1.0 and act.effectiveness(0.3) == pytest.approx(0.5)
+    slow = _settle(Allocator(RUDDERS, T), (0.0, 0.9, 0.45))
+    fast = Allocator(RUDDERS, T)
+    out = fast.allocate((0.0, 0.9, 0.45), surge_speed=0.6)
+    for _ in range(300):
+        out = fast.allocate((0.0, 0.9, 0.45), surge_speed=0.6)
+    assert slow.shortfall == (0.0, 0.0, 0.0)
+    # At 0.6 m/s the tunnel gives 1/5 of its thrust: the rudders (no lift without thrust
+    # ahead) must make the sway; what the set makes is what its commands make at that speed.
+    assert out.achieved == pytest.approx(RUDDERS.force(out.commands, 0.6), abs=1e-12)
+
+
+def test_rudders_give_lift_only_with_thrust_ahead():
+    port = RUDDERS.actuators[0]
+    assert port.force(1.0, 10 * DEG) == pytest.approx((1.0, 10 * DEG))
+    assert port.force(-1.0, 30 * DEG) == (-1.0, 0.0)  # astern: no slipstream over it
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-8, 8), st.floats(-8, 8), st.floats(-4, 4)), min_size=5,
+                max_size=40))  # fmt: skip
+def test_every_command_is_within_its_bounds_and_rates(requests):
+    for actuators in (RUDDERS, AZIMUTHS):
+        alloc = Allocator(actuators, T)
+        last = actuators.at_rest()
+        for tau in requests:
+            out = alloc.allocate(tau)
+            for act, c, p in zip(actuators.actuators, out.commands, last, strict=True):
+                assert -act.max_astern - 1e-9 <= c.thrust <= act.max_forward + 1e-9
+                assert abs(c.thrust - p.thrust) <= act.thrust_rate * T + 1e-9
+                if act.kind is not K.PROPELLER and act.kind is not K.TUNNEL:
+                    turn = math.remainder(c.angle - p.angle, 2 * math.pi)
+                    assert abs(turn) <= act.angle_rate * T + 1e-9
+                if act.kind is K.PROPELLER_RUDDER:
+                    assert abs(c.angle) <= act.angle_limit + 1e-12
+                if act.kind is K.AZIMUTH:
+                    assert not act.in_forbidden(c.angle), (act.name, c.angle)
+            # The achieved force is what the commands make, and within the set's reach.
+            assert out.achieved == pytest.approx(actuators.force(out.commands), abs=1e-9)
+            last = out.commands
+
+
+def test_four_azimuths_turn_to_a_sideways_request_around_their_forbidden_sectors():
+    alloc = Allocator(AZIMUTHS, T)
+    out = _settle(alloc, (0.0, 4.0, 0.0), ticks=400)
+    assert out.shortfall == (0.0, 0.0, 0.0) and out.achieved[1] == pytest.approx(4.0, abs=0.01)
+    for act, c in zip(AZIMUTHS.actuators, out.commands, strict=True):
+        assert not act.in_forbidden(c.angle)
+
+
+def test_the_propeller_law_maps_thrust_to_speed_and_back():
+    act = FIXED.actuators[0]
+    for thrust in (-1.0, -0.25, 0.0, 0.5, 2.0):
+        assert thrust_for_speed(act, speed_for_thrust(act, thrust)) == pytest.approx(thrust)
+    assert speed_for_thrust(act, 2.0) == 1.0 and speed_for_thrust(act, -1.0) == -1.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"max_forward": 0.0}, "bow.max_forward: must be a thrust > 0 N, got 0.0"),
+        ({"max_astern": -1.0}, "bow.max_astern: must be a thrust >= 0 N, got -1.0"),
+        ({"thrust_rate": 0.0}, "bow.thrust_rate: must be > 0, got 0.0"),
+    ],
+)
+def test_a_bad_actuator_names_its_field(kwargs, message):
+    args = {"max_forward": 1.0, "max_astern": 1.0, **kwargs}
+    with pytest.raises(ParameterError, match=message.replace(".", r"\.")):
+        Actuator("bow", K.TUNNEL, 0.5, 0.0, angle=90 * DEG, **args)
+    with pytest.raises(ParameterError, match="the set is empty"):
+        ActuatorSet("none", ())
+
+
+def test_commands_are_named_and_the_set_sums_their_forces():
+    c = ActuatorCommand(1.5, 0.2)
+    assert (c.thrust, c.angle) == (1.5, 0.2)
+    X, Y, N = FIXED.force([ActuatorCommand(1.0), ActuatorCommand(1.0), ActuatorCommand(0.5)])
+    assert pytest.approx((2.0, 0.5)) == (X, Y) and pytest.approx(0.25) == N
+
+
+ACTUATOR_FILES = ROOT / "deploy" / "actuators"
+
+
+def test_the_shipped_sets_load_and_are_what_their_files_say():
+    built = load_actuator_set(ACTUATOR_FILES / "cybership2-as-built.yaml")
+    assert [a.kind for a in built.actuators] == [K.PROPELLER_RUDDER, K.PROPELLER_RUDDER, K.TUNNEL]
+    assert built.actuators[0].angle_limit == pytest.approx(35 * DEG)
+    dp = load_actuator_set(ACTUATOR_FILES / "four-azimuth-dp.yaml")
+    assert [a.kind for a in dp.actuators] == [K.AZIMUTH] * 4
+    assert dp.actuators[2].in_forbidden(math.pi) and not dp.actuators[2].in_forbidden(0.0)
+
+
+def _variant(tmp_path, change) -> Path:
+    doc = yaml.safe_load((ACTUATOR_FILES / "cybership2-as-built.yaml").read_text())
+    change(doc)
+    path = tmp_path / "actuators.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d["actuators"][2].update(x=0.7),
+         "actuators[2]: at (0.7, 0) m: outside the hull (1.255 m x 0.29 m, centred on the origin)"),
+        (lambda d: d["actuators"][1].update(max_forward=0),
+         "actuators[1].max_forward: must be positive, got 0"),
+        (lambda d: d.update(actuators=[]), "actuators: expected a non-empty list of actuators"),
+        (lambda d: d["actuators"][0].update(type="jet"), "actuators[0].type: "),
+        (lambda d: d["actuators"][0].pop("lift_slope"),
+         "actuators[0].lift_slope: missing required field"),
+        (lambda d: d["actuators"][2].update(name="port_main"),
+         "actuators: two actuators are named 'port_main'"),
+    ],
+)  # fmt: skip
+def test_a_bad_actuator_file_is_one_line_naming_the_field(tmp_path, change, message):
+    path = _variant(tmp_path, change)
+    with pytest.raises(ConfigError) as info:
+        load_actuator_set(path)
+    text = str(info.value)
+    assert message in text and "\n" not in text and str(path) in text, text
