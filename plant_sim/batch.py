@@ -296,6 +296,10 @@ def batch_run(
     BatchResult
         Settling time, steady-window sums and peak force per vessel.
     """
+    if scenario.guidance.actuators is not None:  # the allocation is not vectorised
+        raise ConfigError("guidance.actuators", "batch runs do not allocate yet").in_file(
+            scenario.path
+        )
     seeds_arr = _seed_array(seeds)
     n = int(seeds_arr.size)
     disturbance = batch_disturbance(scenario, [int(s) for s in seeds_arr], extra_gauss_markov)

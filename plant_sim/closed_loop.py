@@ -19,7 +19,8 @@ from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import integrate, rk4_step
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import QUANTITIES, SensorSuite
-from protocol.types import StateLike
+from protocol.types import StateLike, Vec3
+from service.core.allocation import Allocated, Allocator
 from service.core.controller import GuidanceController, StepOutput
 from service.core.estimator import Observation, StateEstimator
 from service.core.model import VesselParameters, vessel_derivative
@@ -37,6 +38,7 @@ class TickRecord(NamedTuple):
     b: tuple[Any, Any, Any]  # [N, N, N m] the true disturbance at the tick
     estimate: StateLike | None = None  # what the controller saw, with an estimator
     measured: tuple[float, float, float] | None = None  # the pose measured for it (NaN: none)
+    allocated: Allocated | None = None  # the actuators' commands for it, with actuators
 
 
 Recorder = Callable[[TickRecord], None]
@@ -79,6 +81,7 @@ def run_closed_loop(
     substeps: int = 1,
     measure: Measurement | None = None,
     estimation: Estimating | None = None,
+    actuation: Allocation | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``ticks`` control ticks (``t = 0 .. (ticks - 1) T``) and return the state after.
@@ -106,11 +109,13 @@ def run_closed_loop(
         else:
             y = measure(x) if measure else x
         ref = reference(t)
-        out = controller.step(beta, y[0:3], y[3:6], ref)
+        apply = None if actuation is None else actuation.applying(y)
+        out = controller.step(beta, y[0:3], y[3:6], ref, apply)
         recorder(TickRecord(
             k=k, t=t, x=x, ref=ref, out=out, b=disturbance(t),
             estimate=None if estimation is None else y,
             measured=None if estimation is None else estimation.measured,
+            allocated=None if actuation is None else actuation.last,
         ))  # fmt: skip
         beta = out.beta
         f = plant_rhs(truth, disturbance, out.tau)
@@ -166,6 +171,30 @@ class Estimation:
         self.estimator.advance(out.tau, out.b_hat)
 
 
+class Allocation:
+    """The service's allocation in the loop: the law's force to the actuators' commands, and
+    the force those make as the one applied to the hull and fed to the observer (eq. 8).
+
+    The actuators follow their commands within the tick (the allocation keeps each command
+    within its rates from the last), so the simulated hull gets the force the commands make at
+    the vessel's speed; spin-up within a tick is not modelled.
+    """
+
+    def __init__(self, allocator: Allocator) -> None:
+        self.allocator = allocator
+        self.last: Allocated | None = None  # this tick's
+
+    def applying(self, seen: StateLike) -> Callable[[Vec3], Vec3]:
+        """What the vehicle makes of a force, at the surge speed in ``seen`` (the state the
+        tick uses)."""
+
+        def apply(tau: Vec3) -> Vec3:
+            self.last = self.allocator.allocate(tau, float(seen[3]))
+            return self.last.achieved
+
+        return apply
+
+
 def tick_count(duration: float, period: float) -> int:
     """Ticks at ``t = 0, T, ..., duration`` (both ends included)."""
     return round(duration / period) + 1
@@ -183,7 +212,8 @@ def run_scenario(
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``scenario``'s closed loop for ``seconds`` (default its duration) and return the
-    state after; ``disturbance`` and ``x0`` replace the scenario's (a batch's arrays)."""
+    state after; ``disturbance`` and ``x0`` replace the scenario's (a batch's arrays). With
+    ``guidance.actuators`` the law's force goes through the allocation (`Allocation`)."""
     g = scenario.guidance
     return run_closed_loop(
         g.controller(),
@@ -197,5 +227,6 @@ def run_scenario(
         substeps=scenario.substeps,
         measure=measure,
         estimation=estimation,
+        actuation=None if g.actuators is None else Allocation(Allocator(g.actuators, g.period)),
         progress=progress,
     )

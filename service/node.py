@@ -89,6 +89,7 @@ class GuidanceNode:
         self._eta_e: Vec3 = (math.nan, math.nan, math.nan)
         self._t0: float | None = None  # node clock when the reference started [s]
         self.saturated = False  # the latest tick's force was cut (limits or the vehicle)
+        self._law_cut = False  # the latest tick's law force was cut by the limits
         self.seq = 0  # the latest setpoint's sequence number
         self.horizon_clips = 0  # ticks whose horizon was clipped
         # Prediction (issue 11): forces sent with the time they act, observer at sample times.
@@ -166,7 +167,7 @@ class GuidanceNode:
         ref = self.config.reference(t_ref)
         b_hat = obs.estimate(beta, nu)
         law = self.controller.command((state.x, state.y, state.psi), nu, ref, b_hat)
-        applied = self._apply(law, armed)
+        applied = self._apply(law, armed, state.u)
         self._beta = obs.propagate(beta, nu, applied.force)
         self._record(now if act_at is None else act_at, applied.force)
         step = StepOutput(applied.force, law.tau_requested, b_hat, law.eta_e, self._beta)
@@ -208,7 +209,7 @@ class GuidanceNode:
         t_ref = sampled_at + horizon - self._t0
         ref = self.config.reference(t_ref)
         law = self.controller.command((x[0], x[1], x[2]), (x[3], x[4], x[5]), ref, b_hat)
-        applied = self._apply(law, armed)
+        applied = self._apply(law, armed, x[3])
         self._record(act_at, applied.force)
         self.history.forget_before(self._obs_time if self._obs_time is not None else sampled_at)
         step = StepOutput(applied.force, law.tau_requested, b_hat, law.eta_e, beta)
@@ -234,9 +235,11 @@ class GuidanceNode:
 
     # Helpers --------------------------------------------------------------------------------
 
-    def _apply(self, law: LawOutput, armed: bool) -> Applied:
-        """What the vehicle applies of the law's saturated force (none while disarmed)."""
-        return self.actuation.apply(law.tau if armed else ZERO)
+    def _apply(self, law: LawOutput, armed: bool, surge_speed: float) -> Applied:
+        """What the vehicle applies of the law's saturated force (none while disarmed) at
+        ``surge_speed`` [m/s]."""
+        self._law_cut = armed and law.tau != law.tau_requested
+        return self.actuation.apply(law.tau if armed else ZERO, surge_speed)
 
     def _record(self, act_at: float, tau: Vec3) -> None:
         """Keep the force sent with the time it acts; bound what undelayed ticks keep."""
@@ -258,7 +261,9 @@ class GuidanceNode:
     ) -> TickOutput:
         self._b_hat = step.b_hat
         self._eta_e = step.eta_e
-        self.saturated = step.tau != step.tau_requested
+        # Cut by the limits, or beyond what the vehicle can make (an allocation's effort weight
+        # leaves a hair off the request on every tick: that is not a cut).
+        self.saturated = self._law_cut or applied.scaled
         self.seq += 1
         (rx, ry, rpsi), b_hat = ref.pos, step.b_hat
         context = GuidanceContext(

@@ -28,10 +28,12 @@ from tests.conftest import CYBERSHIP2, PAPER, ROOT
 
 
 def scenario_file(tmp_path: Path, name: str = "s.yaml", base: Path = PAPER, **changes: Any) -> Path:
-    """The paper's scenario (or ``base``) with the vessel path made absolute and overrides
-    (``section__field=value``; None removes the field)."""
+    """The paper's scenario (or ``base``) with the vessel and actuator paths made absolute
+    and overrides (``section__field=value``; None removes the field)."""
     doc = yaml.safe_load(base.read_text())
     doc["vessel"] = str(CYBERSHIP2)
+    if "actuators" in doc.get("guidance", {}):
+        doc["guidance"]["actuators"] = str((base.parent / doc["guidance"]["actuators"]).resolve())
     for key, value in changes.items():
         section, _, field = key.partition("__")
         if value is None:

@@ -53,8 +53,8 @@ class ReportsTheRequest:
     def __init__(self, frame: ThrusterFrame) -> None:
         self.omni = OmniFrameActuation(frame)
 
-    def apply(self, tau: Vec3) -> Applied:
-        applied = self.omni.apply(tau)
+    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
+        applied = self.omni.apply(tau, surge_speed)
         return Applied(tau, applied.scaled, applied.command)
 
 

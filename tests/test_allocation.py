@@ -4,7 +4,10 @@ and honest about what it cannot give."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +17,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
+from plant_sim.batch import batch_run
+from plant_sim.closed_loop import run_scenario, tick_count
+from plant_sim.scenario import load_scenario
+from plant_sim.simulate import TimeseriesRecorder, simulate
 from service.config.actuators import load_actuator_set
 from service.config.fields import ConfigError
+from service.config.frame import load_frame
+from service.config.guidance import load_guidance
+from service.core.actuation import AllocatedActuation
 from service.core.actuators import (
     Actuator,
     ActuatorCommand,
@@ -26,7 +36,11 @@ from service.core.actuators import (
 )
 from service.core.allocation import AllocationSettings, Allocator
 from service.core.errors import ParameterError
+from service.record.timeseries import Timeseries, summary
+from service.vehicles.ardupilot import ArduPilotRoverCodec
+from service.vehicles.sitl import SitlVehicleCodec
 from tests.conftest import ROOT
+from tests.sitl_helpers import scenario_file
 
 K = ActuatorKind
 DEG = math.pi / 180.0
@@ -216,3 +230,90 @@ def test_a_bad_actuator_file_is_one_line_naming_the_field(tmp_path, change, mess
         load_actuator_set(path)
     text = str(info.value)
     assert message in text and "\n" not in text and str(path) in text, text
+
+
+FOUR_AZIMUTH = ROOT / "deploy" / "scenarios" / "paper-four-azimuth.yaml"
+
+
+def test_the_observer_integrates_the_force_the_actuators_make_not_the_one_asked():
+    """Eq. 8 is fed what ``apply`` says the vehicle makes: with a vehicle that makes half the
+    force, the observer's next state is the one for half the force."""
+    sc = load_scenario(FOUR_AZIMUTH)
+    ctrl = sc.guidance.controller()
+    beta, eta, nu = (0.1, -0.2, 0.05), (0.3, -0.1, 0.2), (0.05, 0.02, 0.01)
+    ref = sc.guidance.reference(0.0)
+    out = ctrl.step(beta, eta, nu, ref, lambda tau: (tau[0] / 2, tau[1] / 2, tau[2] / 2))
+    law = ctrl.step(beta, eta, nu, ref)
+    half = tuple(v / 2 for v in law.tau)
+    assert out.tau == pytest.approx(half)
+    assert out.beta == pytest.approx(ctrl.observer.propagate(beta, nu, half), abs=1e-15)
+    assert out.beta != pytest.approx(law.beta, abs=1e-6)  # the requested force's would differ
+
+
+def test_the_paper_s_forces_never_turn_an_azimuth_into_a_forbidden_sector():
+    """30 s of the paper's force, tick by tick, through the four-azimuth layout (the boundary
+    of a sector once rounded into it)."""
+    sc = load_scenario(FOUR_AZIMUTH)
+    ideal = dataclasses.replace(sc, guidance=dataclasses.replace(sc.guidance, actuators=None))
+    ts = simulate(dataclasses.replace(ideal, duration=30.0))
+    assert sc.guidance.actuators is not None
+    alloc = Allocator(sc.guidance.actuators, T)
+    for tau in zip(ts["tau_surge"], ts["tau_sway"], ts["tau_yaw"], strict=True):
+        out = alloc.allocate(tau)
+        for act, c in zip(sc.guidance.actuators.actuators, out.commands, strict=True):
+            assert not act.in_forbidden(c.angle), (act.name, c.angle)
+
+
+@pytest.mark.slow  # two 150 s runs in process
+def test_the_four_azimuth_scenario_tracks_as_its_ideal_actuator_twin():
+    """paper-four-azimuth.yaml: within 1.5x of the same scenario with ideal actuators (steady
+    RMS, observer error), no allocation failure in the steady window."""
+    sc = dataclasses.replace(load_scenario(FOUR_AZIMUTH), duration=150.0,
+                             steady_window=(100.0, 150.0), observer_after=50.0)  # fmt: skip
+    ideal = dataclasses.replace(sc, guidance=dataclasses.replace(sc.guidance, actuators=None))
+    short: list[float] = []
+
+    def recorder(tick):
+        if tick.allocated is not None and any(tick.allocated.shortfall):
+            short.append(tick.t)
+
+    rec = TimeseriesRecorder(tick_count(sc.duration, sc.guidance.period))
+    run_scenario(sc, lambda tick: (rec(tick), recorder(tick)))
+    got = summary(rec.timeseries(), sc.steady_window, sc.observer_after)
+    ref = summary(simulate(ideal), sc.steady_window, sc.observer_after)
+    assert got["steady_rms"]["position_m"] <= 1.5 * ref["steady_rms"]["position_m"], got
+    for axis, err in got["observer_rms_error"].items():
+        assert err <= 1.5 * ref["observer_rms_error"][axis], axis
+    assert short and max(short) < sc.steady_window[0]  # short in the transient only
+
+
+def test_profiles_and_runs_that_cannot_allocate_say_so():
+    sc = load_scenario(FOUR_AZIMUTH)
+    with pytest.raises(ConfigError, match=r"guidance\.actuators: batch runs do not allocate yet"):
+        batch_run(sc, [1])
+    config = load_guidance(FOUR_AZIMUTH)
+    assert isinstance(SitlVehicleCodec.actuation(config), AllocatedActuation)
+    with pytest.raises(ValueError, match=r"guidance\.actuators is for vehicles the service"):
+        ArduPilotRoverCodec.actuation(dataclasses.replace(config, frame=load_frame(
+            ROOT / "deploy" / "vessels" / "cybership2.yaml")))  # fmt: skip
+
+
+@pytest.mark.slow  # a lockstep SITL: two processes
+def test_through_the_lockstep_sitl_the_service_allocates_as_the_in_process_run(tmp_path):
+    """The service allocates and sends the force the commands make; our vehicle applies it:
+    the run is the in-process one (to the wire's float32)."""
+    scen = scenario_file(tmp_path, "az.yaml", FOUR_AZIMUTH, simulation__duration=20.0,
+                         simulation__steady_window=[10.0, 20.0])  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "plant_sim", "sitl", "--scenario", str(scen), "--out",
+         str(tmp_path / "sitl"), "--no-telemetry", "--no-figures"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    sitl = Timeseries.read_csv(tmp_path / "sitl" / "timeseries.csv")
+    twin = simulate(load_scenario(scen))
+    assert len(sitl) == len(twin) == 2001
+    assert np.max(np.abs(sitl["x"] - twin["x"])) < 1e-6
+    for col in ("tau_surge", "tau_sway", "tau_yaw"):  # the achieved force, not the law's
+        np.testing.assert_allclose(sitl[col], twin[col], atol=1e-5)
+    assert np.max(np.abs(twin["tau_sway"])) <= 4 * 3.0  # within the four thrusters' reach

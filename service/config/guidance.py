@@ -29,10 +29,12 @@ from typing import Any
 
 from protocol.types import Mat3, State
 from service.config import fields as val
+from service.config.actuators import load_actuator_set
 from service.config.fields import ConfigError
 from service.config.frame import load_frame
 from service.config.reference import reference_from_mapping
 from service.config.vessel import load_vessel
+from service.core.actuators import ActuatorSet
 from service.core.controller import NO_LIMITS, GuidanceController
 from service.core.estimator import EstimatorSettings
 from service.core.model import VesselParameters
@@ -71,6 +73,9 @@ class GuidanceConfig:
     # The state estimator between the vehicle's measurements and the law; None: none, the
     # states are used as the vehicle sends them.
     estimator: EstimatorSettings | None = None
+    # The vessel's actuators the law's force is allocated to (an actuator file,
+    # service.config.actuators); None: the vehicle applies the force it is sent.
+    actuators: ActuatorSet | None = None
     # The boat's thrusters (the vessel file's frame: section), for profiles that command
     # actuators rather than a force (ArduPilot's RC overrides); None: the file has none.
     frame: ThrusterFrame | None = None
@@ -184,6 +189,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     data = val.mapping(data, path)
     optional = (
         "nominal_model", "rate", "actuator_limits", "initial_b_hat", "prediction", "estimator",
+        "actuators",
     )  # fmt: skip
     val.check_keys(data, path, ("gains", "reference"), optional)
     nominal = _nominal(data.get("nominal_model"), base, truth)
@@ -198,6 +204,7 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     b_hat0 = val.vec3(data.get("initial_b_hat", [0.0, 0.0, 0.0]), "guidance.initial_b_hat")
     prediction = _prediction(data.get("prediction"))
     estimator = _estimator(data.get("estimator"))
+    actuators = _actuators(data.get("actuators"), base)
     lim = rate_limits(nominal, C1, C2, K0)
     if rate <= lim.zoh:
         raise ConfigError(
@@ -208,8 +215,20 @@ def guidance_from_mapping(data: Any, base: Path, truth: VesselParameters | None)
     return GuidanceConfig(
         nominal=nominal, C1=C1, C2=C2, K0=K0, rate=rate, reference=reference, limits=limits,
         rate_limits=lim, raw=dict(data), b_hat0=b_hat0, prediction=prediction,
-        estimator=estimator,
+        estimator=estimator, actuators=actuators,
     )  # fmt: skip
+
+
+def _actuators(value: Any, base: Path) -> ActuatorSet | None:
+    """``guidance.actuators``: an actuator file (relative to this one) the law's force is
+    allocated to; absent: the vehicle applies the force it is sent."""
+    if value is None:
+        return None
+    path = val.relative_path(value, "guidance.actuators", base)
+    try:
+        return load_actuator_set(path)
+    except ConfigError as exc:
+        raise ConfigError("guidance.actuators", str(exc)) from None
 
 
 def _estimator(data: Any) -> EstimatorSettings | None:

@@ -10,7 +10,8 @@ force goes to the observer, the force history the prediction uses, the record an
 vehicle's codec then only encodes ``Applied.command`` (or the force itself).
 
 A profile picks its actuation (`service.vehicles`): ours takes the force as it is
-(`ForceActuation`); ArduPilot Rover on an omni frame gets RC inputs through its mixer
+(`ForceActuation`), or, with ``guidance.actuators``, the force the allocation's commands make
+(`AllocatedActuation`); ArduPilot Rover on an omni frame gets RC inputs through its mixer
 (`OmniFrameActuation`).
 """
 
@@ -19,9 +20,10 @@ from __future__ import annotations
 from typing import NamedTuple, Protocol
 
 from protocol.types import Vec3
+from service.core.allocation import Allocated, Allocator
 from service.core.thrusters import RcOverride, ThrusterFrame, rc_override_for_force
 
-__all__ = ["Actuation", "Applied", "ForceActuation", "OmniFrameActuation"]
+__all__ = ["Actuation", "AllocatedActuation", "Applied", "ForceActuation", "OmniFrameActuation"]
 
 
 class Applied(NamedTuple):
@@ -35,16 +37,31 @@ class Applied(NamedTuple):
 class Actuation(Protocol):
     """A vehicle's model of what it applies (module notes)."""
 
-    def apply(self, tau: Vec3) -> Applied:
-        """What the vehicle applies when asked for ``tau`` [N, N, N m]."""
+    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
+        """What the vehicle applies when asked for ``tau`` [N, N, N m] at forward speed
+        ``surge_speed`` [m/s]."""
         ...
 
 
 class ForceActuation:
     """A vehicle that applies the force it is sent (our SITL vehicle, GUIDANCE_FORCE_SETPOINT)."""
 
-    def apply(self, tau: Vec3) -> Applied:
+    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
         return Applied(tau, False, None)
+
+
+class AllocatedActuation:
+    """A vehicle whose actuators the service allocates to (`service.core.allocation`): what
+    it applies is what the commands make, within the actuators' limits and rates. Its
+    vehicle is sent that force (our SITL vehicle applies it as sent)."""
+
+    def __init__(self, allocator: Allocator) -> None:
+        self.allocator = allocator
+        self.last: Allocated | None = None
+
+    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
+        self.last = out = self.allocator.allocate(tau, surge_speed)
+        return Applied(out.achieved, any(s != 0.0 for s in out.shortfall), None)
 
 
 class OmniFrameActuation:
@@ -55,6 +72,6 @@ class OmniFrameActuation:
     def __init__(self, frame: ThrusterFrame) -> None:
         self.frame = frame
 
-    def apply(self, tau: Vec3) -> Applied:
+    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
         rc = rc_override_for_force(self.frame, tau)
         return Applied(rc.force, rc.saturated, rc)

@@ -44,6 +44,7 @@ __all__ = ["Allocated", "AllocationSettings", "Allocator"]
 
 _POLYGON = 8  # [-] sides of the polygon inside an azimuth's thrust circle
 _TINY_THRUST = 1e-6  # [N] below it an azimuth keeps its angle, a rudder its lift is none
+_EDGE = 1e-9  # [rad] kept from a forbidden sector's edge (rounding must not cross it)
 
 
 @dataclass(frozen=True)
@@ -151,10 +152,10 @@ class Allocator:
         for f_lo, f_hi in act.forbidden:  # stop where a forbidden sector begins
             ahead = (f_lo - last) % (2.0 * math.pi)  # its start, turning up from here
             if ahead < hi - last:
-                hi = last + ahead
+                hi = last + max(ahead - _EDGE, 0.0)
             behind = (last - f_hi) % (2.0 * math.pi)  # its end, turning down from here
             if behind < last - lo:
-                lo = last - behind
+                lo = last - max(behind - _EDGE, 0.0)
         return lo, hi
 
     def _reach(

@@ -14,6 +14,7 @@ undelayed tick and the predicted one), which put the vehicle's model of what it 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -87,14 +88,24 @@ class GuidanceController:
         out = backstepping(self.law, eta, nu, ref, b_hat)
         return LawOutput(saturate(out.tau, self.limits), out.tau, out.eta_e)
 
-    def step(self, beta: Vec3, eta: Vec3, nu: Vec3, ref: ReferencePoint) -> StepOutput:
-        """Compute the force for this tick and advance the observer one period with it (a
-        vehicle that applies what it is sent)."""
+    def step(
+        self,
+        beta: Vec3,
+        eta: Vec3,
+        nu: Vec3,
+        ref: ReferencePoint,
+        apply: Callable[[Vec3], Vec3] | None = None,
+    ) -> StepOutput:
+        """Compute the force for this tick and advance the observer one period with the force
+        applied: the law's (a vehicle that applies what it is sent), or what ``apply`` says
+        the vehicle makes of it (its actuators, `service.core.allocation`): eq. 8 integrates
+        the force on the hull."""
         obs = self.observer
         b_hat = obs.estimate(beta, nu)
         law = self.command(eta, nu, ref, b_hat)
-        beta_next = obs.propagate(beta, nu, law.tau)
-        return StepOutput(law.tau, law.tau_requested, b_hat, law.eta_e, beta_next)
+        applied = law.tau if apply is None else apply(law.tau)
+        beta_next = obs.propagate(beta, nu, applied)
+        return StepOutput(applied, law.tau_requested, b_hat, law.eta_e, beta_next)
 
 
 def saturate(tau: Vec3, limits: tuple[float, float, float]) -> Vec3:

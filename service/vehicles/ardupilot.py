@@ -95,6 +95,12 @@ class ArduPilotRoverCodec(VehicleCodec):
                 "vehicle profile ardupilot: the vessel file has no frame: section (thrusters, "
                 "PWM, RC), needed to turn forces into RC overrides"
             )
+        if config.actuators is not None:
+            raise ValueError(
+                "vehicle profile ardupilot: guidance.actuators is for vehicles the service "
+                "allocates to; ArduPilot mixes its omni frame itself (RC passthrough to each "
+                "actuator is not built yet)"
+            )
         return OmniFrameActuation(config.frame)
 
     _position: Any = None  # the latest LOCAL_POSITION_NED not yet paired

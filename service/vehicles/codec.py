@@ -18,7 +18,8 @@ from protocol.mapping import encode_guidance_status
 from protocol.mavlink import dialect
 from protocol.signing import rejection_of
 from protocol.types import MessageRejected
-from service.core.actuation import Actuation, ForceActuation
+from service.core.actuation import Actuation, AllocatedActuation, ForceActuation
+from service.core.allocation import Allocator
 from service.events import (
     Actuate,
     Announce,
@@ -75,7 +76,11 @@ class VehicleCodec:
 
     @classmethod
     def actuation(cls, config: Any) -> Actuation:
-        """What this kind of vehicle applies of a force (from the guidance configuration)."""
+        """What this kind of vehicle applies of a force (from the guidance configuration):
+        the force, or what the allocation's commands make of it (``guidance.actuators``)."""
+        actuators = getattr(config, "actuators", None)
+        if actuators is not None:
+            return AllocatedActuation(Allocator(actuators, config.period))
         return ForceActuation()
 
     def __init__(
