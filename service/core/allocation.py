@@ -33,14 +33,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from protocol.types import Vec3
 from service.core.actuators import Actuator, ActuatorCommand, ActuatorKind, ActuatorSet, wrap_pi
 
-__all__ = ["Allocated", "AllocationSettings", "Allocator"]
+__all__ = ["Allocated", "AllocationSettings", "Allocator", "QuadraticProgram"]
 
 _POLYGON = 8  # [-] sides of the polygon inside an azimuth's thrust circle
 _TINY_THRUST = 1e-6  # [N] below it an azimuth keeps its angle, a rudder its lift is none
@@ -63,6 +63,18 @@ class Allocated(NamedTuple):
     achieved: Vec3  # [N, N, N m] what the commands make
     shortfall: Vec3  # [N, N, N m] requested - achieved where beyond tolerance, else 0
     iterations: int  # the solver's
+
+
+class QuadraticProgram(NamedTuple):
+    """One tick's allocation problem (`Allocator.problem`), in DAQP's form."""
+
+    H: np.ndarray
+    f: np.ndarray
+    A: np.ndarray
+    bupper: np.ndarray
+    blower: np.ndarray
+    lower: np.ndarray  # the bounds on v (also the first entries of blower, bupper)
+    upper: np.ndarray
 
 
 class Allocator:
@@ -101,6 +113,16 @@ class Allocator:
     def allocate(self, tau: Vec3, surge_speed: float = 0.0) -> Allocated:
         """The commands for ``tau`` [N, N, N m] this tick at forward speed ``surge_speed``
         [m/s], from the last ones; they become the last."""
+        qp = self.problem(tau, surge_speed)
+        v, _, flag, info = self._solve(qp.H, qp.f, qp.A, qp.bupper, qp.blower)
+        if flag < 1:  # not solved (it should not happen: the box always holds v = its centre)
+            v = np.zeros(self.n)
+        return self.finish(tau, surge_speed, qp, np.asarray(v), info)
+
+    def problem(self, tau: Vec3, surge_speed: float = 0.0) -> QuadraticProgram:
+        """This tick's QP (module notes), for the last commands: ``0.5 v' H v + f' v`` with
+        ``lower <= v <= upper`` (the first ``n`` of ``blower``/``bupper``) and ``A v <=``
+        the rest of ``bupper``."""
         B = np.zeros((3, self.n))
         lower, upper = np.zeros(self.n), np.zeros(self.n)
         rows: list[tuple[int, int, tuple[float, float], float]] = []  # (i, j, a, bound): a v <= b
@@ -116,10 +138,14 @@ class Allocator:
             A[k, i], A[k, j], b_up[k] = ai, aj, bound
         bupper = np.concatenate([upper, b_up])
         blower = np.concatenate([lower, np.full(len(rows), -1e30)])
-        v, _, flag, info = self._solve(H, f, A, bupper, blower)
-        if flag < 1:  # not solved (it should not happen: the box always holds v = its centre)
-            v = np.zeros(self.n)
-        v = np.clip(v, lower, upper)  # the solver's tolerance (1e-6) must not pass a bound
+        return QuadraticProgram(H, f, A, bupper, blower, lower, upper)
+
+    def finish(
+        self, tau: Vec3, surge_speed: float, qp: QuadraticProgram, v: np.ndarray, info: Any
+    ) -> Allocated:
+        """The commands from a solution ``v`` of `problem`, what they make; they become the
+        last."""
+        v = np.clip(v, qp.lower, qp.upper)  # the solver's tolerance (1e-6) must not pass a bound
         commands = tuple(
             self._command(act, cols, last, np.asarray(v)[list(cols)], surge_speed)
             for act, cols, last in zip(
