@@ -23,7 +23,7 @@ from plant_sim.simulate import simulate
 from service.config.fields import ConfigError
 from service.config.guidance import load_guidance
 from service.record.timeseries import summary
-from tests.conftest import PAPER, ROOT
+from tests.conftest import ROOT
 
 PHYSICS_RATE = 200.0  # [Hz] twice the fastest stream's rate
 DT = 1.0 / PHYSICS_RATE  # [s]
@@ -165,10 +165,10 @@ def _figures(ts) -> tuple[float, np.ndarray, np.ndarray]:
 
 
 @pytest.mark.slow  # two 400 s runs in process, one through the estimator (about 25 s)
-def test_the_mocap_scenario_meets_its_targets_against_the_ideal_run_in_process():
+def test_the_mocap_scenario_meets_its_targets_against_the_ideal_run_in_process(paper_run):
     """Issue 18's mocap targets, in process: steady RMS within 1.25x the ideal run's (paper's
     gains), force chatter at most 0.1 a tick, max |tau| within 1.5x the ideal run's."""
-    ideal = _figures(simulate(load_scenario(PAPER)))
+    ideal = _figures(paper_run)
     run = simulate(load_scenario(MOCAP))
     mocap = _figures(run)
     assert mocap[0] <= 1.25 * ideal[0], (mocap[0], ideal[0])
