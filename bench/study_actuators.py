@@ -10,6 +10,8 @@ within 1.5x the ideal run's, no allocation failure in the steady window.
     python bench/study_actuators.py                      # the paper's scenario, 400 s
     python bench/study_actuators.py --scenario FILE      # another (its own guidance.actuators
                                                          # replaced by each shipped set)
+    python bench/study_actuators.py --scenario FILE --lose   # each of the scenario's own
+        # actuators lost at LOSS[0] and back at LOSS[1]: the position RMS before, during, after
 """
 
 from __future__ import annotations
@@ -26,14 +28,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from plant_sim.closed_loop import TickRecord, run_scenario, tick_count  # noqa: E402
+from plant_sim.closed_loop import Allocation, TickRecord, run_scenario, tick_count  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import TimeseriesRecorder  # noqa: E402
 from service.config.actuators import load_actuator_set  # noqa: E402
 from service.core.actuators import ActuatorKind  # noqa: E402
+from service.core.allocation import Allocator  # noqa: E402
 from service.record.timeseries import summary  # noqa: E402
 
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
+LOSS = (200.0, 300.0)  # [s] an actuator lost, then back
 SETS = ("cybership2-as-built", "four-azimuth-dp")
 ACTUATORS = ROOT / "deploy" / "actuators"
 
@@ -91,11 +95,61 @@ def run(scenario_path: Path, actuators: str | None) -> Result:
     )  # fmt: skip
 
 
+def run_loss(scenario_path: Path, name: str | None) -> tuple[str, list[float], list[str], int]:
+    """The scenario with actuator ``name`` lost over LOSS (None: none lost): the position RMS
+    [mm] over the 50 s before, the loss, and the rest after; the axes the allocation reported
+    it could not give alone; the ticks short of the request during the loss."""
+    scenario: Scenario = load_scenario(scenario_path)
+    g = scenario.guidance
+    assert g.actuators is not None, "--lose needs a scenario with guidance.actuators"
+    allocation = Allocation(Allocator(g.actuators, g.period))
+    lost_axes: list[str] = []
+    short = [0]
+
+    def recorder(tick: TickRecord) -> None:
+        rec(tick)
+        if name is not None and abs(tick.t - LOSS[0]) < 0.5 * g.period:
+            lost_axes.extend(allocation.allocator.lose(name))  # from the next tick on
+        if name is not None and abs(tick.t - LOSS[1]) < 0.5 * g.period:
+            allocation.allocator.restore(name)
+        a = tick.allocated
+        short[0] += a is not None and LOSS[0] < tick.t <= LOSS[1] and any(a.shortfall)
+
+    rec = TimeseriesRecorder(tick_count(scenario.duration, g.period))
+    run_scenario(scenario, recorder, actuation=allocation)
+    ts = rec.timeseries()
+    err = np.hypot(ts["x"] - ts["x_d"], ts["y"] - ts["y_d"])
+    t = ts["t"]
+    windows = ((LOSS[0] - 50.0, LOSS[0]), LOSS, (LOSS[1], scenario.duration))
+    rms = [1e3 * float(np.sqrt(np.mean(err[(t > a) & (t <= b)] ** 2))) for a, b in windows]
+    return (name or "none lost", rms, lost_axes, short[0])
+
+
+def main_loss(scenario_path: Path, workers: int) -> int:
+    sc = load_scenario(scenario_path)
+    assert sc.guidance.actuators is not None, "--lose needs a scenario with guidance.actuators"
+    names: list[str | None] = [None, *(a.name for a in sc.guidance.actuators.actuators)]
+    with ProcessPoolExecutor(workers) as pool:
+        results = list(pool.map(run_loss, [scenario_path] * len(names), names))
+    print(f"{sc.name}: each actuator lost at {LOSS[0]:g} s, back at {LOSS[1]:g} s; position "
+          f"RMS [mm] over {LOSS[0] - 50:g}-{LOSS[0]:g} s, the loss, {LOSS[1]:g}-"
+          f"{sc.duration:g} s\n")  # fmt: skip
+    print("| lost | before | during | after | axes it cannot give alone | ticks short (loss) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, (before, during, after), axes, short in results:
+        print(f"| {name} | {before:.2f} | {during:.2f} | {after:.2f} | "
+              f"{', '.join(axes) or 'none'} | {short} |")  # fmt: skip
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", type=Path, default=PAPER)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--lose", action="store_true", help="lose each actuator in turn")
     args = parser.parse_args(argv)
+    if args.lose:
+        return main_loss(args.scenario, args.workers)
     names: list[str | None] = [None, *SETS]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run, [args.scenario] * len(names), names))

@@ -209,11 +209,13 @@ def run_scenario(
     x0: StateLike | None = None,
     measure: Measurement | None = None,
     estimation: Estimating | None = None,
+    actuation: Allocation | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``scenario``'s closed loop for ``seconds`` (default its duration) and return the
     state after; ``disturbance`` and ``x0`` replace the scenario's (a batch's arrays). With
-    ``guidance.actuators`` the law's force goes through the allocation (`Allocation`)."""
+    ``guidance.actuators`` the law's force goes through the allocation (`Allocation`; or
+    ``actuation``'s, to reach it during the run)."""
     g = scenario.guidance
     return run_closed_loop(
         g.controller(),
@@ -227,6 +229,8 @@ def run_scenario(
         substeps=scenario.substeps,
         measure=measure,
         estimation=estimation,
-        actuation=None if g.actuators is None else Allocation(Allocator(g.actuators, g.period)),
+        actuation=actuation
+        if actuation is not None or g.actuators is None
+        else Allocation(Allocator(g.actuators, g.period)),
         progress=progress,
     )

@@ -317,3 +317,23 @@ def test_through_the_lockstep_sitl_the_service_allocates_as_the_in_process_run(t
     for col in ("tau_surge", "tau_sway", "tau_yaw"):  # the achieved force, not the law's
         np.testing.assert_allclose(sitl[col], twin[col], atol=1e-5)
     assert np.max(np.abs(twin["tau_sway"])) <= 4 * 3.0  # within the four thrusters' reach
+
+
+def test_a_lost_actuator_gets_nothing_from_the_next_tick_and_what_cannot_be_given_is_said():
+    dp = load_actuator_set(ACTUATOR_FILES / "four-azimuth-dp.yaml")
+    alloc = Allocator(dp, T)
+    before = _settle(alloc, (1.0, 0.5, 0.2))
+    assert before.commands[3].thrust > 0.1  # aft_port works
+    assert alloc.lose("aft_port") == []  # three azimuths still give every axis
+    after = alloc.allocate((1.0, 0.5, 0.2))
+    assert after.commands[3].thrust == 0.0  # at once, the next tick
+    after = _settle(alloc, (1.0, 0.5, 0.2))
+    assert after.shortfall == (0.0, 0.0, 0.0) and after.commands[3].thrust == 0.0
+    alloc.restore("aft_port")
+    assert _settle(alloc, (1.0, 0.5, 0.2)).commands[3].thrust > 0.1
+    built = Allocator(load_actuator_set(ACTUATOR_FILES / "cybership2-as-built.yaml"), T)
+    assert built.lose("port_main") == []
+    # The bow tunnel alone pushes along one line: no axis can be given alone.
+    assert built.lose("stbd_main") == ["surge", "sway", "yaw"]
+    with pytest.raises(KeyError, match="no_such"):
+        built.lose("no_such")

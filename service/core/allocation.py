@@ -105,6 +105,53 @@ class Allocator:
         self.n = n
         self._W = np.diag(self.settings.axis_weight)
         self.last: tuple[ActuatorCommand, ...] = actuators.at_rest()
+        self.lost: set[str] = set()  # actuators allocated nothing (`lose`)
+
+    def lose(self, name: str) -> list[str]:
+        """Allocate without actuator ``name`` from the next tick on (it is lost: zero
+        command); returns the axes the others cannot give alone (none: still fully actuated).
+
+        Raises
+        ------
+        KeyError
+            No actuator of that name.
+        """
+        if name not in {a.name for a in self.actuators.actuators}:
+            raise KeyError(f"actuator {name!r}: not in {self.actuators.name!r}")
+        self.lost.add(name)
+        return self.uncontrollable()
+
+    def restore(self, name: str) -> None:
+        """Allocate to actuator ``name`` again (from rest)."""
+        self.lost.discard(name)
+
+    def uncontrollable(self) -> list[str]:
+        """The axes (surge, sway, yaw) the actuators not lost cannot give alone: those outside
+        the span of their force directions (each azimuth's and rudder's two, each fixed one's
+        one), so that the allocation gives them up."""
+        cols = [
+            c
+            for act, c in zip(self.actuators.actuators, self._directions(), strict=True)
+            if act.name not in self.lost
+        ]
+        B = np.hstack(cols) if cols else np.zeros((3, 1))
+        lost = []
+        for axis, e in zip(("surge", "sway", "yaw"), np.eye(3), strict=True):
+            x, *_ = np.linalg.lstsq(B, e, rcond=None)
+            if np.linalg.norm(B @ x - e) > 1e-6:
+                lost.append(axis)
+        return lost
+
+    def _directions(self) -> list[np.ndarray]:
+        """Each actuator's columns of ``B`` (3 x its components), at rest."""
+        out = []
+        for act in self.actuators.actuators:
+            if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
+                c, s = math.cos(act.angle), math.sin(act.angle)
+                out.append(np.array([[c], [s], [act.x * s - act.y * c]]))
+            else:
+                out.append(np.array([[1.0, 0.0], [0.0, 1.0], [-act.y, act.x]]))
+        return out
 
     def reset(self, commands: Sequence[ActuatorCommand] | None = None) -> None:
         """Start from ``commands`` (default: at rest), as after a restart of the vehicle."""
@@ -128,7 +175,8 @@ class Allocator:
         rows: list[tuple[int, int, tuple[float, float], float]] = []  # (i, j, a, bound): a v <= b
         for act, cols, last in zip(self.actuators.actuators, self._columns, self.last,
                                    strict=True):  # fmt: skip
-            self._reach(act, cols, last, surge_speed, B, lower, upper, rows)
+            if act.name not in self.lost:  # a lost one's components stay at zero
+                self._reach(act, cols, last, surge_speed, B, lower, upper, rows)
         W, R = self._W, self.settings.effort_weight * np.eye(self.n)
         H = 2.0 * (B.T @ W @ B + R)
         f = -2.0 * (B.T @ W @ np.asarray(tau, dtype=float))
@@ -147,7 +195,9 @@ class Allocator:
         last."""
         v = np.clip(v, qp.lower, qp.upper)  # the solver's tolerance (1e-6) must not pass a bound
         commands = tuple(
-            self._command(act, cols, last, np.asarray(v)[list(cols)], surge_speed)
+            ActuatorCommand(0.0, last.angle)
+            if act.name in self.lost
+            else self._command(act, cols, last, np.asarray(v)[list(cols)], surge_speed)
             for act, cols, last in zip(
                 self.actuators.actuators, self._columns, self.last, strict=True
             )
