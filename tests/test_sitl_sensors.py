@@ -105,7 +105,7 @@ def test_a_gap_beyond_the_limit_fails_safe_in_one_line_and_tracking_resumes(tmp_
 def test_realtime_mocap_through_the_service_tracks_within_the_core_bounds(tmp_path):
     """On the wall clock: readings 5 ms late plus the link, put in at the time they were taken
     (TIMESYNC); the steady bound of the exact state's real-time test holds."""
-    run = 15.0  # [s] from the reference at rest: steady from 7.5 s (10 s left 24 mm at 5-10 s in CI)
+    run = 15.0  # [s] from rest on the reference: steady from 7.5 s (10 s: 24 mm at 5-10 s in CI)
     scenario = near_reference(tmp_path, run, "rt.yaml", MOCAP, at_rest=True)
     _sitl(scenario, tmp_path / "rt", "--realtime", timeout=run + 90)
     ts = Timeseries.read_csv(tmp_path / "rt" / "timeseries.csv")
