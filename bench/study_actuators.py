@@ -28,10 +28,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from plant_sim.closed_loop import Allocation, TickRecord, run_scenario, tick_count  # noqa: E402
+from plant_sim.closed_loop import TickRecord, run_scenario, tick_count  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import TimeseriesRecorder  # noqa: E402
 from service.config.actuators import load_actuator_set  # noqa: E402
+from service.core.actuation import AllocatedActuation  # noqa: E402
 from service.core.actuators import ActuatorKind  # noqa: E402
 from service.core.allocation import Allocator  # noqa: E402
 from service.record.timeseries import summary  # noqa: E402
@@ -102,7 +103,7 @@ def run_loss(scenario_path: Path, name: str | None) -> tuple[str, list[float], l
     scenario: Scenario = load_scenario(scenario_path)
     g = scenario.guidance
     assert g.actuators is not None, "--lose needs a scenario with guidance.actuators"
-    allocation = Allocation(Allocator(g.actuators, g.period))
+    allocation = AllocatedActuation(Allocator(g.actuators, g.period))
     lost_axes: list[str] = []
     short = [0]
 

@@ -20,6 +20,7 @@ from plant_sim.integrator import integrate, rk4_step
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import QUANTITIES, SensorSuite
 from protocol.types import StateLike, Vec3
+from service.core.actuation import AllocatedActuation
 from service.core.allocation import Allocated, Allocator
 from service.core.controller import GuidanceController, StepOutput
 from service.core.estimator import Observation, StateEstimator
@@ -81,7 +82,7 @@ def run_closed_loop(
     substeps: int = 1,
     measure: Measurement | None = None,
     estimation: Estimating | None = None,
-    actuation: Allocation | None = None,
+    actuation: AllocatedActuation | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``ticks`` control ticks (``t = 0 .. (ticks - 1) T``) and return the state after.
@@ -109,7 +110,7 @@ def run_closed_loop(
         else:
             y = measure(x) if measure else x
         ref = reference(t)
-        apply = None if actuation is None else actuation.applying(y)
+        apply = None if actuation is None else _applying(actuation, float(y[3]))
         out = controller.step(beta, y[0:3], y[3:6], ref, apply)
         recorder(TickRecord(
             k=k, t=t, x=x, ref=ref, out=out, b=disturbance(t),
@@ -171,28 +172,13 @@ class Estimation:
         self.estimator.advance(out.tau, out.b_hat)
 
 
-class Allocation:
-    """The service's allocation in the loop: the law's force to the actuators' commands, and
-    the force those make as the one applied to the hull and fed to the observer (eq. 8).
-
-    The actuators follow their commands within the tick (the allocation keeps each command
-    within its rates from the last), so the simulated hull gets the force the commands make at
-    the vessel's speed; spin-up within a tick is not modelled.
-    """
-
-    def __init__(self, allocator: Allocator) -> None:
-        self.allocator = allocator
-        self.last: Allocated | None = None  # this tick's
-
-    def applying(self, seen: StateLike) -> Callable[[Vec3], Vec3]:
-        """What the vehicle makes of a force, at the surge speed in ``seen`` (the state the
-        tick uses)."""
-
-        def apply(tau: Vec3) -> Vec3:
-            self.last = self.allocator.allocate(tau, float(seen[3]))
-            return self.last.achieved
-
-        return apply
+def _applying(actuation: AllocatedActuation, surge_speed: float) -> Callable[[Vec3], Vec3]:
+    """What the vehicle makes of a force at ``surge_speed`` [m/s] (the state the tick uses),
+    through the service's own allocation: the force the commands make, applied to the hull
+    and fed to the observer (eq. 8). The allocation keeps each command within its rates from
+    the last, so the simulated hull gets that force from the tick; spin-up within a tick is not
+    modelled."""
+    return lambda tau: actuation.apply(tau, surge_speed).force
 
 
 def tick_count(duration: float, period: float) -> int:
@@ -209,13 +195,13 @@ def run_scenario(
     x0: StateLike | None = None,
     measure: Measurement | None = None,
     estimation: Estimating | None = None,
-    actuation: Allocation | None = None,
+    actuation: AllocatedActuation | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``scenario``'s closed loop for ``seconds`` (default its duration) and return the
     state after; ``disturbance`` and ``x0`` replace the scenario's (a batch's arrays). With
-    ``guidance.actuators`` the law's force goes through the allocation (`Allocation`; or
-    ``actuation``'s, to reach it during the run)."""
+    ``guidance.actuators`` the law's force goes through the service's allocation
+    (`AllocatedActuation`; or ``actuation``'s, to reach it during the run)."""
     g = scenario.guidance
     return run_closed_loop(
         g.controller(),
@@ -231,6 +217,6 @@ def run_scenario(
         estimation=estimation,
         actuation=actuation
         if actuation is not None or g.actuators is None
-        else Allocation(Allocator(g.actuators, g.period)),
+        else AllocatedActuation(Allocator(g.actuators, g.period)),
         progress=progress,
     )

@@ -37,7 +37,7 @@ from plant_sim.closed_loop import plant_rhs
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
-from plant_sim.sensors import Measurement, SensorSuite
+from plant_sim.sensors import QUANTITIES, Measurement, SensorSuite
 from protocol.types import ForceSetpoint, GuidanceContext, Vec3, VesselState
 from service.record.timeseries import COLUMNS, ESTIMATION_COLUMNS, NAN3, row
 
@@ -82,8 +82,6 @@ def record_columns(scenario: Scenario) -> tuple[str, ...]:
     the guidance's setpoint was computed from, from its context)."""
     return COLUMNS + (ESTIMATION_COLUMNS if scenario.guidance.estimator else ())
 
-
-_POSE_INDEX = {"x": 0, "y": 1, "psi": 2}  # a measurement's quantities in ESTIMATION_COLUMNS' pose
 
 TRANSITIONS: dict[tuple[VehiclePhase, VehicleTrigger], VehicleTransition] = {
     (t.source, t.trigger): t
@@ -248,8 +246,9 @@ class SimulatedVessel:
             arrived = self.sensors.step(t, self.x)
             for m in arrived:
                 for name, value in zip(m.measures, m.values, strict=True):
-                    if name in _POSE_INDEX:
-                        self._pose_measured[_POSE_INDEX[name]] = value
+                    i = QUANTITIES.index(name)  # x, y, psi first, as in the record's pose
+                    if i < len(self._pose_measured):
+                        self._pose_measured[i] = value
             self._delivered += arrived
 
     def take_readings(self) -> list[Measurement]:
