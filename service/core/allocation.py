@@ -40,7 +40,7 @@ import numpy as np
 from protocol.types import Vec3
 from service.core.actuators import Actuator, ActuatorCommand, ActuatorKind, ActuatorSet, wrap_pi
 
-__all__ = ["Allocated", "AllocationSettings", "Allocator", "QuadraticProgram"]
+__all__ = ["Allocated", "AllocationSettings", "Allocator", "QuadraticProgram", "Reach"]
 
 _POLYGON = 8  # [-] sides of the polygon inside an azimuth's thrust circle
 _TINY_THRUST = 1e-6  # [N] below it an azimuth keeps its angle, a rudder its lift is none
@@ -75,6 +75,16 @@ class QuadraticProgram(NamedTuple):
     blower: np.ndarray
     lower: np.ndarray  # the bounds on v (also the first entries of blower, bupper)
     upper: np.ndarray
+    reach: tuple[Reach | None, ...]  # each actuator's this tick (None: lost)
+
+
+class Reach(NamedTuple):
+    """What one actuator can reach this tick from its last command (`Allocator.problem`)."""
+
+    thrust_lo: float  # [N]
+    thrust_hi: float  # [N]
+    angle_lo: float = 0.0  # [rad] a rudder's delta, an azimuth's direction
+    angle_hi: float = 0.0  # [rad]
 
 
 class Allocator:
@@ -173,10 +183,14 @@ class Allocator:
         B = np.zeros((3, self.n))
         lower, upper = np.zeros(self.n), np.zeros(self.n)
         rows: list[tuple[int, int, tuple[float, float], float]] = []  # (i, j, a, bound): a v <= b
-        for act, cols, last in zip(self.actuators.actuators, self._columns, self.last,
-                                   strict=True):  # fmt: skip
-            if act.name not in self.lost:  # a lost one's components stay at zero
-                self._reach(act, cols, last, surge_speed, B, lower, upper, rows)
+        reach = tuple(
+            None  # a lost one's components stay at zero
+            if act.name in self.lost
+            else self._reach(act, cols, last, surge_speed, B, lower, upper, rows)
+            for act, cols, last in zip(
+                self.actuators.actuators, self._columns, self.last, strict=True
+            )
+        )
         W, R = self._W, self.settings.effort_weight * np.eye(self.n)
         H = 2.0 * (B.T @ W @ B + R)
         f = -2.0 * (B.T @ W @ np.asarray(tau, dtype=float))
@@ -186,7 +200,7 @@ class Allocator:
             A[k, i], A[k, j], b_up[k] = ai, aj, bound
         bupper = np.concatenate([upper, b_up])
         blower = np.concatenate([lower, np.full(len(rows), -1e30)])
-        return QuadraticProgram(H, f, A, bupper, blower, lower, upper)
+        return QuadraticProgram(H, f, A, bupper, blower, lower, upper, reach)
 
     def finish(
         self, tau: Vec3, surge_speed: float, qp: QuadraticProgram, v: np.ndarray, info: Any
@@ -196,10 +210,10 @@ class Allocator:
         v = np.clip(v, qp.lower, qp.upper)  # the solver's tolerance (1e-6) must not pass a bound
         commands = tuple(
             ActuatorCommand(0.0, last.angle)
-            if act.name in self.lost
-            else self._command(act, cols, last, np.asarray(v)[list(cols)], surge_speed)
-            for act, cols, last in zip(
-                self.actuators.actuators, self._columns, self.last, strict=True
+            if reach is None
+            else self._command(act, last, reach, v[list(cols)], surge_speed)
+            for act, cols, last, reach in zip(
+                self.actuators.actuators, self._columns, self.last, qp.reach, strict=True
             )
         )
         achieved = self.actuators.force(commands, surge_speed)
@@ -244,7 +258,8 @@ class Allocator:
         lower: np.ndarray,
         upper: np.ndarray,
         rows: list[tuple[int, int, tuple[float, float], float]],
-    ) -> None:
+    ) -> Reach:
+        """Fill ``act``'s columns of ``B``, its bounds and its constraint rows; its reach."""
         t_lo, t_hi = self._thrust_range(act, last.thrust)
         x, y = act.x, act.y
         if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
@@ -253,7 +268,7 @@ class Allocator:
             gain = act.effectiveness(surge_speed)  # v is the effective thrust
             B[:, i] = (c, s, x * s - y * c)
             lower[i], upper[i] = gain * t_lo, gain * t_hi
-            return
+            return Reach(t_lo, t_hi)
         i, j = cols
         B[:, i] = (1.0, 0.0, -y)  # F_x
         B[:, j] = (0.0, 1.0, x)  # F_y
@@ -263,7 +278,7 @@ class Allocator:
             lower[i], upper[i] = t_lo, t_hi
             k = act.lift_slope * t0
             lower[j], upper[j] = k * d_lo, k * d_hi
-            return
+            return Reach(t_lo, t_hi, d_lo, d_hi)
         # Azimuth: no astern (it turns instead); the cone of directions and the polygon, and
         # its spin-down: along its present direction at least what the rate leaves of the last
         # thrust (a half-plane, which keeps |F| above it too).
@@ -280,21 +295,24 @@ class Allocator:
         for k in range(_POLYGON):
             phi = 2.0 * math.pi * (k + 0.5) / _POLYGON
             rows.append((i, j, (math.cos(phi), math.sin(phi)), inside))
+        return Reach(t_lo, t_hi, a_lo, a_hi)
 
     def _command(
         self,
         act: Actuator,
-        cols: tuple[int, ...],
         last: ActuatorCommand,
+        reach: Reach,
         v: np.ndarray,
         surge_speed: float,
     ) -> ActuatorCommand:
+        """The command from the solution's components ``v`` of ``act``, within its ``reach``
+        (the solver's tolerance must not take it past a rate)."""
         if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
             gain = act.effectiveness(surge_speed)  # v is the effective thrust (see _reach)
             return ActuatorCommand(float(v[0]) / gain, 0.0)
         fx, fy = float(v[0]), float(v[1])
         if act.kind is ActuatorKind.PROPELLER_RUDDER:
-            d_lo, d_hi = self._angle_range(act, last.angle)
+            d_lo, d_hi = reach.angle_lo, reach.angle_hi
             if fx > _TINY_THRUST:
                 delta = min(max(fy / (act.lift_slope * fx), d_lo), d_hi)
             else:
@@ -303,8 +321,7 @@ class Allocator:
         thrust = math.hypot(fx, fy)
         if thrust < _TINY_THRUST:
             return ActuatorCommand(0.0, last.angle)
-        a_lo, a_hi = self._angle_range(act, last.angle)
+        a_lo, a_hi = reach.angle_lo, reach.angle_hi
         angle = last.angle + min(max(wrap_pi(math.atan2(fy, fx) - last.angle), a_lo - last.angle),
                                  a_hi - last.angle)  # fmt: skip
-        t_lo, t_hi = self._thrust_range(act, last.thrust)  # (the solver's tolerance again)
-        return ActuatorCommand(min(max(thrust, t_lo, 0.0), t_hi), angle)
+        return ActuatorCommand(min(max(thrust, reach.thrust_lo, 0.0), reach.thrust_hi), angle)
