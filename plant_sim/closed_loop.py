@@ -12,9 +12,10 @@ with the same controller code.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, Protocol
 
+from plant_sim.actuators import ActuatorFault, ActuatorPlant
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import integrate, rk4_step
 from plant_sim.scenario import Scenario
@@ -83,6 +84,7 @@ def run_closed_loop(
     measure: Measurement | None = None,
     estimation: Estimating | None = None,
     actuation: AllocatedActuation | None = None,
+    actuator_faults: Sequence[ActuatorFault] = (),
     progress: Callable[[int], None] | None = None,
 ) -> StateLike:
     """Run ``ticks`` control ticks (``t = 0 .. (ticks - 1) T``) and return the state after.
@@ -94,10 +96,16 @@ def run_closed_loop(
     estimation : Estimation, optional
         Sensors sampled at every physics step and the estimator the controller sees through
         (instead of ``measure``).
+    actuation : AllocatedActuation, optional
+        The service's allocation: the hull gets what the actuators make following its
+        commands (`plant_sim.actuators`), less those ``actuator_faults`` fail.
     progress : callable, optional
         Called with the tick index every 1000 ticks.
     """
     period = controller.period
+    plant = (
+        None if actuation is None else ActuatorPlant(actuation.allocator.actuators, actuator_faults)
+    )
     h = period / substeps
     x = tuple(x0)
     y = measure(x) if measure else x
@@ -120,14 +128,20 @@ def run_closed_loop(
         ))  # fmt: skip
         beta = out.beta
         f = plant_rhs(truth, disturbance, out.tau)
-        if estimation is None:
+        if estimation is None and plant is None:
             x = integrate(f, t, x, period, substeps)
         else:
-            estimation.advance(out)
+            if estimation is not None:
+                estimation.advance(out)
+            if plant is not None and actuation is not None and actuation.last is not None:
+                plant.command(actuation.last.commands)
             for s in range(substeps):  # the sensors see every physics step
-                if s > 0:
-                    estimation.sample(t + s * h, x)
-                x = rk4_step(f, t + s * h, x, h)
+                ts = t + s * h
+                if s > 0 and estimation is not None:
+                    estimation.sample(ts, x)
+                if plant is not None:  # the force the actuators make as they follow
+                    f = plant_rhs(truth, disturbance, plant.step(ts, h, float(x[3])))
+                x = rk4_step(f, ts, x, h)
         if progress is not None and k % 1000 == 0:
             progress(k)
     return x
@@ -173,11 +187,9 @@ class Estimation:
 
 
 def _applying(actuation: AllocatedActuation, surge_speed: float) -> Callable[[Vec3], Vec3]:
-    """What the vehicle makes of a force at ``surge_speed`` [m/s] (the state the tick uses),
-    through the service's own allocation: the force the commands make, applied to the hull
-    and fed to the observer (eq. 8). The allocation keeps each command within its rates from
-    the last, so the simulated hull gets that force from the tick; spin-up within a tick is not
-    modelled."""
+    """What the service's allocation makes of a force at ``surge_speed`` [m/s] (the state the
+    tick uses): the force its commands make, fed to the observer (eq. 8); the hull gets what
+    the actuators make as they follow those commands."""
     return lambda tau: actuation.apply(tau, surge_speed).force
 
 
@@ -218,5 +230,6 @@ def run_scenario(
         actuation=actuation
         if actuation is not None or g.actuators is None
         else AllocatedActuation(Allocator(g.actuators, g.period)),
+        actuator_faults=scenario.actuator_faults,
         progress=progress,
     )

@@ -40,6 +40,7 @@ class SitlVehicleLink:
         self.signature_rejections: Callable[[], int] = lambda: 0
         self._decoders: dict[str, Callable[[Any], vs.Event | None]] = {
             "GUIDANCE_FORCE_SETPOINT": self._setpoint,
+            "GUIDANCE_ACTUATOR_SETPOINT": self._setpoint,
             "HEARTBEAT": lambda msg: vs.PeerHeartbeat(msg.get_srcSystem()),
             "COMMAND_LONG": self._command,
             "TIMESYNC": lambda msg: vs.TimesyncRequest(msg.ts1) if msg.tc1 == 0 else None,
@@ -78,13 +79,13 @@ class SitlVehicleLink:
                 f"{self.sysid}",
                 setpoint=True,
             )
+        own = {"own_system": self.sysid, "own_component": AUTOPILOT_COMPONENT}
         try:
-            sp = mapping.decode_force_setpoint(
-                msg, own_system=self.sysid, own_component=AUTOPILOT_COMPONENT
-            )
+            if msg.get_type() == "GUIDANCE_ACTUATOR_SETPOINT":
+                return vs.ActuatorsReceived(mapping.decode_actuator_setpoint(msg, **own))
+            return vs.SetpointReceived(mapping.decode_force_setpoint(msg, **own))
         except MessageRejected as exc:
             return vs.Rejected(f"setpoint rejected: {exc.field}", str(exc), setpoint=True)
-        return vs.SetpointReceived(sp)
 
     def _command(self, msg: Any) -> vs.Event | None:
         if msg.target_system != self.sysid or msg.target_component not in (0, AUTOPILOT_COMPONENT):

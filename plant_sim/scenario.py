@@ -15,6 +15,7 @@ Schema (paths relative to the scenario file)::
       gcs_rate: 4.0                         # [Hz] ATTITUDE, positions, SYS_STATUS for a GCS
       setpoint_timeout: 0.5                 # [s] older setpoints give zero force
       origin: [63.4389, 10.3990]            # [deg] lat, lon of the local frame's origin
+      actuator_faults: [{actuator: bow, start: 200, end: 300}]  # no thrust then (no end: for good)
 
 :attr:`Scenario.delay_limits` and :meth:`Scenario.delay_report` give the delay margin: the
 state age at action (link delay both ways plus the wait for the tick) at which the linearised
@@ -31,6 +32,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from plant_sim.actuators import ActuatorFault, faults_from_list
 from plant_sim.disturbance import Disturbance, disturbance_from_list
 from plant_sim.sensors import QUANTITIES, SensorConfig, sensors_from_mapping
 from service.config import fields as val
@@ -68,6 +70,7 @@ class Scenario:
     origin: tuple[float, float] = (63.4389, 10.3990)  # [deg] latitude, longitude
     # What the vessel's instruments give (plant_sim.sensors); None: the exact state each step
     sensors: SensorConfig | None = None
+    actuator_faults: tuple[ActuatorFault, ...] = ()  # the plant's (the guidance is not told)
 
     @cached_property
     def delay_limits(self) -> DelayLimits:
@@ -144,6 +147,7 @@ _SIMULATION_OPTIONAL = (
     "gcs_rate",
     "setpoint_timeout",
     "origin",
+    "actuator_faults",
 )
 """Keys of ``simulation`` that have defaults (``duration`` and ``initial_state`` do not)."""
 
@@ -184,6 +188,9 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
     disturbance_from_list(spec, "simulation.disturbance", guidance.period)
     name = val.text(doc.get("name", path.stem), "name")
     sensors = _sensors(doc, guidance, substeps)
+    faults = faults_from_list(
+        sim.get("actuator_faults"), "simulation.actuator_faults", guidance.actuators
+    )
     return Scenario(
         name=name,
         path=path,
@@ -202,6 +209,7 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
         setpoint_timeout=timeout,
         origin=origin,
         sensors=sensors,
+        actuator_faults=faults,
     )
 
 

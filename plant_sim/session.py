@@ -29,7 +29,7 @@ from plant_sim.scenario import Scenario
 from plant_sim.vehicle import SimulatedVessel
 from protocol.constants import NS_PER_S, EstimatorType, MavCmd, MavResult, MsgId, Severity
 from protocol.mapping import usec_from_seconds
-from protocol.types import ForceSetpoint, SensorReading, VesselState
+from protocol.types import ActuatorSetpoint, ForceSetpoint, SensorReading, VesselState
 from service.reporting import Reports, milestone
 from service.upkeep import HEARTBEAT_PERIOD
 
@@ -52,6 +52,14 @@ class SetpointReceived:
     """A decoded GUIDANCE_FORCE_SETPOINT addressed to this vehicle by its own system."""
 
     setpoint: ForceSetpoint
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorsReceived:
+    """A decoded GUIDANCE_ACTUATOR_SETPOINT addressed to this vehicle by its own system: the
+    commands of the force setpoint of the same seq, which follows."""
+
+    setpoint: ActuatorSetpoint
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,7 +99,14 @@ class Rejected:
     announce: str = ""
 
 
-Event = SetpointReceived | CommandReceived | TimesyncRequest | PeerHeartbeat | Rejected
+Event = (
+    SetpointReceived
+    | ActuatorsReceived
+    | CommandReceived
+    | TimesyncRequest
+    | PeerHeartbeat
+    | Rejected
+)
 
 # Outputs -----------------------------------------------------------------------------------
 
@@ -200,6 +215,7 @@ class VehicleSession:
         self.loop_wall = 0.0  # [s] wall from the first setpoint to the latest
         self._handlers: dict[type, Callable[[Any, float, float], None]] = {
             SetpointReceived: self._on_setpoint,
+            ActuatorsReceived: lambda event, t, now: self.vessel.on_actuators(event.setpoint),
             PeerHeartbeat: self._on_peer,
             CommandReceived: self._command,
             TimesyncRequest: self._on_timesync,

@@ -12,6 +12,11 @@ autopilot would:
   from its first setpoint (one sender's ``seq`` and state time grow together, so this lets no
   duplicated or reordered setpoint through);
 * a failsafe setpoint gives zero force;
+* with actuators (``guidance.actuators``) it takes the allocation's commands
+  (GUIDANCE_ACTUATOR_SETPOINT, paired with the force setpoint of the same ``seq``) and the hull
+  gets what its actuators make following them (`plant_sim.actuators`: spin-up, turn rates,
+  thrust maps, ``simulation.actuator_faults``); whatever gives zero force above spins them
+  down; a setpoint whose commands did not arrive holds the last ones (counted);
 * until the first setpoint that can act (armed, not failsafe) the vessel holds the scenario's
   initial state (the run begins when the guidance takes it over, as a vessel on its mooring
   would), while the clock runs.
@@ -33,12 +38,14 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from plant_sim.actuators import ActuatorPlant
 from plant_sim.closed_loop import plant_rhs
 from plant_sim.disturbance import Disturbance
 from plant_sim.integrator import rk4_step
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import QUANTITIES, Measurement, SensorSuite
-from protocol.types import ForceSetpoint, GuidanceContext, Vec3, VesselState
+from protocol.types import ActuatorSetpoint, ForceSetpoint, GuidanceContext, Vec3, VesselState
+from service.core.actuators import ActuatorCommand, thrust_for_speed
 from service.record.timeseries import COLUMNS, ESTIMATION_COLUMNS, NAN3, row
 
 ZERO: Vec3 = (0.0, 0.0, 0.0)
@@ -104,6 +111,7 @@ class VehicleCounters:
     setpoints_accepted: int = 0
     setpoints_stale_seq: int = 0  # seq not newer than the last accepted
     setpoints_rejected: int = 0  # failed decoding/validation or addressed elsewhere
+    actuators_missing: int = 0  # a setpoint whose actuator commands did not arrive: held
     timeouts: int = 0  # setpoint-timeout events (zero force applied)
     arm_changes: int = 0
     messages_rejected: int = 0
@@ -157,6 +165,10 @@ class SimulatedVessel:
         self._delivered: list[Measurement] = []  # sensor readings arrived, not yet taken
         self.columns = record_columns(scenario)
         self._pose_measured = list(NAN3)  # x, y, psi since the last row
+        acts = scenario.guidance.actuators
+        self.actuators = None if acts is None else ActuatorPlant(acts, scenario.actuator_faults)
+        self._commands: tuple[ActuatorCommand, ...] = () if acts is None else acts.at_rest()
+        self._arrived: tuple[int, tuple[ActuatorCommand, ...]] | None = None  # (seq, commands)
 
     # Commands ---------------------------------------------------------------------------
 
@@ -193,6 +205,12 @@ class SimulatedVessel:
         self._last_state_time = sp.state_time_s
         self._tau_cmd = (sp.surge, sp.sway, sp.yaw)
         self._failsafe_cmd = sp.failsafe
+        if self.actuators is not None and not sp.failsafe:
+            arrived = self._arrived
+            if arrived is not None and arrived[0] == sp.seq:
+                self._commands = arrived[1]
+            else:  # lost on the link, or a guidance that does not allocate: hold the last
+                self.counters.actuators_missing += 1
         self._sp_time = now
         # The run begins with the first setpoint that can act (armed, not failsafe): not at
         # arming, whose HEARTBEAT the guidance may miss on a lossy link.
@@ -203,15 +221,43 @@ class SimulatedVessel:
         self.counters.setpoints_accepted += 1
         return True
 
+    def on_actuators(self, sp: ActuatorSetpoint) -> None:
+        """Keep the allocation's commands for the force setpoint of their ``seq`` (the
+        speeds through each actuator's thrust map); a vehicle without actuators counts them
+        rejected."""
+        acts = self.actuators
+        if acts is None or len(sp.speeds) != len(acts.actuators.actuators):
+            self.counters.setpoints_rejected += 1
+            return
+        self._arrived = (sp.seq, tuple(
+            ActuatorCommand(thrust_for_speed(a, n), angle)
+            for a, n, angle in zip(acts.actuators.actuators, sp.speeds, sp.angles, strict=True)
+        ))  # fmt: skip
+
     # Physics ----------------------------------------------------------------------------
 
-    def applied_force(self, now: float) -> Vec3:
-        """The force the actuators produce at simulated time ``now``."""
+    def _acting(self, now: float) -> bool:
+        """Whether the held setpoint acts at simulated time ``now`` (else zero force)."""
         if self.phase is not VehiclePhase.ARMED or self._failsafe_cmd:
-            return ZERO
-        if now - self._sp_time > self.timeout:
-            return ZERO
-        return self._tau_cmd
+            return False
+        return now - self._sp_time <= self.timeout
+
+    def applied_force(self, now: float) -> Vec3:
+        """The force the held setpoint asks at simulated time ``now`` (with actuators: what
+        the guidance says its commands make)."""
+        return self._tau_cmd if self._acting(now) else ZERO
+
+    def _hull_force(self, t: float, h: float) -> Vec3:
+        """The force on the hull over ``[t, t + h]``: the setpoint's, or what the actuators
+        make following their commands (spun down when nothing acts)."""
+        acts = self.actuators
+        if acts is None:
+            return self.applied_force(t)
+        if self._acting(t):
+            acts.command(self._commands)
+        else:
+            acts.stop()
+        return acts.step(t, h, self.x[3])
 
     def state(self) -> VesselState:
         """The true state now (psi continuous)."""
@@ -233,7 +279,7 @@ class SimulatedVessel:
                 end = expiry
             self._sense(t)
             if self._released:
-                tau = self.applied_force(t)
+                tau = self._hull_force(t, end - t)
                 rhs = plant_rhs(self.scenario.truth, self.disturbance, tau)
                 self.x = rk4_step(rhs, t, self.x, end - t)
             self.t = end

@@ -44,6 +44,9 @@ Messages
 `ForceSetpoint` <-> GUIDANCE_FORCE_SETPOINT (id 52100, this dialect)
     Times in us; ``flags`` bit ``GUIDANCE_SETPOINT_FLAGS_FAILSAFE`` = failsafe.
     When that bit is set the force fields are ignored and decode as 0.
+`ActuatorSetpoint` <-> GUIDANCE_ACTUATOR_SETPOINT (id 52102, this dialect)
+    The allocation's commands, sent before the force setpoint of the same ``seq`` (flag
+    ``GUIDANCE_SETPOINT_FLAGS_ACTUATORS``): speeds in [-1, 1], angles [rad]; NaN past ``count``.
 `GuidanceStatus` <-> GUIDANCE_STATUS (id 52101, this dialect)
     One field per message field; NaN floats mean "not available".
 
@@ -82,6 +85,7 @@ from typing import Any
 from protocol.constants import MS_PER_S, US_PER_S
 from protocol.mavlink import dialect
 from protocol.types import (
+    ACTUATOR_SLOTS,
     ANGLE_WRAP_TOLERANCE,
     CONTEXT_BOUNDS,
     ESTIMATE_BOUNDS,
@@ -92,6 +96,7 @@ from protocol.types import (
     SPEED,
     TIME_LIMIT,
     YAW_RATE,
+    ActuatorSetpoint,
     ForceSetpoint,
     GeodeticOrigin,
     GuidanceContext,
@@ -466,6 +471,7 @@ def decode_reading(msg: Any) -> SensorReading:
 # The flag bits as plain ints: IntFlag arithmetic costs microseconds a tick.
 _FAILSAFE_BIT = int(GuidanceSetpointFlags.FAILSAFE)
 _CONTEXT_BIT = int(GuidanceSetpointFlags.CONTEXT)
+_ACTUATORS_BIT = int(GuidanceSetpointFlags.ACTUATORS)
 
 
 def encode_force_setpoint(
@@ -493,7 +499,9 @@ def encode_force_setpoint(
     _check_int_range("GUIDANCE_FORCE_SETPOINT.target_component", target_component, 0, 255)
     ctx = setpoint.context
     forces = (setpoint.surge, setpoint.sway, setpoint.yaw)
-    flags = _FAILSAFE_BIT if setpoint.failsafe else 0
+    flags = (_FAILSAFE_BIT if setpoint.failsafe else 0) | (
+        _ACTUATORS_BIT if setpoint.actuators else 0
+    )
     if ctx is None:
         (surge, sway, yaw), context = _on_the_wire(forces), _NO_CONTEXT
     else:
@@ -557,8 +565,10 @@ def decode_force_setpoint(
     seq = check_uint32(f"{name}.seq", msg.seq)
     flags = GuidanceSetpointFlags(check_flags(f"{name}.flags", msg.flags, GuidanceSetpointFlags))
     context = _decode_context(msg) if GuidanceSetpointFlags.CONTEXT in flags else None
+    actuators = GuidanceSetpointFlags.ACTUATORS in flags
     if GuidanceSetpointFlags.FAILSAFE in flags:
-        return replace(ForceSetpoint.zero_failsafe(time_s, state_time_s, seq), context=context)
+        failsafe = ForceSetpoint.zero_failsafe(time_s, state_time_s, seq)
+        return replace(failsafe, context=context, actuators=actuators)
     return ForceSetpoint(
         time_s=time_s,
         state_time_s=state_time_s,
@@ -568,7 +578,62 @@ def decode_force_setpoint(
         yaw=check_magnitude(f"{name}.yaw", msg.yaw, *MOMENT),
         failsafe=False,
         context=context,
+        actuators=actuators,
     )
+
+
+def encode_actuator_setpoint(
+    mav: Any, setpoint: ActuatorSetpoint, *, target_system: int, target_component: int
+) -> Any:
+    """Return the GUIDANCE_ACTUATOR_SETPOINT message of *setpoint* (validated first; the
+    arguments as `encode_force_setpoint`'s)."""
+    setpoint.validate()
+    _check_int_range("GUIDANCE_ACTUATOR_SETPOINT.target_system", target_system, 1, 255)
+    _check_int_range("GUIDANCE_ACTUATOR_SETPOINT.target_component", target_component, 0, 255)
+    n = len(setpoint.speeds)
+    pad = (math.nan,) * (ACTUATOR_SLOTS - n)
+    speeds = [min(max(float32(v), -1.0), 1.0) for v in setpoint.speeds]  # float32 inside
+    return mav.guidance_actuator_setpoint_encode(
+        usec_from_seconds(setpoint.time_s),
+        target_system,
+        target_component,
+        setpoint.seq,
+        n,
+        [*speeds, *pad],
+        [*(float32(a) for a in setpoint.angles), *pad],
+    )
+
+
+def decode_actuator_setpoint(
+    msg: Any, *, own_system: int | None = None, own_component: int | None = None
+) -> ActuatorSetpoint:
+    """Return the `ActuatorSetpoint` of a GUIDANCE_ACTUATOR_SETPOINT message, or raise
+    `MessageRejected` naming the field (the target checks as `decode_force_setpoint`'s)."""
+    name = "GUIDANCE_ACTUATOR_SETPOINT"
+    _check_type(msg, name)
+    if own_system is not None and msg.target_system != own_system:
+        raise MessageRejected(
+            f"{name}.target_system", f"expected {own_system}, got {msg.target_system}"
+        )
+    if own_component is not None and msg.target_component not in (0, own_component):
+        raise MessageRejected(
+            f"{name}.target_component",
+            f"expected 0 or {own_component}, got {msg.target_component}",
+        )
+    n = _check_int_range(f"{name}.count", msg.count, 1, ACTUATOR_SLOTS)
+    setpoint = ActuatorSetpoint(
+        time_s=_time_from_usec(f"{name}.time_usec", msg.time_usec),
+        seq=check_uint32(f"{name}.seq", msg.seq),
+        speeds=tuple(msg.speed[:n]),
+        angles=tuple(msg.angle[:n]),
+    )
+    try:
+        setpoint.validate()
+    except MessageRejected as exc:
+        field = exc.field.replace("ActuatorSetpoint.speeds", f"{name}.speed")
+        raise MessageRejected(field.replace("ActuatorSetpoint.angles", f"{name}.angle"),
+                              exc.problem) from None  # fmt: skip
+    return setpoint
 
 
 # GuidanceContext's fields, the message's names too

@@ -181,6 +181,9 @@ class GuidanceSetpointFlags(IntFlag):
     """The receiver applies zero force and moment, whatever the force fields hold."""
     CONTEXT = 2
     """The extension fields hold the tick's `GuidanceContext`."""
+    ACTUATORS = 4
+    """The force is what the `ActuatorSetpoint` of the same seq makes (the guidance
+    allocates); a vehicle that takes actuator commands applies those."""
 
 
 class GuidanceStatusFlags(IntFlag):
@@ -399,6 +402,7 @@ class ForceSetpoint:
     yaw: float
     failsafe: bool
     context: GuidanceContext | None = None
+    actuators: bool = False  # the force is what the ActuatorSetpoint of this seq makes
 
     @classmethod
     def zero_failsafe(cls, time_s: float, state_time_s: float, seq: int) -> ForceSetpoint:
@@ -428,6 +432,51 @@ class ForceSetpoint:
                         f"ForceSetpoint.{name}",
                         f"expected 0 when failsafe is set, got {getattr(self, name)!r}",
                     )
+
+
+ACTUATOR_SLOTS = 8  # [-] actuators a GUIDANCE_ACTUATOR_SETPOINT commands at most
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorSetpoint:
+    """Per-actuator commands of the guidance's allocation, paired with the `ForceSetpoint` of
+    the same ``seq`` (which says what they make and carries the lockstep rules).
+
+    Parameters
+    ----------
+    time_s : float
+        Time the commands were computed, on the sender's clock [s].
+    seq : int
+        The ``seq`` of the force setpoint they belong to.
+    speeds : tuple of float
+        Normalised propeller speed of each actuator, in [-1, 1] (negative astern).
+    angles : tuple of float
+        Each actuator's angle [rad]: a rudder's deflection, an azimuth's direction, 0 for
+        fixed ones.
+    """
+
+    time_s: float
+    seq: int
+    speeds: tuple[float, ...]
+    angles: tuple[float, ...]
+
+    def validate(self) -> None:
+        """Raise `MessageRejected` naming the first field that is out of range."""
+        check_time("ActuatorSetpoint.time_s", self.time_s)
+        check_uint32("ActuatorSetpoint.seq", self.seq)
+        n = len(self.speeds)
+        if not 1 <= n <= ACTUATOR_SLOTS or len(self.angles) != n:
+            raise MessageRejected(
+                "ActuatorSetpoint.speeds",
+                f"expected 1 to {ACTUATOR_SLOTS} speeds and as many angles, "
+                f"got {n} and {len(self.angles)}",
+            )
+        for i, (speed, angle) in enumerate(zip(self.speeds, self.angles, strict=True)):
+            if not -1.0 <= speed <= 1.0:
+                raise MessageRejected(
+                    f"ActuatorSetpoint.speeds[{i}]", f"expected a speed in [-1, 1], got {speed!r}"
+                )
+            check_magnitude(f"ActuatorSetpoint.angles[{i}]", angle, 2.0 * math.pi, "rad")
 
 
 @dataclass(frozen=True, slots=True)

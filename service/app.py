@@ -107,6 +107,7 @@ def _publish(
         config=_reported_config(service.config, link, service.options, config_path),
         decimation=decimation,
         on_problem=log.warning,
+        actuators=service.requests.submit if service.config.actuators is not None else None,
     )
     stack.enter_context(publisher)
     service.on_tick.append(publisher.tick_hook)

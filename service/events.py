@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from protocol.constants import MavCmd
 from protocol.types import ForceSetpoint, GuidanceStatus, SensorReading, VesselState
+from service.core.actuation import AllocatedCommands
 from service.core.thrusters import RcOverride
 from service.node import TickOutput
 from service.timing import TickTiming
@@ -147,7 +148,7 @@ class Actuate:
     """
 
     setpoint: ForceSetpoint
-    command: RcOverride | None = None
+    command: RcOverride | AllocatedCommands | None = None
     resend: bool = False
     failsafe_stop: bool = False
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 from protocol.types import ForceSetpoint, GuidanceContext, State, Vec3, VesselState
 from service.config.guidance import GuidanceConfig
-from service.core.actuation import Actuation, Applied, ForceActuation
+from service.core.actuation import Actuation, AllocatedCommands, Applied, ForceActuation
 from service.core.controller import GuidanceController, LawOutput, StepOutput
 from service.core.prediction import ForceHistory, Predictor, SampledObserver, clip_horizon
 from service.core.reference import ReferencePoint
@@ -58,7 +58,7 @@ class TickOutput:
     predicted: VesselState | None = None  # the state the law ran on, at act_at (prediction)
     horizon: float = math.nan  # horizon predicted over [s]; NaN without prediction
     horizon_clipped: bool = False  # act_at - sampled_at was outside [0, max_horizon]
-    command: RcOverride | None = None
+    command: RcOverride | AllocatedCommands | None = None
     scaled: bool = False  # the vehicle applies less than the law asked (after saturation)
 
 
@@ -281,6 +281,7 @@ class GuidanceNode:
             yaw=yaw,
             failsafe=False,
             context=context,
+            actuators=isinstance(applied.command, AllocatedCommands),
         )
         return TickOutput(
             setpoint=setpoint,

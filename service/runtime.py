@@ -38,6 +38,7 @@ from service.config.guidance import GuidanceConfig
 from service.events import Actuate, PeerReport, Status, Ticked
 from service.link import LinkSettings
 from service.node import TickOutput
+from service.operator import OperatorRequests
 from service.options import DEFAULT_HEARTBEAT_TIMEOUT, DEFAULT_STATUS_RATE, ServiceOptions
 from service.schedule import EARLY_TICK_WINDOW
 from service.session import GuidanceSession
@@ -137,6 +138,7 @@ class GuidanceService:
         self._reports = self.session.reports
         self._closed = False
         self._empty_wakeups = 0
+        self.requests = OperatorRequests()  # from shore (service.operator), taken before a tick
 
     @property
     def errors(self) -> dict[str, int]:
@@ -163,6 +165,8 @@ class GuidanceService:
                 now = time.monotonic()
                 if now >= end:
                     break
+                for request in self.requests.take():
+                    session.reconfigure(request)
                 self._send_all(session.poll(now))
                 wake = min(end, now + MAX_WAIT, session.next_wakeup())
                 self._wait(wake)
@@ -224,6 +228,8 @@ class GuidanceService:
         (so that a flood cannot hold a tick past its deadline); return how many."""
         n = 0
         session = self.session
+        for request in self.requests.take():  # before the tick these messages may bring
+            session.reconfigure(request)
         recv, decode, receive = self.link.recv_msg, self.codec.decode, session.receive
         while n < MAX_DRAIN and (n == 0 or time.monotonic() < until):
             try:

@@ -34,7 +34,7 @@ from typing import Any
 from protocol.constants import MavState, Severity
 from protocol.types import GuidanceStatus, VesselState
 from service.config.guidance import GuidanceConfig
-from service.core.actuation import Actuation
+from service.core.actuation import Actuation, AllocatedActuation
 from service.estimation import Estimation
 from service.events import (
     Actuate,
@@ -55,6 +55,7 @@ from service.events import (
     VehicleText,
 )
 from service.node import GuidanceNode
+from service.operator import OperatorRequest, reconfigure
 from service.options import ServiceOptions, VehicleTraits
 from service.phases import CONNECTED, TRANSITIONS, Effect, Phase, Trigger
 from service.reporting import Reports, milestone
@@ -366,6 +367,17 @@ class GuidanceSession:
             self._announce(Severity.NOTICE, event.text, "peer")
         else:
             self.log.info("%s", event.text)
+
+    def reconfigure(self, request: OperatorRequest) -> None:
+        """Answer an operator's request (`service.operator`): the allocation changes from the
+        next tick on, said in one line (logged, and to the vehicle)."""
+        actuation = self.node.actuation
+        allocated = actuation if isinstance(actuation, AllocatedActuation) else None
+        reply, line = reconfigure(allocated, request, self.counters.ticks + 1)
+        if line is not None:
+            self._announce(Severity.WARNING, line, "actuators")
+        request.reply = reply
+        request.done.set()
 
     def _tick(self, due: TickDue) -> None:
         """Move the phase by what this tick sees, then send what the phase sends."""

@@ -19,6 +19,7 @@ from service.record.timeseries import Timeseries
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
+FOUR_AZIMUTH = ROOT / "deploy" / "scenarios" / "paper-four-azimuth.yaml"
 ZENOH_CONFIGS = ROOT / "deploy" / "zenoh"  # the shipped zenoh configurations
 CYBERSHIP2 = ROOT / "deploy" / "vessels" / "cybership2.yaml"
 CYBERSHIP2_ALT = ROOT / "deploy" / "vessels" / "cybership2_alt.yaml"

@@ -61,19 +61,16 @@ def near_reference(
     paper = load_scenario(PAPER)
     ref = paper.guidance.reference(0.0)
     nu = rotation(ref.pos[2]).T @ np.asarray(ref.vel)
-    return scenario_file(
-        tmp_path,
-        name,
-        base,
-        simulation__duration=duration,
-        simulation__initial_state={
+    settings: dict[str, Any] = {
+        "simulation__duration": duration,
+        "simulation__initial_state": {
             "eta": [float(v) for v in ref.pos],
             "nu": [0.0, 0.0, 0.0] if at_rest else [float(v) for v in nu],
         },
-        guidance__initial_b_hat=[float(v) for v in paper.disturbance()(0.0)],
-        simulation__steady_window=[min(10.0, duration / 2), duration],
-        **changes,
-    )
+        "guidance__initial_b_hat": [float(v) for v in load_scenario(base).disturbance()(0.0)],
+        "simulation__steady_window": [min(10.0, duration / 2), duration],
+    }
+    return scenario_file(tmp_path, name, base, **(settings | changes))
 
 
 def receive(link: Any, kind: str, timeout: float = 2.0) -> Any:

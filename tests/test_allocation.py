@@ -39,7 +39,7 @@ from service.core.errors import ParameterError
 from service.record.timeseries import Timeseries, summary
 from service.vehicles.ardupilot import ArduPilotRoverCodec
 from service.vehicles.sitl import SitlVehicleCodec
-from tests.conftest import ROOT
+from tests.conftest import FOUR_AZIMUTH, ROOT
 from tests.sitl_helpers import scenario_file
 
 K = ActuatorKind
@@ -230,9 +230,6 @@ def test_a_bad_actuator_file_is_one_line_naming_the_field(tmp_path, change, mess
         load_actuator_set(path)
     text = str(info.value)
     assert message in text and "\n" not in text and str(path) in text, text
-
-
-FOUR_AZIMUTH = ROOT / "deploy" / "scenarios" / "paper-four-azimuth.yaml"
 
 
 def test_the_observer_integrates_the_force_the_actuators_make_not_the_one_asked():

@@ -55,7 +55,7 @@ HEADING_TOLERANCE = 1.0e-6  # [rad] heading round trip through a float32 quatern
 TIME_QUANTUM = 0.5e-6  # [s] half a microsecond
 INSIDE = 0.999  # [-] fraction of a limit used by generators of valid values
 SETTINGS = settings(max_examples=150, deadline=None)
-GUIDANCE_MESSAGES = ("GUIDANCE_FORCE_SETPOINT", "GUIDANCE_STATUS")
+GUIDANCE_MESSAGES = ("GUIDANCE_FORCE_SETPOINT", "GUIDANCE_STATUS", "GUIDANCE_ACTUATOR_SETPOINT")
 
 STATE = VesselState(time_s=12.5, x=120.0, y=-45.5, psi=0.7, u=1.5, v=-0.25, r=0.05)
 SETPOINT = ForceSetpoint(
@@ -155,7 +155,11 @@ def dialect_messages() -> dict[str, int]:
 
 
 def test_dialect_defines_the_guidance_messages() -> None:
-    assert dialect_messages() == {"GUIDANCE_FORCE_SETPOINT": 52100, "GUIDANCE_STATUS": 52101}
+    assert dialect_messages() == {
+        "GUIDANCE_FORCE_SETPOINT": 52100,
+        "GUIDANCE_STATUS": 52101,
+        "GUIDANCE_ACTUATOR_SETPOINT": 52102,
+    }
 
 
 @pytest.mark.parametrize("name", GUIDANCE_MESSAGES)
@@ -668,7 +672,7 @@ def raw_setpoint(**overrides: Any) -> Any:
         ({"yaw": -math.inf}, r"GUIDANCE_FORCE_SETPOINT\.yaw"),
         ({"yaw": 3e6}, r"GUIDANCE_FORCE_SETPOINT\.yaw: .* N\.m"),
         ({"flags": 0x80}, r"GUIDANCE_FORCE_SETPOINT\.flags: expected only .* got 0x80"),
-        ({"flags": 0x07}, r"GUIDANCE_FORCE_SETPOINT\.flags"),
+        ({"flags": 0x0F}, r"GUIDANCE_FORCE_SETPOINT\.flags"),
         ({"time_usec": 2**63}, r"GUIDANCE_FORCE_SETPOINT\.time_usec"),
         ({"state_time_usec": 2**64 - 1}, r"GUIDANCE_FORCE_SETPOINT\.state_time_usec"),
         ({"target_system": 9}, r"GUIDANCE_FORCE_SETPOINT\.target_system: expected 1, got 9"),

@@ -46,6 +46,9 @@
       <entry value="2" name="GUIDANCE_SETPOINT_FLAGS_CONTEXT">
         <description>The extension fields ref_x .. bhat_yaw hold the guidance context of this tick (for logging); without this bit a receiver ignores them.</description>
       </entry>
+      <entry value="4" name="GUIDANCE_SETPOINT_FLAGS_ACTUATORS">
+        <description>The guidance allocates: surge, sway and yaw are what the actuator commands of the GUIDANCE_ACTUATOR_SETPOINT with the same seq make (sent just before this message). A vehicle that takes actuator commands applies those (and, if it has none of this seq, holds its last ones); one that allocates for itself applies this force.</description>
+      </entry>
     </enum>
     <enum name="GUIDANCE_STATUS_FLAGS" bitmask="true">
       <description>Flags of GUIDANCE_STATUS.flags. Bits not defined here must be zero.</description>
@@ -104,6 +107,16 @@
       <field type="float" name="state_age" units="s" invalid="NaN">Age of the most recent valid vehicle state when this status was sent; NaN if none has been received.</field>
       <field type="uint32_t" name="ticks">Number of control ticks since start.</field>
       <field type="uint32_t" name="rejected">Number of received messages rejected since start (invalid values, wrong frame, stale or out-of-order).</field>
+    </message>
+    <message id="52102" name="GUIDANCE_ACTUATOR_SETPOINT">
+      <description>Per-actuator commands from the guidance service's thrust allocation, sent just before the GUIDANCE_FORCE_SETPOINT of the same seq (which carries the force they make, with GUIDANCE_SETPOINT_FLAGS_ACTUATORS, and the lockstep and staleness rules). Actuators are in the order of the vehicle's actuator file, which both ends load; entries beyond count are NaN. SET_ACTUATOR_CONTROL_TARGET is not used: it has no seq to pair it with its setpoint and no unit for an angle.</description>
+      <field type="uint64_t" name="time_usec" units="us">Timestamp on the sender's clock when the commands were computed (the force setpoint's time_usec).</field>
+      <field type="uint8_t" name="target_system">System ID of the vehicle.</field>
+      <field type="uint8_t" name="target_component">Component ID of the vehicle (0 for all components).</field>
+      <field type="uint32_t" name="seq">The seq of the GUIDANCE_FORCE_SETPOINT these commands belong to.</field>
+      <field type="uint8_t" name="count">Number of actuators commanded, 1 to 8.</field>
+      <field type="float[8]" name="speed" invalid="NaN">Normalised propeller speed of each actuator in [-1, 1] (negative astern); thrust follows the actuator's map, T = max_forward n^2 ahead, -max_astern n^2 astern.</field>
+      <field type="float[8]" name="angle" units="rad" invalid="NaN">A rudder's deflection (positive pushes the stern to starboard) or an azimuth thruster's direction from body x toward body y; 0 for fixed propellers and tunnel thrusters.</field>
     </message>
   </messages>
 </mavlink>

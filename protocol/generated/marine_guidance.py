@@ -385,8 +385,10 @@ GUIDANCE_SETPOINT_FLAGS_FAILSAFE = 1
 enums["GUIDANCE_SETPOINT_FLAGS"][1] = EnumEntry("GUIDANCE_SETPOINT_FLAGS_FAILSAFE", """Failsafe: the receiver applies zero force and zero moment, whatever the surge, sway and yaw fields hold. Senders set those fields to 0.""")
 GUIDANCE_SETPOINT_FLAGS_CONTEXT = 2
 enums["GUIDANCE_SETPOINT_FLAGS"][2] = EnumEntry("GUIDANCE_SETPOINT_FLAGS_CONTEXT", """The extension fields ref_x .. bhat_yaw hold the guidance context of this tick (for logging); without this bit a receiver ignores them.""")
-GUIDANCE_SETPOINT_FLAGS_ENUM_END = 3
-enums["GUIDANCE_SETPOINT_FLAGS"][3] = EnumEntry("GUIDANCE_SETPOINT_FLAGS_ENUM_END", """""")
+GUIDANCE_SETPOINT_FLAGS_ACTUATORS = 4
+enums["GUIDANCE_SETPOINT_FLAGS"][4] = EnumEntry("GUIDANCE_SETPOINT_FLAGS_ACTUATORS", """The guidance allocates: surge, sway and yaw are what the actuator commands of the GUIDANCE_ACTUATOR_SETPOINT with the same seq make (sent just before this message). A vehicle that takes actuator commands applies those (and, if it has none of this seq, holds its last ones); one that allocates for itself applies this force.""")
+GUIDANCE_SETPOINT_FLAGS_ENUM_END = 5
+enums["GUIDANCE_SETPOINT_FLAGS"][5] = EnumEntry("GUIDANCE_SETPOINT_FLAGS_ENUM_END", """""")
 
 # GUIDANCE_STATUS_FLAGS
 enums["GUIDANCE_STATUS_FLAGS"] = Enum()
@@ -6362,6 +6364,7 @@ MAVLINK_MSG_ID_BAD_DATA = -1
 MAVLINK_MSG_ID_UNKNOWN = -2
 MAVLINK_MSG_ID_GUIDANCE_FORCE_SETPOINT = 52100
 MAVLINK_MSG_ID_GUIDANCE_STATUS = 52101
+MAVLINK_MSG_ID_GUIDANCE_ACTUATOR_SETPOINT = 52102
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6686,6 +6689,57 @@ class MAVLink_guidance_status_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_guidance_status_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_guidance_actuator_setpoint_message(MAVLink_message):
+    """
+    Per-actuator commands from the guidance service's thrust
+    allocation, sent just before the GUIDANCE_FORCE_SETPOINT of the
+    same seq (which carries the force they make, with
+    GUIDANCE_SETPOINT_FLAGS_ACTUATORS, and the lockstep and staleness
+    rules). Actuators are in the order of the vehicle's actuator file,
+    which both ends load; entries beyond count are NaN.
+    SET_ACTUATOR_CONTROL_TARGET is not used: it has no seq to pair it
+    with its setpoint and no unit for an angle.
+    """
+
+    id = MAVLINK_MSG_ID_GUIDANCE_ACTUATOR_SETPOINT
+    msgname = "GUIDANCE_ACTUATOR_SETPOINT"
+    fieldnames = ["time_usec", "target_system", "target_component", "seq", "count", "speed", "angle"]
+    ordered_fieldnames = ["time_usec", "seq", "speed", "angle", "target_system", "target_component", "count"]
+    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint32_t", "uint8_t", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "angle": "rad"}
+    native_format = bytearray(b"<QIffBBB")
+    orders = [0, 4, 5, 1, 6, 2, 3]
+    lengths = [1, 1, 8, 8, 1, 1, 1]
+    array_lengths = [0, 0, 8, 8, 0, 0, 0]
+    crc_extra = 191
+    unpacker = struct.Struct("<QI8f8fBBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, target_system: int, target_component: int, seq: int, count: int, speed: Sequence[float], angle: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_guidance_actuator_setpoint_message.id, MAVLink_guidance_actuator_setpoint_message.msgname)
+        self._fieldnames = MAVLink_guidance_actuator_setpoint_message.fieldnames
+        self._instance_field = MAVLink_guidance_actuator_setpoint_message.instance_field
+        self._instance_offset = MAVLink_guidance_actuator_setpoint_message.instance_offset
+        self.time_usec = time_usec
+        self.target_system = target_system
+        self.target_component = target_component
+        self.seq = seq
+        self.count = count
+        self.speed = speed
+        self.angle = angle
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.seq, self.speed[0], self.speed[1], self.speed[2], self.speed[3], self.speed[4], self.speed[5], self.speed[6], self.speed[7], self.angle[0], self.angle[1], self.angle[2], self.angle[3], self.angle[4], self.angle[5], self.angle[6], self.angle[7], self.target_system, self.target_component, self.count), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_guidance_actuator_setpoint_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16763,6 +16817,7 @@ setattr(MAVLink_heartbeat_message, "name", mavlink_msg_deprecated_name_property(
 mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_GUIDANCE_FORCE_SETPOINT: MAVLink_guidance_force_setpoint_message,
     MAVLINK_MSG_ID_GUIDANCE_STATUS: MAVLink_guidance_status_message,
+    MAVLINK_MSG_ID_GUIDANCE_ACTUATOR_SETPOINT: MAVLink_guidance_actuator_setpoint_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17480,6 +17535,50 @@ class MAVLink(object):
 
         """
         self.send(self.guidance_status_encode(time_usec, mode, flags, err_x, err_y, err_psi, bhat_surge, bhat_sway, bhat_yaw, overruns, state_age, ticks, rejected), force_mavlink1=force_mavlink1)
+
+    def guidance_actuator_setpoint_encode(self, time_usec: int, target_system: int, target_component: int, seq: int, count: int, speed: Sequence[float], angle: Sequence[float]) -> MAVLink_guidance_actuator_setpoint_message:
+        """
+        Per-actuator commands from the guidance service's thrust allocation,
+        sent just before the GUIDANCE_FORCE_SETPOINT of the same seq
+        (which carries the force they make, with
+        GUIDANCE_SETPOINT_FLAGS_ACTUATORS, and the lockstep and
+        staleness rules). Actuators are in the order of the vehicle's
+        actuator file, which both ends load; entries beyond count are
+        NaN. SET_ACTUATOR_CONTROL_TARGET is not used: it has no seq to
+        pair it with its setpoint and no unit for an angle.
+
+        time_usec                 : Timestamp on the sender's clock when the commands were computed (the force setpoint's time_usec). [us] (type:uint64_t)
+        target_system             : System ID of the vehicle. (type:uint8_t)
+        target_component          : Component ID of the vehicle (0 for all components). (type:uint8_t)
+        seq                       : The seq of the GUIDANCE_FORCE_SETPOINT these commands belong to. (type:uint32_t)
+        count                     : Number of actuators commanded, 1 to 8. (type:uint8_t)
+        speed                     : Normalised propeller speed of each actuator in [-1, 1] (negative astern); thrust follows the actuator's map, T = max_forward n^2 ahead, -max_astern n^2 astern. (type:float)
+        angle                     : A rudder's deflection (positive pushes the stern to starboard) or an azimuth thruster's direction from body x toward body y; 0 for fixed propellers and tunnel thrusters. [rad] (type:float)
+
+        """
+        return MAVLink_guidance_actuator_setpoint_message(time_usec, target_system, target_component, seq, count, speed, angle)
+
+    def guidance_actuator_setpoint_send(self, time_usec: int, target_system: int, target_component: int, seq: int, count: int, speed: Sequence[float], angle: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        Per-actuator commands from the guidance service's thrust allocation,
+        sent just before the GUIDANCE_FORCE_SETPOINT of the same seq
+        (which carries the force they make, with
+        GUIDANCE_SETPOINT_FLAGS_ACTUATORS, and the lockstep and
+        staleness rules). Actuators are in the order of the vehicle's
+        actuator file, which both ends load; entries beyond count are
+        NaN. SET_ACTUATOR_CONTROL_TARGET is not used: it has no seq to
+        pair it with its setpoint and no unit for an angle.
+
+        time_usec                 : Timestamp on the sender's clock when the commands were computed (the force setpoint's time_usec). [us] (type:uint64_t)
+        target_system             : System ID of the vehicle. (type:uint8_t)
+        target_component          : Component ID of the vehicle (0 for all components). (type:uint8_t)
+        seq                       : The seq of the GUIDANCE_FORCE_SETPOINT these commands belong to. (type:uint32_t)
+        count                     : Number of actuators commanded, 1 to 8. (type:uint8_t)
+        speed                     : Normalised propeller speed of each actuator in [-1, 1] (negative astern); thrust follows the actuator's map, T = max_forward n^2 ahead, -max_astern n^2 astern. (type:float)
+        angle                     : A rudder's deflection (positive pushes the stern to starboard) or an azimuth thruster's direction from body x toward body y; 0 for fixed propellers and tunnel thrusters. [rad] (type:float)
+
+        """
+        self.send(self.guidance_actuator_setpoint_encode(time_usec, target_system, target_component, seq, count, speed, angle), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

@@ -19,11 +19,38 @@ from __future__ import annotations
 
 from typing import NamedTuple, Protocol
 
-from protocol.types import Vec3
+from protocol.types import ActuatorSetpoint, Vec3
+from service.core.actuators import ActuatorCommand, ActuatorSet, speed_for_thrust, wrap_pi
 from service.core.allocation import Allocated, Allocator
 from service.core.thrusters import RcOverride, ThrusterFrame, rc_override_for_force
 
-__all__ = ["Actuation", "AllocatedActuation", "Applied", "ForceActuation", "OmniFrameActuation"]
+__all__ = [
+    "Actuation",
+    "AllocatedActuation",
+    "AllocatedCommands",
+    "Applied",
+    "ForceActuation",
+    "OmniFrameActuation",
+]
+
+
+class AllocatedCommands(NamedTuple):
+    """One tick's commands of the allocation, for the vehicle (GUIDANCE_ACTUATOR_SETPOINT)."""
+
+    actuators: ActuatorSet
+    commands: tuple[ActuatorCommand, ...]
+
+    def setpoint(self, time_s: float, seq: int) -> ActuatorSetpoint:
+        """The wire's form: each thrust as its propeller speed, angles in (-pi, pi]."""
+        acts = self.actuators.actuators
+        return ActuatorSetpoint(
+            time_s=time_s,
+            seq=seq,
+            speeds=tuple(
+                speed_for_thrust(a, c.thrust) for a, c in zip(acts, self.commands, strict=True)
+            ),
+            angles=tuple(wrap_pi(c.angle) for c in self.commands),
+        )
 
 
 class Applied(NamedTuple):
@@ -31,7 +58,7 @@ class Applied(NamedTuple):
 
     force: Vec3  # [N, N, N m] what acts on the hull, as far as the model knows
     scaled: bool  # the force asked for was beyond the vehicle: it applies less
-    command: RcOverride | None  # the profile's own command for it (None: the force itself)
+    command: RcOverride | AllocatedCommands | None  # the profile's own (None: the force)
 
 
 class Actuation(Protocol):
@@ -53,7 +80,8 @@ class ForceActuation:
 class AllocatedActuation:
     """A vehicle whose actuators the service allocates to (`service.core.allocation`): what
     it applies is what the commands make, within the actuators' limits and rates. Its
-    vehicle is sent that force (our SITL vehicle applies it as sent)."""
+    vehicle is sent the commands (and that force, for its log and for a vehicle that
+    allocates for itself)."""
 
     def __init__(self, allocator: Allocator) -> None:
         self.allocator = allocator
@@ -61,7 +89,8 @@ class AllocatedActuation:
 
     def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
         self.last = out = self.allocator.allocate(tau, surge_speed)
-        return Applied(out.achieved, any(s != 0.0 for s in out.shortfall), None)
+        commands = AllocatedCommands(self.allocator.actuators, out.commands)
+        return Applied(out.achieved, any(s != 0.0 for s in out.shortfall), commands)
 
 
 class OmniFrameActuation:

@@ -113,6 +113,22 @@ class Actuator:
             thrust = thrust * self.effectiveness(surge_speed)
         return thrust * math.cos(self.angle), thrust * math.sin(self.angle)
 
+    def respond(
+        self, state: ActuatorCommand, target: ActuatorCommand, dt: float
+    ) -> ActuatorCommand:
+        """Where this actuator is ``dt`` [s] after ``state``, moving toward ``target`` within
+        its rates: thrust at ``thrust_rate`` (the propeller's spin-up), the angle at
+        ``angle_rate`` the short way round (the allocation never asks it through a forbidden
+        sector)."""
+        step = self.thrust_rate * dt
+        thrust = state.thrust + min(max(target.thrust - state.thrust, -step), step)
+        if self.kind is ActuatorKind.AZIMUTH:
+            turn = wrap_pi(target.angle - state.angle)
+        else:
+            turn = target.angle - state.angle
+        step = self.angle_rate * dt
+        return ActuatorCommand(thrust, state.angle + min(max(turn, -step), step))
+
     def effectiveness(self, surge_speed: float) -> float:
         """The share of its thrust a tunnel thruster gives at ``surge_speed`` [m/s] (1 for
         every other kind)."""

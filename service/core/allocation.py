@@ -45,6 +45,7 @@ __all__ = ["Allocated", "AllocationSettings", "Allocator", "QuadraticProgram", "
 _POLYGON = 8  # [-] sides of the polygon inside an azimuth's thrust circle
 _TINY_THRUST = 1e-6  # [N] below it an azimuth keeps its angle, a rudder its lift is none
 _EDGE = 1e-9  # [rad] kept from a forbidden sector's edge (rounding must not cross it)
+_WANTED = 1e-3  # [N] an idle azimuth turns when the cost's descent along its force is above
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,7 @@ class QuadraticProgram(NamedTuple):
     lower: np.ndarray  # the bounds on v (also the first entries of blower, bupper)
     upper: np.ndarray
     reach: tuple[Reach | None, ...]  # each actuator's this tick (None: lost)
+    B: np.ndarray  # (3, n): the components' force on the hull this tick
 
 
 class Reach(NamedTuple):
@@ -200,7 +202,7 @@ class Allocator:
             A[k, i], A[k, j], b_up[k] = ai, aj, bound
         bupper = np.concatenate([upper, b_up])
         blower = np.concatenate([lower, np.full(len(rows), -1e30)])
-        return QuadraticProgram(H, f, A, bupper, blower, lower, upper, reach)
+        return QuadraticProgram(H, f, A, bupper, blower, lower, upper, reach, B)
 
     def finish(
         self, tau: Vec3, surge_speed: float, qp: QuadraticProgram, v: np.ndarray, info: Any
@@ -208,10 +210,14 @@ class Allocator:
         """The commands from a solution ``v`` of `problem`, what they make; they become the
         last."""
         v = np.clip(v, qp.lower, qp.upper)  # the solver's tolerance (1e-6) must not pass a bound
+        # Where each component would help most: the descent direction of the cost at v (the
+        # weighted force still missing, less the effort). An idle azimuth turns toward it.
+        residual = np.asarray(tau, dtype=float) - qp.B @ v
+        wanted = qp.B.T @ (self._W @ residual) - self.settings.effort_weight * v
         commands = tuple(
             ActuatorCommand(0.0, last.angle)
             if reach is None
-            else self._command(act, last, reach, v[list(cols)], surge_speed)
+            else self._command(act, last, reach, v[list(cols)], wanted[list(cols)], surge_speed)
             for act, cols, last, reach in zip(
                 self.actuators.actuators, self._columns, self.last, qp.reach, strict=True
             )
@@ -303,10 +309,14 @@ class Allocator:
         last: ActuatorCommand,
         reach: Reach,
         v: np.ndarray,
+        wanted: np.ndarray,
         surge_speed: float,
     ) -> ActuatorCommand:
         """The command from the solution's components ``v`` of ``act``, within its ``reach``
-        (the solver's tolerance must not take it past a rate)."""
+        (the solver's tolerance must not take it past a rate). An azimuth the solution leaves
+        idle turns toward ``wanted`` (where its force would help most), the way that does not
+        cross a forbidden sector: the QP sees only this tick's cone of directions, and without
+        this an idle azimuth pointing the wrong way would never turn."""
         if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
             gain = act.effectiveness(surge_speed)  # v is the effective thrust (see _reach)
             return ActuatorCommand(float(v[0]) / gain, 0.0)
@@ -319,9 +329,30 @@ class Allocator:
                 delta = min(max(last.angle, d_lo), d_hi)
             return ActuatorCommand(fx, delta)
         thrust = math.hypot(fx, fy)
-        if thrust < _TINY_THRUST:
-            return ActuatorCommand(0.0, last.angle)
         a_lo, a_hi = reach.angle_lo, reach.angle_hi
+        if thrust < _TINY_THRUST:
+            if math.hypot(wanted[0], wanted[1]) < _WANTED:
+                return ActuatorCommand(0.0, last.angle)
+            turn = _turn(act, last.angle, math.atan2(wanted[1], wanted[0]))
+            return ActuatorCommand(0.0, last.angle + min(max(turn, a_lo - last.angle),
+                                                         a_hi - last.angle))  # fmt: skip
         angle = last.angle + min(max(wrap_pi(math.atan2(fy, fx) - last.angle), a_lo - last.angle),
                                  a_hi - last.angle)  # fmt: skip
         return ActuatorCommand(min(max(thrust, reach.thrust_lo, 0.0), reach.thrust_hi), angle)
+
+
+def _turn(act: Actuator, angle: float, target: float) -> float:
+    """The signed turn [rad] from ``angle`` to ``target``: the short way, unless a forbidden
+    sector lies on it (then the long way; none if both are blocked)."""
+    short = wrap_pi(target - angle)
+    for turn in (short, short - math.copysign(2.0 * math.pi, short)):
+        if not any(_crosses(angle, turn, lo, hi) for lo, hi in act.forbidden):
+            return turn
+    return 0.0
+
+
+def _crosses(angle: float, turn: float, lo: float, hi: float) -> bool:
+    """Whether turning by ``turn`` from ``angle`` enters the sector from ``lo`` to ``hi``."""
+    if turn >= 0.0:
+        return (lo - angle) % (2.0 * math.pi) < turn
+    return (angle - hi) % (2.0 * math.pi) < -turn

@@ -35,7 +35,14 @@ from service.config.arguments import (
 )
 from service.record.figures import matplotlib_missing, write_figures
 from service.record.timeseries import Timeseries
-from service.telemetry.client import RecordWriter, Watcher, query_config, record, watch
+from service.telemetry.client import (
+    RecordWriter,
+    Watcher,
+    query_actuators,
+    query_config,
+    record,
+    watch,
+)
 from service.telemetry.session import (
     SessionSettings,
     TelemetryError,
@@ -94,6 +101,17 @@ def _parser() -> ArgumentParser:
     c.add_argument("--vessel", type=_vessel, default=1, metavar="N", help="system id (default 1)")
     c.add_argument("--timeout", type=seconds, default=2.0, metavar="S", help="reply timeout")
     add_session_arguments(c)
+
+    a = sub.add_parser(
+        "actuators",
+        help="a vessel's actuators and those lost; or report one lost (or back) to its guidance",
+    )
+    a.add_argument("--vessel", type=_vessel, default=1, metavar="N", help="system id (default 1)")
+    which = a.add_mutually_exclusive_group()
+    which.add_argument("--lose", metavar="NAME", help="the actuator is lost: allocate without it")
+    which.add_argument("--restore", metavar="NAME", help="the actuator works again")
+    a.add_argument("--timeout", type=seconds, default=5.0, metavar="S", help="reply timeout")
+    add_session_arguments(a)
     return p
 
 
@@ -194,6 +212,24 @@ def main_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def main_actuators(args: argparse.Namespace) -> int:
+    """``actuators``: one line (the change and the axes given up), or the state as JSON."""
+    parameters = (
+        f"lose={args.lose}" if args.lose else f"restore={args.restore}" if args.restore else ""
+    )
+    with _session(SessionSettings.from_args(args)) as session:
+        reply = query_actuators(session, args.vessel, parameters, args.timeout)
+    if reply is None:
+        print(f"error: vessel {args.vessel}: no actuators reply within {args.timeout:g} s",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    if "error" in reply:
+        print(f"error: vessel {args.vessel}: {reply['error']}", file=sys.stderr)
+        return 1
+    print(reply["text"] if "text" in reply else json.dumps(reply))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``python -m service.telemetry``): one line and exit status 2 for bad
     input."""
@@ -207,6 +243,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "record": main_record,
         "plot": main_plot,
         "config": main_config,
+        "actuators": main_actuators,
     }
     return commands[args.command](args)
 

@@ -165,7 +165,22 @@ class Watcher:
 
 
 def query_config(session: zenoh.Session, sysid: int, timeout: float = 2.0) -> dict[str, Any] | None:
-    """The ``guidance/config`` reply of vessel ``sysid`` (None if nobody answers in time).
+    """The ``guidance/config`` reply of vessel ``sysid`` (None if nobody answers in time)."""
+    return _query(session, schema.key(sysid, schema.CONFIG), timeout)
+
+
+def query_actuators(
+    session: zenoh.Session, sysid: int, parameters: str = "", timeout: float = 5.0
+) -> dict[str, Any] | None:
+    """The ``guidance/actuators`` reply of vessel ``sysid`` to ``parameters`` (``lose=NAME``,
+    ``restore=NAME`` or empty: `service.operator`); an error reply is a dict with ``error``.
+    None if nobody answers in time."""
+    selector = schema.key(sysid, schema.ACTUATORS) + (f"?{parameters}" if parameters else "")
+    return _query(session, selector, timeout)
+
+
+def _query(session: zenoh.Session, selector: str, timeout: float) -> dict[str, Any] | None:
+    """The first JSON object replied to ``selector`` (an error reply's too).
 
     A session opened a moment ago may not have its links up yet, and a query sent then finds no
     queryable and ends at once: ask again until ``timeout`` [s].
@@ -175,14 +190,16 @@ def query_config(session: zenoh.Session, sysid: int, timeout: float = 2.0) -> di
         remaining = deadline - time.monotonic()
         if remaining <= 0.0:
             return None
-        for reply in session.get(schema.key(sysid, schema.CONFIG), timeout=remaining):
-            if reply.ok is not None:
-                try:
-                    value = json.loads(reply.ok.payload.to_bytes())
-                except ValueError:
-                    continue
-                if isinstance(value, dict):
-                    return value
+        for reply in session.get(selector, timeout=remaining):
+            sample = reply.ok if reply.ok is not None else reply.err
+            if sample is None:
+                continue
+            try:
+                value = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                continue
+            if isinstance(value, dict):
+                return value
         time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
 
 

@@ -545,6 +545,10 @@ class TelemetryPublisher(BackgroundPublisher):
     config : mapping, optional
         The active configuration, returned by the ``guidance/config`` queryable (JSON-able;
         other values are sent as strings).
+    actuators : callable, optional
+        Answers the ``guidance/actuators`` queryable: given the query's parameters
+        (``lose=NAME``, ``restore=NAME`` or none), the reply (`service.operator`); it may
+        block until the control loop has taken the request. None: no such queryable.
     decimation : int
         Publish every ``decimation``-th :meth:`publish_tick` sample (1: every tick).
     queue_size : int
@@ -569,10 +573,12 @@ class TelemetryPublisher(BackgroundPublisher):
         *,
         config: Mapping[str, Any] | None = None,
         status_period: float = DEFAULT_STATUS_PERIOD,
+        actuators: Callable[[Mapping[str, str]], Mapping[str, Any]] | None = None,
         **options: Unpack[PublisherOptions],
     ) -> None:
         super().__init__(sysid, **options)
         self.config = dict(config or {})
+        self.actuators = actuators
         self.status_period = status_period
         self._telemetry = self._add_channel(schema.TELEMETRY, self.decimation)
         queue_size = max(self.queue_size // 16, 8)
@@ -643,6 +649,21 @@ class TelemetryPublisher(BackgroundPublisher):
             query.reply(config_key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
 
         stack.enter_context(session.declare_queryable(config_key, reply))
+        answer = self.actuators
+        if answer is not None:
+            actuators_key = schema.key(self.sysid, schema.ACTUATORS)
+
+            def reply_actuators(query: zenoh.Query) -> None:
+                pairs: Any = query.parameters  # iterates (key, value); the stubs say otherwise
+                parameters = {str(k): str(v) for k, v in pairs}
+                body = answer(parameters)
+                payload = json.dumps(body).encode()
+                if "error" in body:
+                    query.reply_err(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+                else:
+                    query.reply(actuators_key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+
+            stack.enter_context(session.declare_queryable(actuators_key, reply_actuators))
 
     def _status_payload(self, sample: Mapping[str, Any]) -> bytes:
         s = dict.fromkeys(name for name, _ in schema.STATUS_FIELDS)

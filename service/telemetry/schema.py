@@ -18,6 +18,11 @@ key expression                          kind        content
 ``vessel/<sysid>/guidance/alive``       liveliness  while the guidance service runs
 ``vessel/<sysid>/guidance/config``      queryable   the active configuration, software version
                                                     and units of every field
+``vessel/<sysid>/guidance/actuators``   queryable   with ``guidance.actuators``: the actuators,
+                                                    those lost and the axes given up; with
+                                                    ``lose=NAME`` or ``restore=NAME``, the
+                                                    operator's report of a loss
+                                                    (`service.operator`)
 ``vessel/<sysid>/sim/state``            put         :data:`SIM_STATE_FIELDS`, the simulator's
                                                     true state
 ``vessel/<sysid>/sim/disturbance``      put         :data:`DISTURBANCE_FIELDS`, the true ``b``
@@ -67,6 +72,9 @@ field             unit    meaning
                           TIMESYNC round trip; 0 in lockstep; null before the clocks are synced)
 ``horizon``       s       what the law predicted the state over, from its sampling to the moment
                           the force acts (null without prediction; `service.core.prediction`)
+``thrust``        N       with ``guidance.actuators``: each actuator's commanded thrust, a list
+                          in the actuator file's order (null otherwise)
+``angle``         rad     each actuator's commanded angle (rudder, azimuth; 0 for fixed ones)
 ================= ======= =====================================================================
 
 ``vessel/<sysid>/guidance/status``
@@ -118,6 +126,7 @@ from types import MappingProxyType
 from typing import Any, Protocol
 
 from protocol.types import GuidanceMode, GuidanceStatus, GuidanceStatusFlags
+from service.core.actuation import AllocatedCommands
 from service.node import TickOutput
 
 __all__ = [
@@ -140,10 +149,13 @@ TELEMETRY = "guidance/telemetry"
 STATUS = "guidance/status"
 GUIDANCE_ALIVE = "guidance/alive"
 CONFIG = "guidance/config"
+ACTUATORS = "guidance/actuators"
 SIM_STATE = "sim/state"
 SIM_DISTURBANCE = "sim/disturbance"
 SIM_ALIVE = "sim/alive"
-CHANNELS = (TELEMETRY, STATUS, GUIDANCE_ALIVE, CONFIG, SIM_STATE, SIM_DISTURBANCE, SIM_ALIVE)
+CHANNELS = (
+    TELEMETRY, STATUS, GUIDANCE_ALIVE, CONFIG, ACTUATORS, SIM_STATE, SIM_DISTURBANCE, SIM_ALIVE,
+)  # fmt: skip
 
 _NAN = math.nan
 
@@ -158,7 +170,7 @@ TELEMETRY_FIELDS: tuple[tuple[str, str], ...] = (
     ("bhat_surge", "N"), ("bhat_sway", "N"), ("bhat_yaw", "N m"),
     ("failsafe", "bool"), ("saturated", "bool"),
     ("overruns", "-"), ("state_age", "s"), ("lateness", "s"), ("time_to_act", "s"),
-    ("horizon", "s"),
+    ("horizon", "s"), ("thrust", "N"), ("angle", "rad"),
 )  # fmt: skip
 """``(name, unit)`` of each field of a guidance telemetry sample, in order."""
 
@@ -287,6 +299,9 @@ def tick_sample(
     s["lateness"] = _opt(lateness)
     s["time_to_act"] = _opt(time_to_act)
     s["horizon"] = _opt(out.horizon)
+    commands = out.command.commands if isinstance(out.command, AllocatedCommands) else None
+    s["thrust"] = None if commands is None else [c.thrust for c in commands]
+    s["angle"] = None if commands is None else [c.angle for c in commands]
     return s
 
 

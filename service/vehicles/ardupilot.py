@@ -47,6 +47,7 @@ from protocol.types import SensorReading, VesselState, wrap_angle
 from service.config.guidance import GuidanceConfig
 from service.core.actuation import Actuation, OmniFrameActuation
 from service.core.geodesy import DEG_TO_E7
+from service.core.thrusters import RcOverride
 from service.events import Actuate, Event, OriginReceived, ReadingReceived, StateReceived
 from service.options import VehicleTraits
 from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
@@ -136,7 +137,7 @@ class ArduPilotRoverCodec(VehicleCodec):
 
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         rc, system, component = output.command, *self.target
-        if output.setpoint.failsafe or rc is None:  # back to the pilot's RC
+        if output.setpoint.failsafe or not isinstance(rc, RcOverride):  # back to the pilot's RC
             steering = throttle = lateral = RC_RELEASE
         else:
             steering, throttle, lateral = rc.steering_us, rc.throttle_us, rc.lateral_us

@@ -1,5 +1,7 @@
 """Our own SITL vehicle (``python -m plant_sim serve``): state in ODOMETRY, the force as a
-GUIDANCE_FORCE_SETPOINT of the project's dialect (:mod:`protocol.dialect`)."""
+GUIDANCE_FORCE_SETPOINT of the project's dialect (:mod:`protocol.dialect`), preceded, when the
+service allocates (``guidance.actuators``), by the actuators' commands in a
+GUIDANCE_ACTUATOR_SETPOINT of the same seq."""
 
 from __future__ import annotations
 
@@ -7,7 +9,13 @@ from collections.abc import Sequence
 from typing import Any
 
 from protocol.constants import MsgId
-from protocol.mapping import decode_odometry, decode_reading, encode_force_setpoint
+from protocol.mapping import (
+    decode_odometry,
+    decode_reading,
+    encode_actuator_setpoint,
+    encode_force_setpoint,
+)
+from service.core.actuation import AllocatedCommands
 from service.events import Actuate, Event, Ignored, ReadingReceived, StateReceived
 from service.options import VehicleTraits
 from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
@@ -21,7 +29,7 @@ class SitlVehicleCodec(VehicleCodec):
 
     traits = SITL_TRAITS
 
-    _last: tuple[int, Any] | None = None  # (seq, message) of the latest setpoint; set on use
+    _last: tuple[int, tuple[Any, ...]] | None = None  # (seq, messages) of the latest setpoint
 
     def state_decoders(self) -> dict[str, Decoder]:
         if self.readings:  # the service estimates the state from what the vehicle measures
@@ -37,8 +45,12 @@ class SitlVehicleCodec(VehicleCodec):
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         sp = output.setpoint
         if self._last is not None and self._last[0] == sp.seq:
-            return (self._last[1],)
+            return self._last[1]
         system, component = self.target
-        msg = encode_force_setpoint(self.mav, sp, target_system=system, target_component=component)
-        self._last = (sp.seq, msg)
-        return (msg,)
+        to = {"target_system": system, "target_component": component}
+        msgs: tuple[Any, ...] = (encode_force_setpoint(self.mav, sp, **to),)
+        if isinstance(output.command, AllocatedCommands):  # the commands first: they pair
+            commands = output.command.setpoint(sp.time_s, sp.seq)
+            msgs = (encode_actuator_setpoint(self.mav, commands, **to), *msgs)
+        self._last = (sp.seq, msgs)
+        return msgs
