@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 
-import numpy as np
 import pytest
 import zenoh
 
@@ -79,6 +78,7 @@ def test_a_thruster_lost_over_the_sitl_is_allocated_around_once_the_operator_say
     assert after and all(s["thrust"][i] == 0.0 for s in after)  # from that tick on
     assert any(s["thrust"][i] > 0.0 for s in before)  # it did work before
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    # The three left hold the track (the unreported fault alone: 149 mm over 40-60 s)
-    assert summary["steady_rms"]["position_m"] < 0.02, summary["steady_rms"]
-    assert np.isfinite(summary["steady_rms"]["position_m"])
+    # The three left hold the track as before the loss: in process over 40-60 s, 2.78 mm with
+    # all four, 2.74 mm told at 20.3 s, 4.08 mm never told (the observer takes the missing
+    # force for a disturbance)
+    assert summary["steady_rms"]["position_m"] < 0.0035, summary["steady_rms"]
