@@ -11,7 +11,9 @@ within 1.5x the ideal run's, no allocation failure in the steady window.
     python bench/study_actuators.py --scenario FILE      # another (its own guidance.actuators
                                                          # replaced by each shipped set)
     python bench/study_actuators.py --scenario FILE --lose   # each of the scenario's own
-        # actuators lost at LOSS[0] and back at LOSS[1]: the position RMS before, during, after
+        # actuators fails on the vessel at LOSS[0] and works again at LOSS[1]; the operator
+        # tells the service REPORT_AFTER later (and that it is back at once), or never: the
+        # position RMS before, during and after
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from plant_sim.actuators import ActuatorFault  # noqa: E402
 from plant_sim.closed_loop import TickRecord, run_scenario, tick_count  # noqa: E402
 from plant_sim.scenario import Scenario, load_scenario  # noqa: E402
 from plant_sim.simulate import TimeseriesRecorder  # noqa: E402
@@ -39,6 +42,7 @@ from service.record.timeseries import summary  # noqa: E402
 
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
 LOSS = (200.0, 300.0)  # [s] an actuator lost, then back
+REPORT_AFTER = 1.0  # [s] from the failure to the operator's report (`service.operator`)
 SETS = ("cybership2-as-built", "four-azimuth-dp")
 ACTUATORS = ROOT / "deploy" / "actuators"
 
@@ -96,22 +100,29 @@ def run(scenario_path: Path, actuators: str | None) -> Result:
     )  # fmt: skip
 
 
-def run_loss(scenario_path: Path, name: str | None) -> tuple[str, list[float], list[str], int]:
-    """The scenario with actuator ``name`` lost over LOSS (None: none lost): the position RMS
-    [mm] over the 50 s before, the loss, and the rest after; the axes the allocation reported
-    it could not give alone; the ticks short of the request during the loss."""
+def run_loss(
+    scenario_path: Path, name: str | None, told: bool = True
+) -> tuple[str, bool, list[float], list[str], int]:
+    """The scenario with actuator ``name`` failed on the vessel over LOSS (None: none), the
+    service ``told`` REPORT_AFTER later (else never): the position RMS [mm] over the 50 s
+    before, the loss, and the rest after; the axes the allocation said it could not give
+    without it; the ticks short of the request during the loss."""
     scenario: Scenario = load_scenario(scenario_path)
     g = scenario.guidance
     assert g.actuators is not None, "--lose needs a scenario with guidance.actuators"
+    if name is not None:
+        fault = ActuatorFault(name, LOSS[0], LOSS[1])
+        scenario = dataclasses.replace(scenario, actuator_faults=(fault,))
     allocation = AllocatedActuation(Allocator(g.actuators, g.period))
     lost_axes: list[str] = []
     short = [0]
+    report_at = round((LOSS[0] + REPORT_AFTER) / g.period)  # the tick the service is told
 
     def recorder(tick: TickRecord) -> None:
         rec(tick)
-        if name is not None and abs(tick.t - LOSS[0]) < 0.5 * g.period:
+        if name is not None and told and tick.k == report_at:
             lost_axes.extend(allocation.allocator.lose(name))  # from the next tick on
-        if name is not None and abs(tick.t - LOSS[1]) < 0.5 * g.period:
+        if name is not None and tick.k == round(LOSS[1] / g.period):
             allocation.allocator.restore(name)
         a = tick.allocated
         short[0] += a is not None and LOSS[0] < tick.t <= LOSS[1] and any(a.shortfall)
@@ -123,22 +134,26 @@ def run_loss(scenario_path: Path, name: str | None) -> tuple[str, list[float], l
     t = ts["t"]
     windows = ((LOSS[0] - 50.0, LOSS[0]), LOSS, (LOSS[1], scenario.duration))
     rms = [1e3 * float(np.sqrt(np.mean(err[(t > a) & (t <= b)] ** 2))) for a, b in windows]
-    return (name or "none lost", rms, lost_axes, short[0])
+    return (name or "none lost", told, rms, lost_axes, short[0])
 
 
 def main_loss(scenario_path: Path, workers: int) -> int:
     sc = load_scenario(scenario_path)
     assert sc.guidance.actuators is not None, "--lose needs a scenario with guidance.actuators"
-    names: list[str | None] = [None, *(a.name for a in sc.guidance.actuators.actuators)]
+    names: list[str | None] = [a.name for a in sc.guidance.actuators.actuators]
+    cases = [(None, True), *((n, told) for n in names for told in (True, False))]
     with ProcessPoolExecutor(workers) as pool:
-        results = list(pool.map(run_loss, [scenario_path] * len(names), names))
-    print(f"{sc.name}: each actuator lost at {LOSS[0]:g} s, back at {LOSS[1]:g} s; position "
-          f"RMS [mm] over {LOSS[0] - 50:g}-{LOSS[0]:g} s, the loss, {LOSS[1]:g}-"
+        results = list(pool.map(run_loss, [scenario_path] * len(cases), *zip(*cases, strict=True)))
+    print(f"{sc.name}: each actuator fails on the vessel at {LOSS[0]:g} s and works again at "
+          f"{LOSS[1]:g} s; the service told {REPORT_AFTER:g} s after the failure, or never; "
+          f"position RMS [mm] over {LOSS[0] - 50:g}-{LOSS[0]:g} s, the loss, {LOSS[1]:g}-"
           f"{sc.duration:g} s\n")  # fmt: skip
-    print("| lost | before | during | after | axes it cannot give alone | ticks short (loss) |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for name, (before, during, after), axes, short in results:
-        print(f"| {name} | {before:.2f} | {during:.2f} | {after:.2f} | "
+    print("| failed | service told | before | during | after | axes given up | ticks short "
+          "(loss) |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, told, (before, during, after), axes, short in results:
+        said = "-" if name == "none lost" else f"after {REPORT_AFTER:g} s" if told else "never"
+        print(f"| {name} | {said} | {before:.2f} | {during:.2f} | {after:.2f} | "
               f"{', '.join(axes) or 'none'} | {short} |")  # fmt: skip
     return 0
 

@@ -87,15 +87,19 @@ class ActuatorPlant:
         self.state: tuple[ActuatorCommand, ...] = actuators.at_rest()
         self.target: tuple[ActuatorCommand, ...] = self.state
 
-    def command(self, target: Sequence[ActuatorCommand]) -> None:
-        """Follow ``target`` (one command per actuator) from now on."""
+    def command(self, target: Sequence[ActuatorCommand | None]) -> None:
+        """Follow ``target`` (one command per actuator; None: spin down, keep the angle) from
+        now on."""
         if len(target) != len(self.state):
             raise ValueError(f"commands: expected {len(self.state)}, got {len(target)}")
-        self.target = tuple(target)
+        self.target = tuple(
+            ActuatorCommand(0.0, s.angle) if c is None else c
+            for c, s in zip(target, self.state, strict=True)
+        )
 
     def stop(self) -> None:
         """Spin down (no thrust), every angle where it is: a failsafe, a timeout, disarmed."""
-        self.target = tuple(ActuatorCommand(0.0, s.angle) for s in self.state)
+        self.command([None] * len(self.state))
 
     def failed(self, t: float) -> frozenset[str]:
         """The actuators failed at simulated time ``t`` [s]."""

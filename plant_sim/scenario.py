@@ -43,8 +43,10 @@ from service.config.guidance import (
     doc_vessel,
     guidance_from_mapping,
 )
+from service.core.errors import ParameterError
 from service.core.estimated_loop import NOISE_MARGIN_LIMIT, ReadingPattern, noise_margin
 from service.core.model import VesselParameters
+from service.core.passthrough import channel_count
 from service.core.sample_rate import DelayLimits, delay_limits
 
 
@@ -216,13 +218,19 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
 def check_runs_through_ardupilot(scenario: Scenario) -> None:
     """Raise `ConfigError` (naming the file) for what the ArduPilot runners cannot run: sensor
     models (ArduPilot simulates its own sensors and its EKF gives the state; the estimator may
-    smooth that state, ``guidance.estimator.reading_sigma``)."""
+    smooth that state, ``guidance.estimator.reading_sigma``), and more actuators than RC
+    passthrough has channels for (`service.core.passthrough`)."""
     if scenario.sensors is not None and scenario.sensors.profile != "ideal":
         raise ConfigError(
             "sensors.profile",
             f"{scenario.sensors.profile}: the ArduPilot runners simulate ArduPilot's own "
             "sensors; with guidance.estimator the service smooths its EKF's state",
         ).in_file(scenario.path)
+    if scenario.guidance.actuators is not None:
+        try:
+            channel_count(scenario.guidance.actuators)
+        except ParameterError as exc:
+            raise ConfigError("guidance.actuators", exc.message).in_file(scenario.path) from None
 
 
 def _sensors(

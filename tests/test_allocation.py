@@ -23,9 +23,8 @@ from plant_sim.scenario import load_scenario
 from plant_sim.simulate import TimeseriesRecorder, simulate
 from service.config.actuators import load_actuator_set
 from service.config.fields import ConfigError
-from service.config.frame import load_frame
 from service.config.guidance import load_guidance
-from service.core.actuation import AllocatedActuation
+from service.core.actuation import AllocatedActuation, PassthroughActuation
 from service.core.actuators import (
     Actuator,
     ActuatorCommand,
@@ -290,9 +289,12 @@ def test_profiles_and_runs_that_cannot_allocate_say_so():
         batch_run(sc, [1])
     config = load_guidance(FOUR_AZIMUTH)
     assert isinstance(SitlVehicleCodec.actuation(config), AllocatedActuation)
-    with pytest.raises(ValueError, match=r"guidance\.actuators is for vehicles the service"):
-        ArduPilotRoverCodec.actuation(dataclasses.replace(config, frame=load_frame(
-            ROOT / "deploy" / "vessels" / "cybership2.yaml")))  # fmt: skip
+    # Through ArduPilot: RC passthrough, eight channels for four azimuths; not for more
+    assert isinstance(ArduPilotRoverCodec.actuation(config), PassthroughActuation)
+    five = ActuatorSet("five", (*AZIMUTHS.actuators, dataclasses.replace(AZIMUTHS.actuators[0],
+                                                                         name="az4")))  # fmt: skip
+    with pytest.raises(ValueError, match=r"'five' needs 10 RC channels"):
+        ArduPilotRoverCodec.actuation(dataclasses.replace(config, actuators=five))
 
 
 @pytest.mark.slow  # a lockstep SITL: two processes

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from plant_sim.actuators import ActuatorPlant
 from plant_sim.ardupilot.gate import TickGate
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
@@ -115,8 +116,9 @@ def _start(text: str) -> float | str:
     return value
 
 
-def scenario_frame(scenario: Scenario) -> ThrusterFrame:
-    """The thruster frame of the scenario's vessel file.
+def scenario_frame(scenario: Scenario) -> ThrusterFrame | None:
+    """The thruster frame of the scenario's vessel file (None: the scenario's
+    ``guidance.actuators`` are driven through RC passthrough, and the file has none).
 
     Raises
     ------
@@ -126,7 +128,7 @@ def scenario_frame(scenario: Scenario) -> ThrusterFrame:
     doc = val.load_yaml(scenario.path)
     vessel_path = val.relative_path(doc["vessel"], "vessel", scenario.path.parent)
     frame = load_frame(vessel_path)
-    if frame is None:
+    if frame is None and scenario.guidance.actuators is None:
         raise ConfigError(
             "frame", "missing: ArduPilot's physics needs the thrusters", str(vessel_path)
         )
@@ -143,6 +145,7 @@ def build_physics(
     """The scenario's vessel, frame, disturbance and initial state as physics
     (``disturbance_start`` [s]; ``"signal"``: not before `DelayedDisturbance` is told)."""
     start = math.inf if isinstance(disturbance_start, str) else disturbance_start
+    acts = scenario.guidance.actuators
     return OmniBoatPhysics(
         scenario.truth,
         scenario_frame(scenario),
@@ -151,6 +154,7 @@ def build_physics(
         substeps=scenario.substeps,
         row_sink=writer.write_row if writer is not None else None,
         log_period=scenario.guidance.period if log_period is None else log_period,
+        actuators=None if acts is None else ActuatorPlant(acts, scenario.actuator_faults),
     )
 
 

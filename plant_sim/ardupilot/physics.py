@@ -1,7 +1,10 @@
 """Sans-IO physics of an omni CyberShip II for ArduPilot's JSON backend.
 
 Per new servo packet: the motor PWM -> thrust -> body force ``tau`` through the vessel's
-declared frame (:mod:`service.core.thrusters`), then the truth model (:mod:`service.core.model`'s
+declared frame (:mod:`service.core.thrusters`), or, with RC passthrough (``actuators``), the
+servo outputs -> each actuator's command (`service.core.passthrough`) -> what the actuators
+make following it (`plant_sim.actuators`: spin-up, turn rates, thrust maps, faults), then the
+truth model (:mod:`service.core.model`'s
 ``body_acceleration``, the equations the in-process simulator integrates) with the scenario's
 disturbance is advanced by ``1 / frame_rate`` with ``tau`` held. The reply carries what
 ArduPilot's simulated sensors need, in its frames:
@@ -33,10 +36,12 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from plant_sim.actuators import ActuatorPlant
 from plant_sim.ardupilot.json_backend import FrameTracker, PhysicsState, ServoPacket
 from plant_sim.disturbance import Disturbance
 from protocol.types import State, Vec3, wrap_angle
 from service.core.model import VesselParameters, body_acceleration
+from service.core.passthrough import channel_count, commands_for_pwm
 from service.core.thrusters import ThrusterFrame, force_from_pwm
 from service.record.timeseries import row
 
@@ -80,8 +85,9 @@ class OmniBoatPhysics:
     ----------
     truth : VesselParameters
         The vessel integrated.
-    frame : ThrusterFrame
-        Its thrusters; ``frame.servo_channels`` says which packet outputs drive them.
+    frame : ThrusterFrame or None
+        Its thrusters; ``frame.servo_channels`` says which packet outputs drive them (None:
+        ``actuators`` drive it).
     disturbance : Disturbance
         ``b(t)`` [N, N, N m] in the body frame, ``t`` the physics time.
     x0 : sequence of 6 floats
@@ -94,23 +100,34 @@ class OmniBoatPhysics:
         reference and the estimate are NaN (the physics knows neither).
     log_period : float
         [s] between rows.
+    actuators : ActuatorPlant, optional
+        RC passthrough: servo outputs 1..n drive these actuators (`service.core.passthrough`)
+        instead of the frame's thrusters.
     """
 
     def __init__(
         self,
         truth: VesselParameters,
-        frame: ThrusterFrame,
+        frame: ThrusterFrame | None,
         disturbance: Disturbance,
         x0: Sequence[float],
         *,
         substeps: int = 1,
         row_sink: RowSink | None = None,
         log_period: float = 0.01,
+        actuators: ActuatorPlant | None = None,
     ) -> None:
         if len(x0) != 6:
             raise ValueError(f"x0 needs 6 components (x, y, psi, u, v, r), got {len(x0)}")
         self.truth = truth
         self.frame = frame
+        self.actuators = actuators
+        if actuators is not None:
+            self._outputs = tuple(range(1, channel_count(actuators.actuators) + 1))
+        elif frame is not None:
+            self._outputs = frame.servo_channels
+        else:
+            raise ValueError("the physics needs a thruster frame or passthrough actuators")
         self.disturbance = disturbance
         self.x: State = tuple(float(v) for v in x0)  # type: ignore[assignment]
         self.t = 0.0  # [s] physics time
@@ -131,8 +148,9 @@ class OmniBoatPhysics:
         self._mid: tuple[float, float, float, float, float, float] | None = None
 
     def motor_pwm(self, packet: ServoPacket) -> tuple[int, ...]:
-        """The PWM [us] of each thruster, in motor order, from a servo packet."""
-        return tuple(packet.pwm[ch - 1] for ch in self.frame.servo_channels)
+        """The PWM [us] of each thruster, in motor order (or of each passthrough channel),
+        from a servo packet."""
+        return tuple(packet.pwm[ch - 1] for ch in self._outputs)
 
     def on_packet(self, packet: ServoPacket) -> PhysicsState:
         """Answer a servo packet: step by ``1 / frame_rate`` unless it repeats the last
@@ -144,12 +162,20 @@ class OmniBoatPhysics:
             self.counters.rate_changes += 1
         self._frame_rate = packet.frame_rate
         pwm = self.motor_pwm(packet)
+        dt = 1.0 / packet.frame_rate
+        acts = self.actuators
         if pwm != self._pwm:
-            self._pwm, self._pwm_force = pwm, force_from_pwm(self.frame, pwm)
+            self._pwm = pwm
             self.pwm_changed_at = self.t
-            if self.thrust_started is None and any(self._pwm_force):
-                self.thrust_started = self.t
-        self.step(self._pwm_force, 1.0 / packet.frame_rate)
+            if acts is None:
+                assert self.frame is not None  # (__init__)
+                self._pwm_force = force_from_pwm(self.frame, pwm)
+            else:
+                acts.command(commands_for_pwm(acts.actuators, pwm))
+        tau = self._pwm_force if acts is None else acts.step(self.t, dt, self.x[3])
+        if self.thrust_started is None and any(tau):
+            self.thrust_started = self.t
+        self.step(tau, dt)
         self.counters.frames += 1
         return self.report()
 

@@ -61,6 +61,7 @@ log = logging.getLogger("plant_sim.ardupilot")
 
 ROOT = Path(__file__).resolve().parents[2]
 PARM = ROOT / "deploy" / "ardupilot" / "cybership2-omni.parm"
+PASSTHROUGH_PARM = ROOT / "deploy" / "ardupilot" / "cybership2-passthrough.parm"  # actuators
 DEFAULT_BINARY = Path.home() / ".cache/ardupilot-sitl/ardupilot/build/sitl/bin/ardurover"
 MAVLINK_PORT = 5760  # [tcp] SERIAL0 of instance 0; instance N adds 10 N
 GCS_PORT = 5762  # [tcp] SERIAL1 of instance 0, for a ground station
@@ -193,7 +194,8 @@ def run_ardupilot_sitl(
         raise SitlError("no free ArduPilot instance ports (-I 3..39)")
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="ardurover-"))
-    run_parm = _write_run_parameters(work, speedup)
+    parm = PARM if scenario.guidance.actuators is None else PASSTHROUGH_PARM
+    run_parm = _write_run_parameters(work, parm, speedup)
     run = _Run(
         scenario=scenario,
         out_dir=out_dir,
@@ -225,14 +227,14 @@ def _rover_defaults(binary: Path) -> Path:
     return defaults
 
 
-def _write_run_parameters(work: Path, speedup: float) -> Path:
-    """The parameter file with this run's additions at the end, in ``work``.
+def _write_run_parameters(work: Path, parm: Path, speedup: float) -> Path:
+    """The parameter file ``parm`` with this run's additions at the end, in ``work``.
 
     One file: a third --defaults file loses parameters of the second (measured:
     MAV1_POSITION back to 1 Hz).
     """
-    run_parm = work / PARM.name
-    run_parm.write_text(PARM.read_text() + "#\n# This run:\n" + extra_parameters(speedup))
+    run_parm = work / parm.name
+    run_parm.write_text(parm.read_text() + "#\n# This run:\n" + extra_parameters(speedup))
     return run_parm
 
 

@@ -13,6 +13,7 @@ Schema (``deploy/actuators/`` has two complete ones)::
         max_forward: 2.0                  # [N] thrust ahead
         max_astern: 1.0                   # [N] thrust astern (0: none)
         thrust_rate: 10.0                 # [N/s] optional; spin-up (default: none)
+        thrust_law: quadratic             # optional: T ~ n^2 (default) or linear, T ~ n
         angle_deg: 0.0                    # propeller, tunnel: direction of thrust; azimuth: at rest
         angle_limit_deg: 35.0             # rudder: largest |delta|
         angle_rate_deg: 200.0             # rudder, azimuth [deg/s]
@@ -38,11 +39,12 @@ __all__ = ["actuator_set_from_mapping", "load_actuator_set"]
 
 _COMMON = ("name", "type", "x", "y", "max_forward", "max_astern")
 _OPTIONAL = {
-    ActuatorKind.PROPELLER: ("thrust_rate", "angle_deg"),
-    ActuatorKind.TUNNEL: ("thrust_rate", "angle_deg", "speed_half"),
-    ActuatorKind.PROPELLER_RUDDER: ("thrust_rate", "angle_limit_deg", "angle_rate_deg",
-                                    "lift_slope"),
-    ActuatorKind.AZIMUTH: ("thrust_rate", "angle_deg", "angle_rate_deg", "forbidden_deg"),
+    ActuatorKind.PROPELLER: ("thrust_rate", "thrust_law", "angle_deg"),
+    ActuatorKind.TUNNEL: ("thrust_rate", "thrust_law", "angle_deg", "speed_half"),
+    ActuatorKind.PROPELLER_RUDDER: ("thrust_rate", "thrust_law", "angle_limit_deg",
+                                    "angle_rate_deg", "lift_slope"),
+    ActuatorKind.AZIMUTH: ("thrust_rate", "thrust_law", "angle_deg", "angle_rate_deg",
+                           "forbidden_deg"),
 }  # fmt: skip
 _REQUIRED = {ActuatorKind.PROPELLER_RUDDER: ("angle_limit_deg", "lift_slope")}
 
@@ -111,6 +113,8 @@ def _actuator(data: Any, path: str, length: float, beam: float) -> Actuator:
             max_forward=num("max_forward", positive=True),
             max_astern=num("max_astern", nonnegative=True),
             thrust_rate=num("thrust_rate", math.inf, positive=True),
+            linear=val.text(data.get("thrust_law", "quadratic"), val.join(path, "thrust_law"),
+                            ("quadratic", "linear")) == "linear",
             angle=math.radians(num("angle_deg", 0.0)),
             angle_limit=math.radians(num("angle_limit_deg", 180.0, positive=True, maximum=90.0
                                          if kind is ActuatorKind.PROPELLER_RUDDER else 180.0)),

@@ -12,7 +12,8 @@ vehicle's codec then only encodes ``Applied.command`` (or the force itself).
 A profile picks its actuation (`service.vehicles`): ours takes the force as it is
 (`ForceActuation`), or, with ``guidance.actuators``, the force the allocation's commands make
 (`AllocatedActuation`); ArduPilot Rover on an omni frame gets RC inputs through its mixer
-(`OmniFrameActuation`).
+(`OmniFrameActuation`), or with ``guidance.actuators`` each actuator's PWM through RC
+passthrough (`PassthroughActuation`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import NamedTuple, Protocol
 from protocol.types import ActuatorSetpoint, Vec3
 from service.core.actuators import ActuatorCommand, ActuatorSet, speed_for_thrust, wrap_pi
 from service.core.allocation import Allocated, Allocator
+from service.core.passthrough import commands_for_pwm, pwm_for_commands
 from service.core.thrusters import RcOverride, ThrusterFrame, rc_override_for_force
 
 __all__ = [
@@ -31,6 +33,7 @@ __all__ = [
     "Applied",
     "ForceActuation",
     "OmniFrameActuation",
+    "PassthroughActuation",
 ]
 
 
@@ -104,3 +107,19 @@ class OmniFrameActuation:
     def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
         rc = rc_override_for_force(self.frame, tau)
         return Applied(rc.force, rc.saturated, rc)
+
+
+class PassthroughActuation(AllocatedActuation):
+    """ArduPilot Rover with RC passthrough (`service.core.passthrough`): the allocation's
+    commands as whole-microsecond PWM, one channel each; what it applies is what the rounded
+    commands make."""
+
+    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
+        self.last = out = self.allocator.allocate(tau, surge_speed)
+        acts = self.allocator.actuators
+        sent = commands_for_pwm(acts, pwm_for_commands(acts, out.commands))
+        rounded = tuple(c if c is not None else ActuatorCommand(0.0) for c in sent)
+        achieved = acts.force(rounded, surge_speed)
+        return Applied(
+            achieved, any(s != 0.0 for s in out.shortfall), AllocatedCommands(acts, rounded)
+        )

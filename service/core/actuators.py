@@ -16,7 +16,8 @@ Thrust ``T`` [N] is within ``[-max_astern, max_forward]`` and changes at most ``
 [N/s] (the spin-up of the propeller); angles (rudder, azimuth) at most ``angle_rate`` [rad/s].
 A command's thrust maps to a normalised propeller speed ``n`` in [-1, 1] by the quadratic law
 ``T = max_forward n^2`` ahead and ``-max_astern n^2`` astern (`speed_for_thrust`): what a
-motor controller is sent.
+motor controller is sent. A thruster whose controller is calibrated to thrust (``linear``, as
+ArduPilot's MOT_THST_EXPO 0 assumes) has ``T = max_forward n`` and ``max_astern n``.
 
 The force and moment on the hull: ``X = sum F_x``, ``Y = sum F_y``, ``N = sum (x F_y - y
 F_x)`` (positive N turns the bow to starboard).
@@ -69,6 +70,7 @@ class Actuator:
     max_forward: float  # [N] thrust ahead, > 0
     max_astern: float  # [N] thrust astern (a positive number; 0: none)
     thrust_rate: float = math.inf  # [N/s] largest change of thrust
+    linear: bool = False  # thrust proportional to the command (else to its square)
     angle: float = 0.0  # [rad] direction of thrust (propeller, tunnel); an azimuth's at rest
     angle_limit: float = math.pi  # [rad] |delta| of a rudder; an azimuth turns fully
     angle_rate: float = math.inf  # [rad/s] rudder or azimuth
@@ -191,14 +193,16 @@ class ActuatorSet:
 
 def speed_for_thrust(act: Actuator, thrust: float) -> float:
     """The normalised propeller speed in [-1, 1] for ``thrust`` [N] (module notes)."""
+    law = (lambda f: f) if act.linear else math.sqrt
     if thrust >= 0.0:
-        return math.sqrt(min(thrust / act.max_forward, 1.0))
+        return law(min(thrust / act.max_forward, 1.0))
     if act.max_astern == 0.0:
         return 0.0
-    return -math.sqrt(min(-thrust / act.max_astern, 1.0))
+    return -law(min(-thrust / act.max_astern, 1.0))
 
 
 def thrust_for_speed(act: Actuator, n: float) -> float:
     """The thrust [N] of normalised propeller speed ``n`` in [-1, 1] (module notes)."""
     n = min(max(n, -1.0), 1.0)
-    return act.max_forward * n * n if n >= 0.0 else -act.max_astern * n * n
+    m = abs(n) if act.linear else n * n
+    return act.max_forward * m if n >= 0.0 else -act.max_astern * m

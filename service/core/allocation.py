@@ -12,9 +12,10 @@ force error and ``R`` the effort. An actuator's reach this tick is its limits in
 what its rates allow from its last command over one period:
 
 * thrust within ``[-max_astern, max_forward]`` and ``thrust_rate`` of the last;
-* a rudder's lift, linearised about the thrust it can have this tick: ``L`` within
-  ``lift_slope * T_0 * [delta_lo, delta_hi]``, the rudder angles reachable this tick, ``T_0`` the
-  last thrust moved as far toward more as its rate allows (none astern);
+* a rudder's lift ``L = lift_slope * T * delta``: with the propeller ahead, ``T >= 0`` and
+  ``delta`` within the angles reachable this tick, exactly the cone ``lift_slope * delta_lo * T
+  <= L <= lift_slope * delta_hi * T`` (linear in ``T`` and ``L``); astern or at rest, no lift
+  (no slipstream), and a propeller ahead goes astern through a tick at zero;
 * an azimuth's force within the sector of directions it can turn to this tick (``angle_rate``),
   cut where a forbidden sector begins (it does not turn through one), and within its thrust
   (an 8-sided polygon inside the circle ``|F| <= T_max``: at most 7.6 % of the reach lost
@@ -280,10 +281,19 @@ class Allocator:
         B[:, j] = (0.0, 1.0, x)  # F_y
         if act.kind is ActuatorKind.PROPELLER_RUDDER:
             d_lo, d_hi = self._angle_range(act, last.angle)
-            t0 = max(t_hi if last.thrust >= 0.0 else last.thrust, 0.0)
+            if last.thrust <= 0.0:  # astern or at rest: no slipstream over the rudder now
+                lower[i], upper[i] = t_lo, t_hi
+                lower[j] = upper[j] = 0.0
+                return Reach(t_lo, t_hi, d_lo, d_hi)
+            # Ahead: L = s T delta with T >= 0 and delta in [d_lo, d_hi] is exactly the cone
+            # s d_lo T <= L <= s d_hi T (linear in T and L); astern waits for T = 0.
+            t_lo = max(t_lo, 0.0)
+            sl = act.lift_slope
             lower[i], upper[i] = t_lo, t_hi
-            k = act.lift_slope * t0
-            lower[j], upper[j] = k * d_lo, k * d_hi
+            lower[j] = sl * min(d_lo * t_lo, d_lo * t_hi)
+            upper[j] = sl * max(d_hi * t_lo, d_hi * t_hi)
+            rows.append((i, j, (-sl * d_hi, 1.0), 0.0))  # L <= s d_hi T
+            rows.append((i, j, (sl * d_lo, -1.0), 0.0))  # L >= s d_lo T
             return Reach(t_lo, t_hi, d_lo, d_hi)
         # Azimuth: no astern (it turns instead); the cone of directions and the polygon, and
         # its spin-down: along its present direction at least what the rate leaves of the last

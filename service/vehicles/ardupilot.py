@@ -27,10 +27,13 @@ Commands
     before the observer sees it: the profile's actuation (`OmniFrameActuation`, the vessel file's
     frame model) turns the law's force into ch1 (steering = yaw), ch3 (throttle = surge) and ch4
     (lateral = sway) and the force those give; this codec only puts that command on the wire,
-    the other channels left alone (UINT16_MAX).
+    the other channels left alone (UINT16_MAX). With ``guidance.actuators`` the service
+    allocates instead (`PassthroughActuation`): each actuator's PWM on RC9-RC16, which
+    ArduPilot passes to servo outputs 1-8 (SERVOn_FUNCTION 59-66;
+    ``deploy/ardupilot/cybership2-passthrough.parm``, `service.core.passthrough`).
 Failsafe
     A failsafe setpoint (or one without its RC command) releases the three channels (0: back
-    to the pilot's RC). ArduPilot
+    to the pilot's RC) and RC9-RC16 (65534; SITL's RC holds 0 us there: no thrust). ArduPilot
     releases them itself after RC_OVERRIDE_TIME without an override and, with FS_GCS_ENABLE,
     holds the boat (FS_ACTION 2, Hold) when our HEARTBEAT stops: see
     ``deploy/ardupilot/cybership2-omni.parm`` and docs/ardupilot.md.
@@ -45,9 +48,15 @@ from typing import Any
 from protocol.constants import MS_PER_S, MsgId
 from protocol.types import SensorReading, VesselState, wrap_angle
 from service.config.guidance import GuidanceConfig
-from service.core.actuation import Actuation, OmniFrameActuation
+from service.core.actuation import (
+    Actuation,
+    AllocatedCommands,
+    OmniFrameActuation,
+    PassthroughActuation,
+)
+from service.core.allocation import Allocator
 from service.core.geodesy import DEG_TO_E7
-from service.core.thrusters import RcOverride
+from service.core.passthrough import channel_count, pwm_for_commands
 from service.events import Actuate, Event, OriginReceived, ReadingReceived, StateReceived
 from service.options import VehicleTraits
 from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
@@ -57,6 +66,7 @@ PAIR_WINDOW = 5  # [ms] LOCAL_POSITION_NED and ATTITUDE this close in time_boot_
 PAIR_HOLD = 20  # [ms] at most this far apart they still pair, the heading carried by the yaw rate
 RC_IGNORE = 65535  # [-] RC_CHANNELS_OVERRIDE: leave this channel as it is
 RC_RELEASE = 0  # [-] RC_CHANNELS_OVERRIDE ch1-8: back to the RC radio
+RC_RELEASE_9_16 = 65534  # [-] RC_CHANNELS_OVERRIDE ch9-16: back to the RC radio (0: ignore)
 UNSAID = (math.nan,) * 6  # the EKF's messages carry no covariance: the noise is not said
 
 ARDUPILOT_TRAITS = VehicleTraits(
@@ -84,23 +94,22 @@ class ArduPilotRoverCodec(VehicleCodec):
 
     @classmethod
     def actuation(cls, config: GuidanceConfig) -> Actuation:
-        """The omni frame's model (the vessel file's ``frame:``).
+        """The omni frame's model (the vessel file's ``frame:``), or with
+        ``guidance.actuators`` the service's allocation through RC passthrough.
 
         Raises
         ------
         ValueError
-            Without a frame (the force cannot be turned into RC inputs).
+            Neither a frame nor actuators (the force cannot be turned into RC inputs), or more
+            actuators than passthrough has channels for.
         """
+        if config.actuators is not None:
+            channel_count(config.actuators)  # raises a ParameterError (a ValueError)
+            return PassthroughActuation(Allocator(config.actuators, config.period))
         if config.frame is None:
             raise ValueError(
                 "vehicle profile ardupilot: the vessel file has no frame: section (thrusters, "
                 "PWM, RC), needed to turn forces into RC overrides"
-            )
-        if config.actuators is not None:
-            raise ValueError(
-                "vehicle profile ardupilot: guidance.actuators is for vehicles the service "
-                "allocates to; ArduPilot mixes its omni frame itself (RC passthrough to each "
-                "actuator is not built yet)"
             )
         return OmniFrameActuation(config.frame)
 
@@ -137,14 +146,19 @@ class ArduPilotRoverCodec(VehicleCodec):
 
     def encode_actuate(self, output: Actuate) -> Sequence[Any]:
         rc, system, component = output.command, *self.target
-        if output.setpoint.failsafe or not isinstance(rc, RcOverride):  # back to the pilot's RC
-            steering = throttle = lateral = RC_RELEASE
-        else:
-            steering, throttle, lateral = rc.steering_us, rc.throttle_us, rc.lateral_us
-        i = RC_IGNORE
+        i, r = RC_IGNORE, RC_RELEASE
+        if output.setpoint.failsafe or rc is None:  # every channel back to the pilot's RC
+            released = (RC_RELEASE_9_16,) * 8  # passthrough's: SITL's RC holds 0 us there
+            return (
+                self.mav.rc_channels_override_encode(system, component, r, i, r, r, i, i, i, i,
+                                                     *released),
+            )  # fmt: skip
+        if isinstance(rc, AllocatedCommands):  # passthrough: RC9 on, ch1-8 left alone
+            pwm = pwm_for_commands(rc.actuators, rc.commands)
+            return (self.mav.rc_channels_override_encode(system, component, *(i,) * 8, *pwm),)
         return (
             self.mav.rc_channels_override_encode(
-                system, component, steering, i, throttle, lateral, i, i, i, i
+                system, component, rc.steering_us, i, rc.throttle_us, rc.lateral_us, i, i, i, i
             ),
         )
 
