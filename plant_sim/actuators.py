@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 from protocol.types import Vec3
 from service.config import fields as val
 from service.config.fields import ConfigError
-from service.core.actuators import ActuatorCommand, ActuatorSet
+from service.core.actuators import ActuatorCommand, ActuatorKind, ActuatorSet
 
 __all__ = ["ActuatorFault", "ActuatorPlant", "faults_from_list"]
 
@@ -86,6 +86,12 @@ class ActuatorPlant:
         self.faults = tuple(faults)
         self.state: tuple[ActuatorCommand, ...] = actuators.at_rest()
         self.target: tuple[ActuatorCommand, ...] = self.state
+        # The force of settled actuators, kept while neither they, the faults nor (with a
+        # tunnel thruster) the speed change: ArduPilot's physics steps at 1200 Hz, its
+        # commands change at 100.
+        self._speed_matters = any(a.kind is ActuatorKind.TUNNEL for a in actuators.actuators)
+        self._settled_key: tuple[object, ...] | None = None
+        self._settled: Vec3 = (0.0, 0.0, 0.0)
 
     def command(self, target: Sequence[ActuatorCommand | None]) -> None:
         """Follow ``target`` (one command per actuator; None: spin down, keep the angle) from
@@ -108,19 +114,29 @@ class ActuatorPlant:
     def step(self, t: float, h: float, surge_speed: float) -> Vec3:
         """The force [N, N, N m] to hold over ``[t, t + h]`` at forward speed ``surge_speed``
         [m/s] (the actuators at the step's middle); the actuators move on to ``t + h``."""
+        failed = self.failed(t) if self.faults else frozenset()
+        if self.state == self.target:  # settled (most steps): the force of what they hold
+            key = (self.target, failed, surge_speed if self._speed_matters else 0.0)
+            if key != self._settled_key:
+                self._settled_key = key
+                self._settled = self._force(self.target, failed, surge_speed)
+            return self._settled
         acts = self.actuators.actuators
         middle = [
             a.respond(s, c, 0.5 * h) for a, s, c in zip(acts, self.state, self.target, strict=True)
         ]
-        tau = self.force(middle, t, surge_speed)
         self.state = tuple(
             a.respond(s, c, h) for a, s, c in zip(acts, self.state, self.target, strict=True)
         )
-        return tau
+        return self._force(middle, failed, surge_speed)
 
     def force(self, state: Sequence[ActuatorCommand], t: float, surge_speed: float) -> Vec3:
         """What actuators at ``state`` make at time ``t`` [s] (the failed ones nothing)."""
-        failed = self.failed(t) if self.faults else frozenset()
+        return self._force(state, self.failed(t) if self.faults else frozenset(), surge_speed)
+
+    def _force(
+        self, state: Sequence[ActuatorCommand], failed: frozenset[str], surge_speed: float
+    ) -> Vec3:
         if failed:
             state = [
                 ActuatorCommand(0.0, s.angle) if a.name in failed else s

@@ -42,6 +42,7 @@ from tests.conftest import ROOT
 
 DURATION = 120.0  # [s] of the scenario in lockstep
 ARDUPILOT_GUIDANCE = ROOT / "deploy" / "ardupilot" / "paper-ardupilot.yaml"
+PASSTHROUGH_GUIDANCE = ROOT / "deploy" / "ardupilot" / "paper-passthrough.yaml"
 CONVERGED = 80.0  # [s] after which the bounds hold
 REALTIME_DURATION = 15.0  # [s] of the scenario on the wall clock (after 24 s to arm)
 
@@ -181,3 +182,32 @@ def test_the_disturbance_starts_at_the_signal(paper: Scenario) -> None:
     _start_disturbance(physics)  # a second signal changes nothing
     physics.t = 40.0
     assert physics.disturbance(30.0) == pytest.approx(paper.disturbance()(0.0))
+
+
+@pytest.mark.slow
+def test_through_ardupilot_s_rc_passthrough_the_service_s_allocation_tracks(
+    tmp_path: Path,
+) -> None:
+    """`deploy/ardupilot/paper-passthrough.yaml`: the same four thrusters, allocated by the
+    service and driven on RC9-RC12 through ArduPilot's passthrough (no mixer), converges as the
+    omni mixer's run does; the physics' force is the allocation's (the observer's error is the
+    disturbance's)."""
+    binary = ardurover_binary()
+    scenario = load_scenario(PASSTHROUGH_GUIDANCE)
+    s, _ = run_ardupilot_sitl(
+        scenario, tmp_path, binary, speedup=10.0, duration=DURATION, instance=free_instance(),
+        figures=False,
+    )  # fmt: skip
+    truth, tracking, estimation = _errors(tmp_path, CONVERGED)
+    assert truth["t"][-1] >= DURATION - 0.5
+    assert np.sqrt(np.mean(tracking**2)) < 0.06, s
+    assert np.sqrt(np.mean(estimation**2)) < 0.05, s
+    assert s["ardupilot"]["failsafe_events"] == 0
+    # The force the physics applied (its record) is what the service said its commands make
+    physics = Timeseries.read_csv(tmp_path / "timeseries.csv")
+    est = Timeseries.read_csv(tmp_path / "estimate.csv")
+    late = est["t"] >= CONVERGED
+    for axis in ("surge", "sway", "yaw"):
+        applied = np.interp(est["t_vehicle"][late], physics["t"], physics[f"tau_{axis}"])
+        sent = est[f"tau_{axis}"][late]
+        assert np.sqrt(np.mean((applied - sent) ** 2)) < 0.1 * np.sqrt(np.mean(sent**2)), axis
