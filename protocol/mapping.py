@@ -239,6 +239,20 @@ def _check_type(msg: Any, expected: str) -> None:
         raise MessageRejected(expected, f"expected a {expected} message, got {msg_type}")
 
 
+def _check_target(msg: Any, name: str, own_system: int | None, own_component: int | None) -> None:
+    """Reject a message of type ``name`` addressed to another system, or to a component that
+    is neither 0 (all) nor ours (None: not checked)."""
+    if own_system is not None and msg.target_system != own_system:
+        raise MessageRejected(
+            f"{name}.target_system", f"expected {own_system}, got {msg.target_system}"
+        )
+    if own_component is not None and msg.target_component not in (0, own_component):
+        raise MessageRejected(
+            f"{name}.target_component",
+            f"expected 0 or {own_component}, got {msg.target_component}",
+        )
+
+
 def _check_int_range(field: str, value: int, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise MessageRejected(field, f"expected an integer in [{low}, {high}], got {value!r}")
@@ -551,15 +565,7 @@ def decode_force_setpoint(
     """
     name = "GUIDANCE_FORCE_SETPOINT"
     _check_type(msg, name)
-    if own_system is not None and msg.target_system != own_system:
-        raise MessageRejected(
-            f"{name}.target_system", f"expected {own_system}, got {msg.target_system}"
-        )
-    if own_component is not None and msg.target_component not in (0, own_component):
-        raise MessageRejected(
-            f"{name}.target_component",
-            f"expected 0 or {own_component}, got {msg.target_component}",
-        )
+    _check_target(msg, name, own_system, own_component)
     time_s = _time_from_usec(f"{name}.time_usec", msg.time_usec)
     state_time_s = _time_from_usec(f"{name}.state_time_usec", msg.state_time_usec)
     seq = check_uint32(f"{name}.seq", msg.seq)
@@ -611,15 +617,7 @@ def decode_actuator_setpoint(
     `MessageRejected` naming the field (the target checks as `decode_force_setpoint`'s)."""
     name = "GUIDANCE_ACTUATOR_SETPOINT"
     _check_type(msg, name)
-    if own_system is not None and msg.target_system != own_system:
-        raise MessageRejected(
-            f"{name}.target_system", f"expected {own_system}, got {msg.target_system}"
-        )
-    if own_component is not None and msg.target_component not in (0, own_component):
-        raise MessageRejected(
-            f"{name}.target_component",
-            f"expected 0 or {own_component}, got {msg.target_component}",
-        )
+    _check_target(msg, name, own_system, own_component)
     n = _check_int_range(f"{name}.count", msg.count, 1, ACTUATOR_SLOTS)
     setpoint = ActuatorSetpoint(
         time_s=_time_from_usec(f"{name}.time_usec", msg.time_usec),
