@@ -121,7 +121,8 @@ def run_loss(
     def recorder(tick: TickRecord) -> None:
         rec(tick)
         if name is not None and told and tick.k == report_at:
-            lost_axes.extend(allocation.allocator.lose(name))  # from the next tick on
+            allocation.allocator.lose(name)  # from the next tick on
+            lost_axes.extend(allocation.allocator.uncontrollable())
         if name is not None and tick.k == round(LOSS[1] / g.period):
             allocation.allocator.restore(name)
         a = tick.allocated

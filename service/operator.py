@@ -8,8 +8,9 @@ The query's thread hands the request to the control loop (`OperatorRequests.subm
 for its answer; the loop takes it before its next tick (`OperatorRequests.take`) and the
 allocation reconfigures from that tick on (`service.core.allocation.Allocator.lose`).
 `reconfigure` is that step, sans IO: it changes the allocation and says in one line what it
-did, and which axes the actuators left cannot give (the allocation gives those up: their force
-error is not chased, the others are still met).
+did, what the actuators left can give on each axis alone (`Allocator.capacity`) and which
+axes they cannot give at all (the allocation gives those up: their force error is not chased,
+the others are still met).
 
 Why not a MAVLink command: the service's MAVLink link is to its vehicle, not to a ground
 station (ArduPilot's GCS talks to ArduPilot), and zenoh is already the service's shore side,
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from service.core.actuation import AllocatedActuation
+from service.core.allocation import AXES, Allocator, given_up
 
 __all__ = ["ACTIONS", "OperatorRequest", "OperatorRequests", "reconfigure"]
 
@@ -40,6 +42,7 @@ class OperatorRequest:
 
     action: str | None
     name: str | None
+    capacity: tuple[tuple[float, float], ...] | None = None  # after it, worked out beforehand
     done: threading.Event = field(default_factory=threading.Event)
     reply: dict[str, Any] = field(default_factory=dict)
 
@@ -56,7 +59,7 @@ def reconfigure(
     if actuation is None:
         return {"error": "actuators: this service does not allocate (no guidance.actuators)"}, None
     alloc = actuation.allocator
-    names = [a.name for a in alloc.actuators.actuators]
+    names = list(alloc.names)
     line = None
     if request.action is not None:
         if request.action not in ACTIONS:
@@ -66,20 +69,26 @@ def reconfigure(
         if request.name not in names:
             return {"error": f"{request.action}: {request.name!r} is not one of {names}"}, None
         if request.action == "lose":
-            given_up = alloc.lose(request.name)
-            left = (
-                f"{', '.join(given_up)} cannot be given without it and are given up"
-                if given_up
-                else "every axis still controllable"
-            )
-            line = f"actuator {request.name} lost: allocating without it from tick {tick}; {left}"
+            alloc.lose(request.name)
+            line = f"actuator {request.name} lost: allocating without it from tick {tick}; "
         else:
             alloc.restore(request.name)
-            line = f"actuator {request.name} restored: allocating to it from tick {tick}"
+            line = f"actuator {request.name} restored: allocating to it from tick {tick}; "
+    capacity = request.capacity if request.capacity is not None else alloc.capacity()
+    lost = given_up(capacity, alloc.settings.shortfall_tolerance)
+    if line is not None:
+        alone = ", ".join(
+            f"{axis} {lo:.2f}..{hi:.2f} {unit}"
+            for axis, (lo, hi), unit in zip(AXES, capacity, ("N", "N", "N m"), strict=True)
+        )
+        line += f"alone the actuators give {alone}"
+        if lost:
+            line += f"; {', '.join(lost)} given up"
     reply = {
         "actuators": names,
         "lost": sorted(alloc.lost),
-        "uncontrollable": alloc.uncontrollable(),
+        "capacity": {axis: list(ends) for axis, ends in zip(AXES, capacity, strict=True)},
+        "uncontrollable": lost,
         "from_tick": tick,
     }
     if line is not None:
@@ -88,9 +97,18 @@ def reconfigure(
 
 
 class OperatorRequests:
-    """Requests handed from a query's thread to the control loop (module notes)."""
+    """Requests handed from a query's thread to the control loop (module notes).
 
-    def __init__(self) -> None:
+    Parameters
+    ----------
+    allocator : Allocator, optional
+        The service's: the query's thread works out what the actuators can give after the
+        request (`Allocator.capacity`, tens of ms) before handing it over, so that the loop
+        only applies it. None: the service does not allocate (every request is refused).
+    """
+
+    def __init__(self, allocator: Allocator | None = None) -> None:
+        self.allocator = allocator
         self._queue: queue.SimpleQueue[OperatorRequest] = queue.SimpleQueue()
 
     def submit(
@@ -103,11 +121,14 @@ class OperatorRequests:
         if unknown or len(asked) > 1:
             got = dict(parameters)
             return {"error": f"parameters: expected one of lose=NAME, restore=NAME, got {got}"}
-        request = (
-            OperatorRequest(asked[0], parameters[asked[0]])
-            if asked
-            else OperatorRequest(None, None)
-        )
+        action = asked[0] if asked else None
+        request = OperatorRequest(action, parameters[action] if action else None)
+        alloc = self.allocator
+        if alloc is not None and (action is None or request.name in alloc.names):
+            lost = set(alloc.lost)  # a copy: the loop owns the set
+            if request.name is not None:
+                (lost.add if action == "lose" else lost.discard)(request.name)
+            request.capacity = alloc.capacity(lost)
         self._queue.put(request)
         if not request.done.wait(timeout):
             return {"error": f"the control loop did not take the request within {timeout:g} s"}

@@ -35,6 +35,7 @@ from typing import Any
 from protocol.mavlink import peer_binding
 from protocol.types import GuidanceStatus, MessageRejected
 from service.config.guidance import GuidanceConfig
+from service.core.actuation import AllocatedActuation
 from service.events import Actuate, PeerReport, Status, Ticked
 from service.link import LinkSettings
 from service.node import TickOutput
@@ -138,7 +139,9 @@ class GuidanceService:
         self._reports = self.session.reports
         self._closed = False
         self._empty_wakeups = 0
-        self.requests = OperatorRequests()  # from shore (service.operator), taken before a tick
+        allocated = actuation if isinstance(actuation, AllocatedActuation) else None
+        # From shore (service.operator), taken before a tick
+        self.requests = OperatorRequests(None if allocated is None else allocated.allocator)
 
     @property
     def errors(self) -> dict[str, int]:

@@ -220,10 +220,11 @@ def test_the_operator_s_requests_change_the_allocation_and_bad_ones_say_why():
     actuation = AllocatedActuation(Allocator(PAIR, 0.01))
     reply, line = reconfigure(actuation, OperatorRequest("lose", "bow"), 12)
     assert line == (
-        "actuator bow lost: allocating without it from tick 12; sway, yaw cannot be given "
-        "without it and are given up"
+        "actuator bow lost: allocating without it from tick 12; alone the actuators give surge "
+        "-1.00..2.00 N, sway 0.00..0.00 N, yaw 0.00..0.00 N m; sway, yaw given up"
     )
     assert reply["lost"] == ["bow"] and reply["uncontrollable"] == ["sway", "yaw"]
+    assert reply["capacity"]["surge"] == [-1.0, 2.0]
     reply, line = reconfigure(actuation, OperatorRequest("restore", "bow"), 13)
     assert reply["lost"] == [] and line is not None and "restored" in line
     for request, error in (
@@ -240,7 +241,7 @@ def test_the_operator_s_requests_change_the_allocation_and_bad_ones_say_why():
 
 
 def test_a_malformed_query_is_answered_without_waiting_for_the_loop():
-    requests = OperatorRequests()
+    requests = OperatorRequests(Allocator(PAIR, 0.01))
     assert "expected one of lose=NAME" in requests.submit({"lose": "a", "restore": "b"})["error"]
     assert "expected one of" in requests.submit({"drop": "a"})["error"]
     assert "did not take" in requests.submit({"lose": "a"}, timeout=0.01)["error"]

@@ -323,7 +323,8 @@ def test_a_lost_actuator_gets_nothing_from_the_next_tick_and_what_cannot_be_give
     alloc = Allocator(dp, T)
     before = _settle(alloc, (1.0, 0.5, 0.2))
     assert before.commands[3].thrust > 0.1  # aft_port works
-    assert alloc.lose("aft_port") == []  # three azimuths still give every axis
+    alloc.lose("aft_port")
+    assert alloc.uncontrollable() == []  # three azimuths still give every axis
     after = alloc.allocate((1.0, 0.5, 0.2))
     assert after.commands[3].thrust == 0.0  # at once, the next tick
     after = _settle(alloc, (1.0, 0.5, 0.2))
@@ -331,8 +332,20 @@ def test_a_lost_actuator_gets_nothing_from_the_next_tick_and_what_cannot_be_give
     alloc.restore("aft_port")
     assert _settle(alloc, (1.0, 0.5, 0.2)).commands[3].thrust > 0.1
     built = Allocator(load_actuator_set(ACTUATOR_FILES / "cybership2-as-built.yaml"), T)
-    assert built.lose("port_main") == []
+    # Whole: surge -2..4 N (the mains astern and ahead), sway and yaw from the tunnel and the
+    # rudders' lift (which needs thrust ahead, which a main astern cancels)
+    caps = built.capacity()
+    assert caps[0] == pytest.approx((-2.0, 4.0)) and caps[1] == pytest.approx(
+        (-1.44, 1.44), abs=0.01
+    )
+    assert caps[2] == pytest.approx((-0.65, 0.65), abs=0.01)
+    # Without the bow tunnel the rudders give sway and yaw together only: little of each alone
+    assert built.capacity({"bow_tunnel"})[1] == pytest.approx((-0.29, 0.29), abs=0.01)
+    # Without a main the other's thrust and lift turn the boat: sway and yaw are given up,
+    # though the remaining force directions still span all three axes
+    built.lose("port_main")
+    assert built.uncontrollable() == ["sway", "yaw"]
     # The bow tunnel alone pushes along one line: no axis can be given alone.
-    assert built.lose("stbd_main") == ["surge", "sway", "yaw"]
+    assert built.uncontrollable({"port_main", "stbd_main"}) == ["surge", "sway", "yaw"]
     with pytest.raises(KeyError, match="no_such"):
         built.lose("no_such")

@@ -39,6 +39,7 @@ __all__ = [
     "ActuatorCommand",
     "ActuatorKind",
     "ActuatorSet",
+    "in_sector",
     "speed_for_thrust",
     "thrust_for_speed",
     "wrap_pi",
@@ -100,7 +101,7 @@ class Actuator:
 
     def in_forbidden(self, a: float) -> bool:
         """Whether direction ``a`` [rad] is inside one of the forbidden sectors."""
-        return any(_in_sector(a, lo, hi) for lo, hi in self.forbidden)
+        return any(in_sector(a, lo, hi) for lo, hi in self.forbidden)
 
     def force(self, thrust: float, angle: float, surge_speed: float = 0.0) -> tuple[float, float]:
         """``(F_x, F_y)`` [N] of ``thrust`` [N] at ``angle`` [rad] (a rudder's ``delta``;
@@ -139,7 +140,7 @@ class Actuator:
         return 1.0 / (1.0 + (surge_speed / self.speed_half) ** 2)
 
 
-def _in_sector(a: float, lo: float, hi: float) -> bool:
+def in_sector(a: float, lo: float, hi: float) -> bool:
     """Whether ``a`` lies strictly inside the sector from ``lo`` to ``hi`` [rad], going the
     way angles increase (from body x toward body y)."""
     width = (hi - lo) % (2.0 * math.pi)

@@ -31,21 +31,41 @@ which axes it gave up and by how much (`Allocated.shortfall`).
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from protocol.types import Vec3
-from service.core.actuators import Actuator, ActuatorCommand, ActuatorKind, ActuatorSet, wrap_pi
+from service.core.actuators import (
+    Actuator,
+    ActuatorCommand,
+    ActuatorKind,
+    ActuatorSet,
+    in_sector,
+    wrap_pi,
+)
 
-__all__ = ["Allocated", "AllocationSettings", "Allocator", "QuadraticProgram", "Reach"]
+__all__ = [
+    "AXES",
+    "Allocated",
+    "AllocationSettings",
+    "Allocator",
+    "QuadraticProgram",
+    "Reach",
+    "given_up",
+]
 
+AXES = ("surge", "sway", "yaw")
 _POLYGON = 8  # [-] sides of the polygon inside an azimuth's thrust circle
 _TINY_THRUST = 1e-6  # [N] below it an azimuth keeps its angle, a rudder its lift is none
+_TURN = 2.0 * math.pi  # [rad]
 _EDGE = 1e-9  # [rad] kept from a forbidden sector's edge (rounding must not cross it)
+_CONE = 0.49 * math.pi  # [rad] an azimuth's widest cone of directions in one tick
 _WANTED = 1e-3  # [N] an idle azimuth turns when the cost's descent along its force is above
 
 
@@ -56,6 +76,16 @@ class AllocationSettings:
     axis_weight: Vec3 = (1.0, 1.0, 1.0)  # [1/N^2, 1/N^2, 1/(N m)^2]
     effort_weight: float = 1e-3  # [1/N^2] on each force component
     shortfall_tolerance: Vec3 = (0.01, 0.01, 0.01)  # [N, N, N m] a larger error is given up
+
+
+def given_up(capacity: Sequence[tuple[float, float]], tolerance: Vec3) -> list[str]:
+    """The axes whose ``capacity`` (`Allocator.capacity`) is nil both ways (within
+    ``tolerance`` [N, N, N m])."""
+    return [
+        axis
+        for axis, (lo, hi), tol in zip(AXES, capacity, tolerance, strict=True)
+        if max(-lo, hi) <= tol
+    ]
 
 
 class Allocated(NamedTuple):
@@ -119,52 +149,77 @@ class Allocator:
         self._W = np.diag(self.settings.axis_weight)
         self.last: tuple[ActuatorCommand, ...] = actuators.at_rest()
         self.lost: set[str] = set()  # actuators allocated nothing (`lose`)
+        self.names = tuple(a.name for a in actuators.actuators)
 
-    def lose(self, name: str) -> list[str]:
+    def lose(self, name: str) -> None:
         """Allocate without actuator ``name`` from the next tick on (it is lost: zero
-        command); returns the axes the others cannot give alone (none: still fully actuated).
+        command). What the others can give: `capacity` (too slow for a tick: tens of ms).
 
         Raises
         ------
         KeyError
             No actuator of that name.
         """
-        if name not in {a.name for a in self.actuators.actuators}:
+        if name not in self.names:
             raise KeyError(f"actuator {name!r}: not in {self.actuators.name!r}")
         self.lost.add(name)
-        return self.uncontrollable()
 
     def restore(self, name: str) -> None:
         """Allocate to actuator ``name`` again (from rest)."""
         self.lost.discard(name)
 
-    def uncontrollable(self) -> list[str]:
-        """The axes (surge, sway, yaw) the actuators not lost cannot give alone: those outside
-        the span of their force directions (each azimuth's and rudder's two, each fixed one's
-        one), so that the allocation gives them up."""
-        cols = [
-            c
-            for act, c in zip(self.actuators.actuators, self._directions(), strict=True)
-            if act.name not in self.lost
-        ]
-        B = np.hstack(cols) if cols else np.zeros((3, 1))
-        lost = []
-        for axis, e in zip(("surge", "sway", "yaw"), np.eye(3), strict=True):
-            x, *_ = np.linalg.lstsq(B, e, rcond=None)
-            if np.linalg.norm(B @ x - e) > 1e-6:
-                lost.append(axis)
-        return lost
+    def uncontrollable(self, lost: Collection[str] | None = None) -> list[str]:
+        """The axes (surge, sway, yaw) the actuators not lost (``lost``; default those lost
+        now) cannot give alone, the other two held at zero (`capacity`: neither way), which
+        the allocation gives up."""
+        return given_up(self.capacity(lost), self.settings.shortfall_tolerance)
 
-    def _directions(self) -> list[np.ndarray]:
-        """Each actuator's columns of ``B`` (3 x its components), at rest."""
+    def capacity(self, lost: Collection[str] | None = None) -> tuple[tuple[float, float], ...]:
+        """What the actuators not lost (``lost``; default those lost now) can give on each axis
+        alone, the other two at zero,
+        within their limits (rates not counted): ``(least, most)`` [N, N, N m] for surge, sway
+        and yaw; ``(0, 0)`` for an axis they cannot give alone.
+
+        A linear programme over the problem with the rates lifted and each azimuth anywhere on
+        its turn (`problem`'s ``whole_turn``: a forbidden sector cut off by its chord, so an
+        azimuth may be counted for up to ``cos(half the sector)`` of its thrust inside it), from
+        each rudder's two modes (ahead: lift; astern: none).
+        """
+        from scipy.optimize import linprog  # only on an operator's request
+
+        free = ActuatorSet(self.actuators.name, tuple(
+            dataclasses.replace(a, thrust_rate=math.inf, angle_rate=math.inf)
+            for a in self.actuators.actuators
+        ))  # fmt: skip
+        probe = Allocator(free, self.period, self.settings)
+        probe.lost = set(self.lost if lost is None else lost)
+        rudders = [
+            i for i, a in enumerate(free.actuators) if a.kind is ActuatorKind.PROPELLER_RUDDER
+        ]
+        problems = []
+        for ahead in itertools.product((False, True), repeat=len(rudders)):
+            start = list(free.at_rest())
+            for i, on in zip(rudders, ahead, strict=True):
+                start[i] = ActuatorCommand(_TINY_THRUST if on else 0.0)
+            probe.reset(start)
+            problems.append(probe.problem((0.0, 0.0, 0.0), whole_turn=True))
         out = []
-        for act in self.actuators.actuators:
-            if act.kind in (ActuatorKind.PROPELLER, ActuatorKind.TUNNEL):
-                c, s = math.cos(act.angle), math.sin(act.angle)
-                out.append(np.array([[c], [s], [act.x * s - act.y * c]]))
-            else:
-                out.append(np.array([[1.0, 0.0], [0.0, 1.0], [-act.y, act.x]]))
-        return out
+        for axis in range(3):
+            others = [j for j in range(3) if j != axis]
+            ends = []
+            for sign in (-1.0, 1.0):
+                best = 0.0
+                for qp in problems:
+                    res = linprog(
+                        -sign * qp.B[axis], A_ub=qp.A, b_ub=qp.bupper[self.n :],
+                        A_eq=qp.B[others], b_eq=np.zeros(2),
+                        bounds=list(zip(qp.lower, qp.upper, strict=True)), method="highs",
+                    )  # fmt: skip
+                    if res.status == 0:
+                        best = max(best, sign * float(qp.B[axis] @ res.x))
+                ends.append(sign * best + 0.0)  # not -0.0
+            out.append((ends[0], ends[1]))
+        return tuple(out)
 
     def reset(self, commands: Sequence[ActuatorCommand] | None = None) -> None:
         """Start from ``commands`` (default: at rest), as after a restart of the vehicle."""
@@ -179,17 +234,21 @@ class Allocator:
             v = np.zeros(self.n)
         return self.finish(tau, surge_speed, qp, np.asarray(v), info)
 
-    def problem(self, tau: Vec3, surge_speed: float = 0.0) -> QuadraticProgram:
+    def problem(
+        self, tau: Vec3, surge_speed: float = 0.0, whole_turn: bool = False
+    ) -> QuadraticProgram:
         """This tick's QP (module notes), for the last commands: ``0.5 v' H v + f' v`` with
         ``lower <= v <= upper`` (the first ``n`` of ``blower``/``bupper``) and ``A v <=``
-        the rest of ``bupper``."""
+        the rest of ``bupper``. ``whole_turn``: each azimuth anywhere on its turn (no cone,
+        no spin-down; each forbidden sector cut off by its chord: the convex hull of what it
+        can push), for `capacity`."""
         B = np.zeros((3, self.n))
         lower, upper = np.zeros(self.n), np.zeros(self.n)
         rows: list[tuple[int, int, tuple[float, float], float]] = []  # (i, j, a, bound): a v <= b
         reach = tuple(
             None  # a lost one's components stay at zero
             if act.name in self.lost
-            else self._reach(act, cols, last, surge_speed, B, lower, upper, rows)
+            else self._reach(act, cols, last, surge_speed, B, lower, upper, rows, whole_turn)
             for act, cols, last in zip(
                 self.actuators.actuators, self._columns, self.last, strict=True
             )
@@ -244,7 +303,7 @@ class Allocator:
         step = act.angle_rate * self.period
         if act.kind is ActuatorKind.PROPELLER_RUDDER:
             return max(-act.angle_limit, last - step), min(act.angle_limit, last + step)
-        step = min(step, 0.49 * math.pi)  # the cone stays convex (below half a turn)
+        step = min(step, _CONE)  # the cone stays convex (below half a turn)
         lo, hi = last - step, last + step
         for f_lo, f_hi in act.forbidden:  # stop where a forbidden sector begins
             ahead = (f_lo - last) % (2.0 * math.pi)  # its start, turning up from here
@@ -265,6 +324,7 @@ class Allocator:
         lower: np.ndarray,
         upper: np.ndarray,
         rows: list[tuple[int, int, tuple[float, float], float]],
+        whole_turn: bool = False,
     ) -> Reach:
         """Fill ``act``'s columns of ``B``, its bounds and its constraint rows; its reach."""
         t_lo, t_hi = self._thrust_range(act, last.thrust)
@@ -298,15 +358,22 @@ class Allocator:
         # Azimuth: no astern (it turns instead); the cone of directions and the polygon, and
         # its spin-down: along its present direction at least what the rate leaves of the last
         # thrust (a half-plane, which keeps |F| above it too).
-        if t_lo > 0.0:
-            c0, s0 = math.cos(last.angle), math.sin(last.angle)
-            rows.append((i, j, (-c0, -s0), -t_lo))
         t_hi = max(t_hi, 0.0)
         lower[i] = lower[j] = -t_hi
         upper[i] = upper[j] = t_hi
-        a_lo, a_hi = self._angle_range(act, last.angle)
-        rows.append((i, j, (math.sin(a_lo), -math.cos(a_lo)), 0.0))  # left of a_lo's ray
-        rows.append((i, j, (-math.sin(a_hi), math.cos(a_hi)), 0.0))  # right of a_hi's ray
+        if whole_turn:
+            a_lo, a_hi = -math.pi, math.pi
+            for f_lo, f_hi in act.forbidden:  # beyond the chord across the sector's ends
+                half = 0.5 * ((f_hi - f_lo) % _TURN)
+                mid = f_lo + half
+                rows.append((i, j, (math.cos(mid), math.sin(mid)), t_hi * math.cos(half)))
+        else:
+            if t_lo > 0.0:
+                c0, s0 = math.cos(last.angle), math.sin(last.angle)
+                rows.append((i, j, (-c0, -s0), -t_lo))
+            a_lo, a_hi = self._angle_range(act, last.angle)
+            rows.append((i, j, (math.sin(a_lo), -math.cos(a_lo)), 0.0))  # left of a_lo's ray
+            rows.append((i, j, (-math.sin(a_hi), math.cos(a_hi)), 0.0))  # right of a_hi's ray
         inside = t_hi * math.cos(math.pi / _POLYGON)
         for k in range(_POLYGON):
             phi = 2.0 * math.pi * (k + 0.5) / _POLYGON
@@ -352,13 +419,24 @@ class Allocator:
 
 
 def _turn(act: Actuator, angle: float, target: float) -> float:
-    """The signed turn [rad] from ``angle`` to ``target``: the short way, unless a forbidden
-    sector lies on it (then the long way; none if both are blocked)."""
+    """The signed turn [rad] from ``angle`` to ``target`` (inside a forbidden sector: to its
+    nearer edge): the short way, unless a forbidden sector lies on it (then the long way; none
+    if both are blocked)."""
+    target = _allowed(act, target)
     short = wrap_pi(target - angle)
     for turn in (short, short - math.copysign(2.0 * math.pi, short)):
         if not any(_crosses(angle, turn, lo, hi) for lo, hi in act.forbidden):
             return turn
     return 0.0
+
+
+def _allowed(act: Actuator, target: float) -> float:
+    """``target`` [rad], or the nearer edge of the forbidden sector it lies in."""
+    for lo, hi in act.forbidden:
+        if in_sector(target, lo, hi):
+            past_lo, before_hi = (target - lo) % _TURN, (hi - target) % _TURN
+            return lo - 2.0 * _EDGE if past_lo < before_hi else hi + 2.0 * _EDGE
+    return target
 
 
 def _crosses(angle: float, turn: float, lo: float, hi: float) -> bool:
