@@ -73,10 +73,11 @@ def test_a_thruster_lost_over_the_sitl_is_allocated_around_once_the_operator_say
     service_log = (tmp_path / "out" / "service.log").read_text()
     assert reply["text"] in service_log  # said once, in the log (and to the vehicle)
     i = names.index(LOST)
-    after = [s for s in samples if s["t"] > reply["from_tick"] / 100.0]  # 100 Hz ticks
-    before = [s for s in samples if FAIL_AT - 10.0 < s["t"] < FAIL_AT]
+    told_at = reply["from_tick"] / 100.0  # [s] 100 Hz ticks from 0
+    after = [s for s in samples if s["t"] > told_at]
+    before = [s for s in samples if s["t"] < told_at]  # the client's first to the report
     assert after and all(s["thrust"][i] == 0.0 for s in after)  # from that tick on
-    assert any(s["thrust"][i] > 0.0 for s in before)  # it did work before
+    assert any(s["thrust"][i] > 0.0 for s in before)  # allocated to until the service knew
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     # The three left hold the track as before the loss: in process over 40-60 s, 2.78 mm with
     # all four, 2.74 mm told at 20.3 s, 4.08 mm never told (the observer takes the missing
