@@ -38,6 +38,7 @@ from service.config.actuators import load_actuator_set  # noqa: E402
 from service.core.actuation import AllocatedActuation  # noqa: E402
 from service.core.actuators import ActuatorKind  # noqa: E402
 from service.core.allocation import Allocator  # noqa: E402
+from service.operator import OperatorRequest, reconfigure  # noqa: E402
 from service.record.timeseries import summary  # noqa: E402
 
 PAPER = ROOT / "deploy" / "scenarios" / "paper.yaml"
@@ -120,11 +121,11 @@ def run_loss(
 
     def recorder(tick: TickRecord) -> None:
         rec(tick)
-        if name is not None and told and tick.k == report_at:
-            allocation.allocator.lose(name)  # from the next tick on
-            lost_axes.extend(allocation.allocator.uncontrollable())
+        if name is not None and told and tick.k == report_at:  # the operator's report
+            reply, _ = reconfigure(allocation, OperatorRequest("lose", name), tick.k + 1)
+            lost_axes.extend(reply["not_alone"])
         if name is not None and tick.k == round(LOSS[1] / g.period):
-            allocation.allocator.restore(name)
+            reconfigure(allocation, OperatorRequest("restore", name), tick.k + 1)
         a = tick.allocated
         short[0] += a is not None and LOSS[0] < tick.t <= LOSS[1] and any(a.shortfall)
 
@@ -149,7 +150,7 @@ def main_loss(scenario_path: Path, workers: int) -> int:
           f"{LOSS[1]:g} s; the service told {REPORT_AFTER:g} s after the failure, or never; "
           f"position RMS [mm] over {LOSS[0] - 50:g}-{LOSS[0]:g} s, the loss, {LOSS[1]:g}-"
           f"{sc.duration:g} s\n")  # fmt: skip
-    print("| failed | service told | before | during | after | axes given up | ticks short "
+    print("| failed | service told | before | during | after | axes not alone | ticks short "
           "(loss) |")  # fmt: skip
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, told, (before, during, after), axes, short in results:

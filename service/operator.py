@@ -8,9 +8,9 @@ The query's thread hands the request to the control loop (`OperatorRequests.subm
 for its answer; the loop takes it before its next tick (`OperatorRequests.take`) and the
 allocation reconfigures from that tick on (`service.core.allocation.Allocator.lose`).
 `reconfigure` is that step, sans IO: it changes the allocation and says in one line what it
-did, what the actuators left can give on each axis alone (`Allocator.capacity`) and which
-axes they cannot give at all (the allocation gives those up: their force error is not chased,
-the others are still met).
+did, what the actuators left can give on each axis alone (`Allocator.capacity`) and which axes
+they cannot give alone at all (the allocation still gives what it can of those together with
+the others: its weighted least squares within reach, the observer fed what is made).
 
 Why not a MAVLink command: the service's MAVLink link is to its vehicle, not to a ground
 station (ArduPilot's GCS talks to ArduPilot), and zenoh is already the service's shore side,
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from service.core.actuation import AllocatedActuation
-from service.core.allocation import AXES, Allocator, given_up
+from service.core.allocation import AXES, Allocator, axes_not_alone
 
 __all__ = ["ACTIONS", "OperatorRequest", "OperatorRequests", "reconfigure"]
 
@@ -75,7 +75,7 @@ def reconfigure(
             alloc.restore(request.name)
             line = f"actuator {request.name} restored: allocating to it from tick {tick}; "
     capacity = request.capacity if request.capacity is not None else alloc.capacity()
-    lost = given_up(capacity, alloc.settings.shortfall_tolerance)
+    lost = axes_not_alone(capacity, alloc.settings.shortfall_tolerance)
     if line is not None:
         alone = ", ".join(
             f"{axis} {lo:.2f}..{hi:.2f} {unit}"
@@ -83,12 +83,12 @@ def reconfigure(
         )
         line += f"alone the actuators give {alone}"
         if lost:
-            line += f"; {', '.join(lost)} given up"
+            line += f"; {', '.join(lost)} not alone"
     reply = {
         "actuators": names,
         "lost": sorted(alloc.lost),
         "capacity": {axis: list(ends) for axis, ends in zip(AXES, capacity, strict=True)},
-        "uncontrollable": lost,
+        "not_alone": lost,
         "from_tick": tick,
     }
     if line is not None:

@@ -221,9 +221,9 @@ def test_the_operator_s_requests_change_the_allocation_and_bad_ones_say_why():
     reply, line = reconfigure(actuation, OperatorRequest("lose", "bow"), 12)
     assert line == (
         "actuator bow lost: allocating without it from tick 12; alone the actuators give surge "
-        "-1.00..2.00 N, sway 0.00..0.00 N, yaw 0.00..0.00 N m; sway, yaw given up"
+        "-1.00..2.00 N, sway 0.00..0.00 N, yaw 0.00..0.00 N m; sway, yaw not alone"
     )
-    assert reply["lost"] == ["bow"] and reply["uncontrollable"] == ["sway", "yaw"]
+    assert reply["lost"] == ["bow"] and reply["not_alone"] == ["sway", "yaw"]
     assert reply["capacity"]["surge"] == [-1.0, 2.0]
     reply, line = reconfigure(actuation, OperatorRequest("restore", "bow"), 13)
     assert reply["lost"] == [] and line is not None and "restored" in line

@@ -68,7 +68,7 @@ def test_a_thruster_lost_over_the_sitl_is_allocated_around_once_the_operator_say
     text = out.decode()
     assert proc.returncode == 0, text
     assert reply is not None and reply["lost"] == [LOST], reply
-    assert reply["uncontrollable"] == []  # three azimuths still give every axis
+    assert reply["not_alone"] == []  # three azimuths still give every axis
     assert reply["text"].startswith(f"actuator {LOST} lost: allocating without it from tick ")
     service_log = (tmp_path / "out" / "service.log").read_text()
     assert reply["text"] in service_log  # said once, in the log (and to the vehicle)

@@ -324,7 +324,7 @@ def test_a_lost_actuator_gets_nothing_from_the_next_tick_and_what_cannot_be_give
     before = _settle(alloc, (1.0, 0.5, 0.2))
     assert before.commands[3].thrust > 0.1  # aft_port works
     alloc.lose("aft_port")
-    assert alloc.uncontrollable() == []  # three azimuths still give every axis
+    assert alloc.not_alone() == []  # three azimuths still give every axis
     after = alloc.allocate((1.0, 0.5, 0.2))
     assert after.commands[3].thrust == 0.0  # at once, the next tick
     after = _settle(alloc, (1.0, 0.5, 0.2))
@@ -341,11 +341,12 @@ def test_a_lost_actuator_gets_nothing_from_the_next_tick_and_what_cannot_be_give
     assert caps[2] == pytest.approx((-0.65, 0.65), abs=0.01)
     # Without the bow tunnel the rudders give sway and yaw together only: little of each alone
     assert built.capacity({"bow_tunnel"})[1] == pytest.approx((-0.29, 0.29), abs=0.01)
-    # Without a main the other's thrust and lift turn the boat: sway and yaw are given up,
-    # though the remaining force directions still span all three axes
+    # Without a main, the other's lift needs its thrust ahead, which nothing cancels now: sway
+    # and yaw only with surge, not alone; together they are still given
     built.lose("port_main")
-    assert built.uncontrollable() == ["sway", "yaw"]
+    assert built.not_alone() == ["sway", "yaw"]
+    assert _settle(built, (1.0, 0.5, 0.2)).achieved == pytest.approx((1.0, 0.5, 0.2), abs=0.01)
     # The bow tunnel alone pushes along one line: no axis can be given alone.
-    assert built.uncontrollable({"port_main", "stbd_main"}) == ["surge", "sway", "yaw"]
+    assert built.not_alone({"port_main", "stbd_main"}) == ["surge", "sway", "yaw"]
     with pytest.raises(KeyError, match="no_such"):
         built.lose("no_such")

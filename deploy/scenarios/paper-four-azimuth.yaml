@@ -4,9 +4,10 @@
 #
 # Why the disturbance is halved: the paper's b(t) reaches 4.8 N surge, 4.4 N sway and 5.0 N m
 # yaw at once (200-400 s), more than these thrusters give together while turning at 90 deg/s:
-# with it the allocation falls short on 7817 of the 20001 steady ticks and the tracking does
-# not converge (0.47 m RMS; python bench/study_actuators.py). At half the amplitude, as here,
-# it tracks as the ideal-actuator run of the same disturbance does (docs/actuators.md).
+# with it the allocation falls short on 814 of the 20001 steady ticks and the tracking is
+# 11.35 mm RMS against the ideal run's 6.51 mm (1.74x; the target is 1.5x; python
+# bench/study_actuators.py). At half the amplitude, as here, it tracks as the ideal-actuator
+# run of the same disturbance does (docs/actuators.md).
 name: paper-four-azimuth
 vessel: ../vessels/cybership2.yaml      # the truth; also the controller's nominal model here
 

@@ -57,7 +57,7 @@ __all__ = [
     "Allocator",
     "QuadraticProgram",
     "Reach",
-    "given_up",
+    "axes_not_alone",
 ]
 
 AXES = ("surge", "sway", "yaw")
@@ -78,7 +78,7 @@ class AllocationSettings:
     shortfall_tolerance: Vec3 = (0.01, 0.01, 0.01)  # [N, N, N m] a larger error is given up
 
 
-def given_up(capacity: Sequence[tuple[float, float]], tolerance: Vec3) -> list[str]:
+def axes_not_alone(capacity: Sequence[tuple[float, float]], tolerance: Vec3) -> list[str]:
     """The axes whose ``capacity`` (`Allocator.capacity`) is nil both ways (within
     ``tolerance`` [N, N, N m])."""
     return [
@@ -168,11 +168,13 @@ class Allocator:
         """Allocate to actuator ``name`` again (from rest)."""
         self.lost.discard(name)
 
-    def uncontrollable(self, lost: Collection[str] | None = None) -> list[str]:
+    def not_alone(self, lost: Collection[str] | None = None) -> list[str]:
         """The axes (surge, sway, yaw) the actuators not lost (``lost``; default those lost
-        now) cannot give alone, the other two held at zero (`capacity`: neither way), which
-        the allocation gives up."""
-        return given_up(self.capacity(lost), self.settings.shortfall_tolerance)
+        now) cannot give alone, the other two held at zero (`capacity`: neither way). The
+        allocation still gives what it can of them together with the others (the weighted
+        least squares within reach): a rudder's lift needs thrust ahead, so a main with its
+        rudder gives sway and yaw with surge, not alone."""
+        return axes_not_alone(self.capacity(lost), self.settings.shortfall_tolerance)
 
     def capacity(self, lost: Collection[str] | None = None) -> tuple[tuple[float, float], ...]:
         """What the actuators not lost (``lost``; default those lost now) can give on each axis
