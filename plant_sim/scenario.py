@@ -216,15 +216,16 @@ def _scenario(doc: dict[str, Any], path: Path) -> Scenario:
 
 
 def check_runs_through_ardupilot(scenario: Scenario) -> None:
-    """Raise `ConfigError` (naming the file) for what the ArduPilot runners cannot run: sensor
-    models (ArduPilot simulates its own sensors and its EKF gives the state; the estimator may
-    smooth that state, ``guidance.estimator.reading_sigma``), and more actuators than RC
+    """Raise `ConfigError` (naming the file) for what the ArduPilot runners cannot run: a sensor
+    profile other than ``ideal`` (ArduPilot simulates its own GPS and IMU) or ``mocap`` (the
+    lab's poses to ArduPilot's ExternalNav, `plant_sim.ardupilot.extnav`; ArduPilot's EKF gives
+    the state either way, and ``guidance.estimator`` smooths it), and more actuators than RC
     passthrough has channels for (`service.core.passthrough`)."""
-    if scenario.sensors is not None and scenario.sensors.profile != "ideal":
+    if scenario.sensors is not None and scenario.sensors.profile not in ("ideal", "mocap"):
         raise ConfigError(
             "sensors.profile",
-            f"{scenario.sensors.profile}: the ArduPilot runners simulate ArduPilot's own "
-            "sensors; with guidance.estimator the service smooths its EKF's state",
+            f"{scenario.sensors.profile}: through ArduPilot, ideal (ArduPilot's simulated GPS "
+            "and IMU) or mocap (the lab's poses as ExternalNav); the field setup's is not built",
         ).in_file(scenario.path)
     if scenario.guidance.actuators is not None:
         try:

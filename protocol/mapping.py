@@ -407,9 +407,14 @@ _POSE, _TWIST = (0, 1, 2), (3, 4, 5)  # the reading's components in each
 
 
 def encode_reading(
-    mav: Any, reading: SensorReading, *, estimator_type: int = ODOMETRY_ESTIMATOR_TYPE
+    mav: Any,
+    reading: SensorReading,
+    *,
+    estimator_type: int = ODOMETRY_ESTIMATOR_TYPE,
+    frame_id: int = ODOMETRY_FRAME_ID,
 ) -> Any:
-    """Return the ODOMETRY message of a sensor *reading* (see `decode_reading`).
+    """Return the ODOMETRY message of a sensor *reading* (see `decode_reading`; ``frame_id``:
+    ArduPilot's ExternalNav takes only MAV_FRAME_LOCAL_FRD, with the pose still NED).
 
     What is not measured is NaN (the heading: all of ``q``); each measured value's variance
     sits on its covariance's diagonal, an unmeasured one's is infinite, ``z``, roll and pitch
@@ -424,7 +429,7 @@ def encode_reading(
     psi = reading.values[2]
     q = [math.nan] * 4 if math.isnan(psi) else quaternion_from_heading(psi)
     return mav.odometry_encode(
-        usec_from_seconds(reading.time_s), ODOMETRY_FRAME_ID, ODOMETRY_CHILD_FRAME_ID,
+        usec_from_seconds(reading.time_s), frame_id, ODOMETRY_CHILD_FRAME_ID,
         v[0], v[1], 0.0, [float32(c) for c in q], v[3], v[4], 0.0, 0.0, 0.0, v[5],
         _covariance(reading, _POSE) if said else list(COVARIANCE_UNKNOWN),
         _covariance(reading, _TWIST) if said else list(COVARIANCE_UNKNOWN),

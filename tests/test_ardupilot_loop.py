@@ -50,7 +50,7 @@ REALTIME_DURATION = 15.0  # [s] of the scenario on the wall clock (after 24 s to
 def _errors(out: Path, after: float) -> tuple[Timeseries, np.ndarray, np.ndarray]:
     """The truth at the ticks, the tracking error against the truth and the estimate's error,
     both after ``after`` [s]."""
-    truth = Timeseries.read_csv(out / "truth_at_ticks.csv")
+    truth = Timeseries.read_csv(out / "timeseries.csv")  # the truth at the ticks
     est = Timeseries.read_csv(out / "estimate.csv")
     late = truth["t"] >= after
     tracking = np.hypot(truth["x"] - truth["x_d"], truth["y"] - truth["y_d"])[late]
@@ -204,7 +204,7 @@ def test_through_ardupilot_s_rc_passthrough_the_service_s_allocation_tracks(
     assert np.sqrt(np.mean(estimation**2)) < 0.05, s
     assert s["ardupilot"]["failsafe_events"] == 0
     # The force the physics applied (its record) is what the service said its commands make
-    physics = Timeseries.read_csv(tmp_path / "timeseries.csv")
+    physics = Timeseries.read_csv(tmp_path / "physics.csv")
     est = Timeseries.read_csv(tmp_path / "estimate.csv")
     late = est["t"] >= CONVERGED
     for axis in ("surge", "sway", "yaw"):

@@ -20,12 +20,14 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.actuators import ActuatorPlant
+from plant_sim.ardupilot.extnav import ExternalNav, ExternalNavBridge
 from plant_sim.ardupilot.gate import TickGate
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.ardupilot.physics import DelayedDisturbance, OmniBoatPhysics
 from plant_sim.ardupilot.server import PhysicsServer
 from plant_sim.ardupilot.sitl import add_dependent_argument
 from plant_sim.scenario import Scenario, check_runs_through_ardupilot, load_scenario
+from protocol.types import GeodeticOrigin
 from service.config import fields as val
 from service.config.arguments import (
     ArgumentParser,
@@ -58,10 +60,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "ardupilot-physics",
         help="be ArduPilot SITL's physics (JSON backend) for the scenario's vessel",
         description="Answer ArduPilot's JSON SITL backend with the scenario's vessel, its "
-        "thruster frame and its disturbance; write the truth to OUT/timeseries.csv.",
+        "thruster frame and its disturbance; write the truth to OUT/physics.csv.",
     )
     p.add_argument("--scenario", required=True, type=Path, help="scenario YAML file")
-    p.add_argument("--out", type=Path, help="write timeseries.csv (the truth) here")
+    p.add_argument("--out", type=Path, help="write physics.csv (the truth) here")
+    p.add_argument(
+        "--extnav-port", type=int, metavar="PORT",
+        help="send the scenario's mocap poses to ArduPilot's ExternalNav on this TCP port "
+        "(its SERIAL2: 5763 + 10 x instance); the scenario must have sensors: {profile: mocap}",
+    )  # fmt: skip
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default %(default)s)")
     p.add_argument(
         "--port", type=int, default=json_port(0),
@@ -69,7 +76,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument(
         "--rate", type=float, metavar="HZ",
-        help="rows per second of physics time in timeseries.csv (default: the guidance rate)",
+        help="rows per second of physics time in physics.csv (default: the guidance rate)",
     )  # fmt: skip
     p.add_argument(
         "--disturbance-start", type=_start, default=0.0, metavar="S|signal",
@@ -172,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
         output_file(args.stats, "--stats")
     writer = None
     if args.out is not None:
-        writer = TimeseriesWriter(output_dir(args.out, "--out") / "timeseries.csv")
+        writer = TimeseriesWriter(output_dir(args.out, "--out") / "physics.csv")
     try:
         physics = build_physics(
             scenario,
@@ -188,6 +195,7 @@ def run(args: argparse.Namespace) -> int:
                 duration=None if math.isinf(args.duration) else args.duration,
                 quaternion=args.quaternion,
                 gate=_gate(args, scenario),
+                extnav=_extnav(args, scenario),
             )
         except OSError as exc:
             raise UsageError(f"cannot bind {args.host}:{args.port}: {exc.strerror}") from None
@@ -214,6 +222,19 @@ def run(args: argparse.Namespace) -> int:
         if writer is not None:
             writer.close()
     return 0
+
+
+def _extnav(args: argparse.Namespace, scenario: Scenario) -> ExternalNav | None:
+    if args.extnav_port is None:
+        return None
+    if not 0 < args.extnav_port <= 65535:
+        raise UsageError(f"--extnav-port {args.extnav_port}: not a TCP port")
+    sensors = scenario.sensors
+    if sensors is None or sensors.profile != "mocap":
+        raise UsageError("--extnav-port: the scenario has no sensors: {profile: mocap}")
+    lat, lon = scenario.origin
+    bridge = ExternalNavBridge(sensors.suite(), GeodeticOrigin(lat, lon))
+    return ExternalNav(bridge, args.extnav_port)
 
 
 def default_tick_horizon(scenario: Scenario) -> float:

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from plant_sim.ardupilot.extnav import ExternalNav
 from plant_sim.ardupilot.gate import GateCounters, TickGate
 from plant_sim.ardupilot.json_backend import BadDatagram, build_reply, parse_servo_packet
 from plant_sim.ardupilot.physics import OmniBoatPhysics
@@ -106,6 +107,9 @@ class PhysicsServer:
         Send the attitude as a quaternion instead of Euler angles.
     gate : TickGate, optional
         Hold ArduPilot's clock for the service's ticks (:mod:`plant_sim.ardupilot.gate`).
+    extnav : ExternalNav, optional
+        The lab's motion capture to ArduPilot's ExternalNav, polled after each physics step
+        (:mod:`plant_sim.ardupilot.extnav`).
     """
 
     def __init__(
@@ -117,9 +121,11 @@ class PhysicsServer:
         duration: float | None = None,
         quaternion: bool = False,
         gate: TickGate | None = None,
+        extnav: ExternalNav | None = None,
     ) -> None:
         self.physics = physics
         self.gate = gate
+        self.extnav = extnav
         self.duration = duration
         self.quaternion = quaternion
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -157,6 +163,8 @@ class PhysicsServer:
             self.sock.close()
             if self.gate is not None:
                 self.gate.close()
+            if self.extnav is not None:
+                self.extnav.close()
         return self.report()
 
     def handle(self, data: bytes, sender: tuple[str, int]) -> None:
@@ -174,6 +182,8 @@ class PhysicsServer:
         if self.gate is not None:
             self.gate.hold(self.physics.t + 1.0 / packet.frame_rate)
         state = self.physics.on_packet(packet)
+        if self.extnav is not None:
+            self.extnav.poll(self.physics.t, self.physics.x)
         changed = self.physics.pwm_changed_at
         if self.gate is not None and changed is not None and changed != self._seen_change:
             self._seen_change = changed

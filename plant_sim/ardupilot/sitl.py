@@ -2,7 +2,7 @@
 
 Processes: ``ardurover`` (a temporary working directory, ``-I N`` on free ports, ArduPilot's
 rover defaults plus ``deploy/ardupilot/cybership2-omni.parm``, ``--home`` at the scenario's
-``origin``, ``--speedup``) and ``ardupilot-physics`` (the truth, ``timeseries.csv``). The
+``origin``, ``--speedup``) and ``ardupilot-physics`` (the truth, ``physics.csv``). The
 guidance service runs in this process (`service.runtime.GuidanceService`, profile
 ``ardupilot``, on ArduPilot's SERIAL0 TCP port), so that a tick hook can record its view:
 ArduPilot's estimate, the reference, the force asked for and the observer's estimate
@@ -15,14 +15,16 @@ control period on), since with ``--speedup`` ArduPilot's time is not the wall cl
 The scenario's time 0 is the service's first tracking tick (armed, EKF origin known): this
 process then signals the physics to start the disturbance, and stops the run ``duration``
 later on ArduPilot's clock. The outputs are ``plant_sim.outputs.write_outputs``' over the truth
-at the service's ticks (``timeseries.csv`` is the physics' record, ``truth_at_ticks.csv`` the
-table the summary uses), plus ``estimate.csv``, a figure of the three tracks and, in the
-summary, control error (estimate against reference) apart from estimation error (estimate
-against truth).
+at the service's ticks (``timeseries.csv``, the same table as every other mode writes: the
+truth, the reference, the force applied and the observer's estimate at each tick), plus the
+physics' own record at its rate (``physics.csv``), ``estimate.csv``, a figure of the three
+tracks and, in the summary, control error (estimate against reference) apart from estimation
+error (estimate against truth).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -42,6 +44,7 @@ from typing import IO, Any
 import numpy as np
 
 from plant_sim import processes
+from plant_sim.ardupilot.extnav import extnav_port
 from plant_sim.ardupilot.gate import pack_tick
 from plant_sim.ardupilot.json_backend import json_port
 from plant_sim.outputs import write_outputs
@@ -61,7 +64,9 @@ log = logging.getLogger("plant_sim.ardupilot")
 
 ROOT = Path(__file__).resolve().parents[2]
 PARM = ROOT / "deploy" / "ardupilot" / "cybership2-omni.parm"
+PHYSICS_CSV = "physics.csv"  # the physics' record at its own rate (timeseries.csv: the ticks)
 PASSTHROUGH_PARM = ROOT / "deploy" / "ardupilot" / "cybership2-passthrough.parm"  # actuators
+LAB_PARM = ROOT / "deploy" / "ardupilot" / "lab-extnav.parm"  # sensors: {profile: mocap}
 DEFAULT_BINARY = Path.home() / ".cache/ardupilot-sitl/ardupilot/build/sitl/bin/ardurover"
 MAVLINK_PORT = 5760  # [tcp] SERIAL0 of instance 0; instance N adds 10 N
 GCS_PORT = 5762  # [tcp] SERIAL1 of instance 0, for a ground station
@@ -194,8 +199,7 @@ def run_ardupilot_sitl(
         raise SitlError("no free ArduPilot instance ports (-I 3..39)")
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="ardurover-"))
-    parm = PARM if scenario.guidance.actuators is None else PASSTHROUGH_PARM
-    run_parm = _write_run_parameters(work, parm, speedup)
+    run_parm = _write_run_parameters(work, scenario, speedup)
     run = _Run(
         scenario=scenario,
         out_dir=out_dir,
@@ -227,15 +231,39 @@ def _rover_defaults(binary: Path) -> Path:
     return defaults
 
 
-def _write_run_parameters(work: Path, parm: Path, speedup: float) -> Path:
-    """The parameter file ``parm`` with this run's additions at the end, in ``work``.
+def _write_run_parameters(work: Path, scenario: Scenario, speedup: float) -> Path:
+    """The scenario's parameter file (the omni frame's, or passthrough's with
+    ``guidance.actuators``; the lab's appended with mocap sensors) with this run's additions at
+    the end, in ``work``.
 
     One file: a third --defaults file loses parameters of the second (measured:
     MAV1_POSITION back to 1 Hz).
     """
+    parm = PARM if scenario.guidance.actuators is None else PASSTHROUGH_PARM
+    text = parm.read_text()
+    if lab_setup(scenario):
+        text += "#\n" + LAB_PARM.read_text() + lab_parameters(scenario)
     run_parm = work / parm.name
-    run_parm.write_text(parm.read_text() + "#\n# This run:\n" + extra_parameters(speedup))
+    run_parm.write_text(text + "#\n# This run:\n" + extra_parameters(speedup))
     return run_parm
+
+
+def lab_setup(scenario: Scenario) -> bool:
+    """Whether the scenario is the lab's: mocap poses to ArduPilot's ExternalNav."""
+    return scenario.sensors is not None and scenario.sensors.profile == "mocap"
+
+
+def lab_parameters(scenario: Scenario) -> str:
+    """VISO_DELAY_MS, VISO_POS_M_NSE and VISO_YAW_M_NSE of the scenario's mocap pose stream
+    (ArduPilot floors each pose's noise at the two; its EKF then at 1 cm and 5 deg)."""
+    assert scenario.sensors is not None
+    pose = scenario.sensors.streams["pose"]
+    sigma = dict(zip(pose.measures, pose.sigma, strict=True))
+    return (
+        f"VISO_DELAY_MS {round(pose.latency * 1000.0)}  # [ms] the pose stream's latency\n"
+        f"VISO_POS_M_NSE {max(sigma['x'], sigma['y']):g}  # [m] its position noise\n"
+        f"VISO_YAW_M_NSE {sigma['psi']:g}  # [rad] its heading noise\n"
+    )
 
 
 @dataclass
@@ -290,6 +318,8 @@ class _Run:
     def start_physics(self) -> None:
         """``ardupilot-physics`` on the instance's JSON port, once it is ready."""
         hold = ["--tick-fd", str(self.pipe.read)] if self.pipe.read >= 0 else []
+        if lab_setup(self.scenario):
+            hold += ["--extnav-port", str(extnav_port(self.instance))]
         out_dir = self.out_dir
         self.procs["physics"] = start_ready(
             [sys.executable, "-m", "plant_sim", "ardupilot-physics", "--scenario",
@@ -320,6 +350,8 @@ class _Run:
             The service never tracked, or the run was stopped early (why).
         """
         config = load_guidance(self.scenario.path)
+        if lab_setup(self.scenario):  # ArduPilot's EKF fuses the poses: the file's estimator
+            config = dataclasses.replace(config, estimator=None)  # is the direct SITL's
         options = ServiceOptions(lockstep=self.lockstep, status_rate=0.0)
         service = _connect(config, self.port, options, self.procs["ardurover"], self.out_dir)
         stop = threading.Event()
@@ -441,11 +473,10 @@ def _outputs(
     """The summary over the truth at the service's ticks, and the estimate's errors
     (``figures``: and the PNG figures)."""
     out_dir = run.out_dir
-    truth = Timeseries.read_csv(out_dir / "timeseries.csv")
+    truth = Timeseries.read_csv(out_dir / PHYSICS_CSV)
     est = Timeseries.read_csv(out_dir / "estimate.csv")
     assert recorder.t0 is not None
     at_ticks = _truth_at_ticks(truth, est)
-    at_ticks.write_csv(out_dir / "truth_at_ticks.csv")
     tv = est["t_vehicle"]
     extra: dict[str, Any] = {
         "mode": "ardupilot-lockstep" if service.options.lockstep else "ardupilot-realtime",
@@ -455,10 +486,8 @@ def _outputs(
         **_error_figures(run.scenario, est, at_ticks),
         "service_timing": service.timing.figures(),
     }
-    s, notes = write_outputs(
-        at_ticks, out_dir, run.scenario, extra, write_csv=False, figures=figures
-    )
-    notes.insert(0, f"physics truth: {out_dir / 'timeseries.csv'}; the service's view: "
+    s, notes = write_outputs(at_ticks, out_dir, run.scenario, extra, figures=figures)
+    notes.insert(0, f"the physics' record: {out_dir / PHYSICS_CSV}; the service's view: "
                     f"{out_dir / 'estimate.csv'}; logs: physics.log, ardurover.log")  # fmt: skip
     figure = _tracks_figure(at_ticks, est, out_dir) if figures else None
     if figure is not None:
