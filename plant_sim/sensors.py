@@ -24,7 +24,8 @@ Schema (a scenario's ``sensors:``; units SI, angles in rad)::
       seed: 1                     # optional, default 0
       streams:                    # optional: fields of the profile's streams to override
         pose: {rate: 100.0, sigma: [0.001, 0.001, 0.0017], latency: 0.005,
-               occlusion_rate: 0.033, occlusion_duration: 0.5}
+               occlusion_rate: 0.033, occlusion_duration: 0.5,
+               outages: [[20.0, 21.0]]}  # [s] from, to: nothing taken (a rehearsed loss)
 
 Sampling happens on the physics' steps: a stream can be no faster than the physics, and the
 reader (`sensors_from_mapping`) says so in one line.
@@ -73,6 +74,7 @@ class StreamSpec:
     bias_walk: tuple[float, ...] = ()  # [unit/sqrt(s)] random-walk bias per quantity; () none
     occlusion_rate: float = 0.0  # [1/s] occlusions start at this mean rate
     occlusion_duration: float = 0.0  # [s] each lasts this long
+    outages: tuple[tuple[float, float], ...] = ()  # [s] (from, to): scheduled, nothing taken
 
 
 class Measurement(NamedTuple):
@@ -151,7 +153,7 @@ class _Stream:
             self.bias += self.rng.normal(0.0, 1.0, self.bias.size) * np.sqrt(dt) * spec.bias_walk
         self.last_sample = t
         noise = self.rng.normal(0.0, 1.0, self.bias.size) * spec.sigma + self.bias
-        if self._occluded(t):
+        if self._occluded(t) or any(lo <= t < hi for lo, hi in spec.outages):
             return  # drawn all the same: an occlusion does not shift the noise after it
         values = tuple(float(x[i]) + float(n) for i, n in zip(self.index, noise, strict=True))
         measurement = Measurement(self.name, t, spec.measures, values, spec.sigma, spec.source)
@@ -233,7 +235,9 @@ def sensors_from_mapping(data: Any, path: str, physics_rate: float) -> SensorCon
     return SensorConfig(profile, streams, seed)
 
 
-_OVERRIDABLE = ("rate", "sigma", "latency", "bias_walk", "occlusion_rate", "occlusion_duration")
+_OVERRIDABLE = (
+    "rate", "sigma", "latency", "bias_walk", "occlusion_rate", "occlusion_duration", "outages",
+)  # fmt: skip
 
 
 def _stream_override(spec: StreamSpec, data: Any, path: str) -> StreamSpec:
@@ -249,4 +253,15 @@ def _stream_override(spec: StreamSpec, data: Any, path: str) -> StreamSpec:
     for key in ("sigma", "bias_walk"):
         if key in data:
             changes[key] = val.vector(data[key], val.join(path, key), n, nonnegative=True)
+    if "outages" in data:
+        where = val.join(path, "outages")
+        if not isinstance(data["outages"], list):
+            raise val.ConfigError(where, "expected a list of [from, to] [s]")
+        outages = []
+        for i, item in enumerate(data["outages"]):
+            lo, hi = val.vector(item, val.join(where, i), 2, nonnegative=True)
+            if hi <= lo:
+                raise val.ConfigError(val.join(where, i), f"ends ({hi:g} s) before it starts")
+            outages.append((lo, hi))
+        changes["outages"] = tuple(outages)
     return dataclasses.replace(spec, **changes)

@@ -39,6 +39,7 @@ from plant_sim.scenario import Scenario, load_scenario
 from service.record.timeseries import Timeseries
 from tests.ardupilot_helpers import ardurover_binary, free_instance
 from tests.conftest import ROOT
+from tests.sitl_helpers import scenario_file
 
 DURATION = 120.0  # [s] of the scenario in lockstep
 ARDUPILOT_GUIDANCE = ROOT / "deploy" / "ardupilot" / "paper-ardupilot.yaml"
@@ -211,3 +212,31 @@ def test_through_ardupilot_s_rc_passthrough_the_service_s_allocation_tracks(
         applied = np.interp(est["t_vehicle"][late], physics["t"], physics[f"tau_{axis}"])
         sent = est[f"tau_{axis}"][late]
         assert np.sqrt(np.mean((applied - sent) ** 2)) < 0.1 * np.sqrt(np.mean(sent**2)), axis
+
+
+LAB = ROOT / "deploy" / "ardupilot" / "paper-mocap.yaml"
+
+
+@pytest.mark.slow
+def test_the_lab_setup_s_ekf_runs_on_the_mocap_and_coasts_through_a_1_s_outage(
+    tmp_path: Path,
+) -> None:
+    """`deploy/ardupilot/paper-mocap.yaml`: GPS off, the mocap poses as ExternalNav. The EKF's
+    estimate is the mocap's (a few mm from the truth; with ArduPilot's GPS it is 13 mm), and a
+    1 s outage of the poses is coasted through: no failsafe, the estimate still within 2 cm."""
+    scen = scenario_file(
+        tmp_path, base=LAB, simulation__duration=30.0, simulation__steady_window=[10.0, 30.0],
+        sensors__streams={"pose": {"occlusion_rate": 0.0, "outages": [[20.0, 21.0]]}},
+    )  # fmt: skip
+    s, _ = run_ardupilot_sitl(
+        load_scenario(scen), tmp_path, ardurover_binary(), speedup=10.0, duration=30.0,
+        instance=free_instance(), figures=False,
+    )  # fmt: skip
+    truth = Timeseries.read_csv(tmp_path / "timeseries.csv")
+    est = Timeseries.read_csv(tmp_path / "estimate.csv")
+    error = np.hypot(est["x"] - truth["x"], est["y"] - truth["y"])
+    t = truth["t"]
+    assert t[-1] >= 29.5
+    assert s["ardupilot"]["failsafe_events"] == 0
+    assert np.sqrt(np.mean(error[(t > 5.0) & (t < 20.0)] ** 2)) < 0.005, s
+    assert error[(t >= 20.0) & (t < 22.0)].max() < 0.02, s  # the outage, and its end

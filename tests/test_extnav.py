@@ -67,3 +67,21 @@ def test_a_sensor_profile_arduPilot_cannot_be_given_is_one_line(tmp_path):
     path = scenario_file(tmp_path, base=ROOT / "deploy" / "scenarios" / "paper-gnss.yaml")
     with pytest.raises(ConfigError, match=r"sensors\.profile: gnss_imu: through ArduPilot"):
         check_runs_through_ardupilot(load_scenario(path))
+
+
+def test_a_scheduled_outage_takes_nothing_and_a_bad_one_is_one_line():
+    from plant_sim.sensors import sensors_from_mapping
+
+    config = sensors_from_mapping(
+        {"profile": "mocap", "streams": {"pose": {"occlusion_rate": 0.0,
+                                                  "outages": [[0.05, 0.1]]}}},
+        "sensors", 1000.0,
+    )  # fmt: skip
+    suite = config.suite()
+    taken = [m.taken_at for k in range(40) for m in suite.step(k * 0.005, (0.0,) * 6)]
+    assert taken and not any(0.05 <= t < 0.1 for t in taken)
+    assert any(t >= 0.1 for t in taken) and any(t < 0.05 for t in taken)
+    with pytest.raises(ConfigError, match=r"sensors\.streams\.pose\.outages\[0\]: ends"):
+        sensors_from_mapping(
+            {"profile": "mocap", "streams": {"pose": {"outages": [[5.0, 2.0]]}}}, "sensors", 1e3
+        )
