@@ -25,7 +25,8 @@ Schema (a scenario's ``sensors:``; units SI, angles in rad)::
       streams:                    # optional: fields of the profile's streams to override
         pose: {rate: 100.0, sigma: [0.001, 0.001, 0.0017], latency: 0.005,
                occlusion_rate: 0.033, occlusion_duration: 0.5,
-               outages: [[20.0, 21.0]]}  # [s] from, to: nothing taken (a rehearsed loss)
+               outages: [[20.0, 21.0]]}  # [s] from, to of the scenario's time: nothing
+                                         # taken (a rehearsed loss)
 
 Sampling happens on the physics' steps: a stream can be no faster than the physics, and the
 reader (`sensors_from_mapping`) says so in one line.
@@ -142,8 +143,9 @@ class _Stream:
             self.occluded_from = self._next_occlusion(self.occluded_until)
         return t < self.occluded_until
 
-    def sample(self, t: float, x: StateLike) -> None:
-        """Take a measurement at ``t`` [s] of the true state ``x`` if one is due."""
+    def sample(self, t: float, x: StateLike, scenario_t: float) -> None:
+        """Take a measurement at ``t`` [s] of the true state ``x`` if one is due (none in a
+        scheduled outage of the scenario's time ``scenario_t``)."""
         spec = self.spec
         if t + _STEP_SLACK < self.next_sample:
             return
@@ -153,7 +155,7 @@ class _Stream:
             self.bias += self.rng.normal(0.0, 1.0, self.bias.size) * np.sqrt(dt) * spec.bias_walk
         self.last_sample = t
         noise = self.rng.normal(0.0, 1.0, self.bias.size) * spec.sigma + self.bias
-        if self._occluded(t) or any(lo <= t < hi for lo, hi in spec.outages):
+        if self._occluded(t) or any(lo <= scenario_t < hi for lo, hi in spec.outages):
             return  # drawn all the same: an occlusion does not shift the noise after it
         values = tuple(float(x[i]) + float(n) for i, n in zip(self.index, noise, strict=True))
         measurement = Measurement(self.name, t, spec.measures, values, spec.sigma, spec.source)
@@ -181,13 +183,16 @@ class SensorSuite:
     def __init__(self, streams: Mapping[str, StreamSpec], seed: int = 0) -> None:
         self.streams = dict(streams)
         self._streams = [_Stream(name, spec, seed) for name, spec in self.streams.items()]
+        # [s] where the scenario's time 0 is on this suite's clock, for the scheduled outages
+        # (ArduPilot's physics runs before the scenario starts: inf until it does)
+        self.outage_origin = 0.0
 
     def step(self, t: float, x: StateLike) -> list[Measurement]:
         """Sample what is due at ``t`` [s] of the true state ``x``; return what arrives by
         ``t``, in the order the streams were given."""
         out: list[Measurement] = []
         for stream in self._streams:
-            stream.sample(t, x)
+            stream.sample(t, x, t - self.outage_origin)
             out += stream.delivered(t)
         return out
 

@@ -27,6 +27,7 @@ __all__ = [
     "OriginReceived",
     "Output",
     "PeerReport",
+    "PositionHealth",
     "ReadingReceived",
     "Rejected",
     "StateReceived",
@@ -62,6 +63,14 @@ class ReadingReceived:
     takes its ODOMETRY as readings): what was measured, or only the vehicle's time."""
 
     reading: SensorReading
+
+
+@dataclass(frozen=True, slots=True)
+class PositionHealth:
+    """The vehicle says whether its position sources are healthy (ArduPilot's SYS_STATUS:
+    enabled but unhealthy GPS or vision position); ``unhealthy`` names those that are not."""
+
+    unhealthy: str  # "" when all are
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,6 +136,7 @@ Event = (
     | StateReceived
     | ReadingReceived
     | OriginReceived
+    | PositionHealth
     | CommandAck
     | TimesyncReceived
     | Rejected

@@ -19,6 +19,7 @@ __all__ = [
 DEFAULT_STATUS_RATE = 2.0  # [Hz] GUIDANCE_STATUS rate, wall clock
 # [s] vehicle lost after this long without its HEARTBEAT (also the link's peer timeout)
 DEFAULT_HEARTBEAT_TIMEOUT = 3.0
+DEFAULT_POSITION_TIMEOUT = 2.0  # [s] an unhealthy position source is coasted through this long
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +43,9 @@ class VehicleTraits:
         Its local frame starts where it was at its first GPS fix (an EKF origin): the session
         asks for GPS_GLOBAL_ORIGIN and maps that frame onto the reference's
         (``simulation.origin``) before it passes any state on.
+    health_streams : tuple of (MsgId, str, float)
+        Messages (names and rates [Hz]) that say whether its position sources are healthy
+        (ArduPilot's SYS_STATUS), asked for once configuring.
     """
 
     name: str = "vehicle"
@@ -50,6 +54,7 @@ class VehicleTraits:
     mode: int | None = None
     mode_name: str = ""
     needs_origin: bool = False
+    health_streams: tuple[tuple[MsgId, str, float], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +73,10 @@ class ServiceOptions:
         GUIDANCE_STATUS rate [Hz, wall clock]; 0 sends none.
     heartbeat_timeout : float
         Time without the vehicle's HEARTBEAT after which it counts as lost [s].
+    position_timeout : float
+        Time [s, the vehicle's clock] the vehicle may say its position source is unhealthy (an
+        autopilot dead-reckoning through a motion-capture outage) before the session fails
+        safe; it resumes once the source is healthy again.
     timing_capacity : int
         Ticks of timing figures kept.
     """
@@ -77,6 +86,7 @@ class ServiceOptions:
     state_timeout_ticks: int = DEFAULT_STATE_TIMEOUT_TICKS
     status_rate: float = DEFAULT_STATUS_RATE
     heartbeat_timeout: float = DEFAULT_HEARTBEAT_TIMEOUT
+    position_timeout: float = DEFAULT_POSITION_TIMEOUT
     timing_capacity: int = DEFAULT_TIMING_CAPACITY
 
     def validate(self) -> None:
@@ -89,3 +99,5 @@ class ServiceOptions:
             raise ValueError(
                 f"heartbeat_timeout must be finite and > 0 s, got {self.heartbeat_timeout}"
             )
+        if not self.position_timeout > 0.0:
+            raise ValueError(f"position_timeout must be > 0 s, got {self.position_timeout}")

@@ -75,6 +75,7 @@ class Trigger(enum.Enum):
     READY = "a valid state while the vehicle is armed (or arming is left to others)"
     STALE = "no fresh state for the state timeout"
     UNMEASURED = "no sensor reading accepted for the estimator's gap limit"
+    UNPOSITIONED = "the vehicle says its position source is unhealthy, for the position timeout"
     FRESH = "a fresh state"
     SILENT = "no HEARTBEAT for the heartbeat timeout"
     RESTARTED = "the vehicle's clock went back: a new vehicle process"
@@ -136,6 +137,7 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Transition] = {
         Transition(_P.CONFIGURING, _T.RESTARTED, _P.CONFIGURING, (_E.RESTART,)),
         Transition(_P.TRACKING, _T.STALE, _P.FAILSAFE, (_E.FAILSAFE,)),
         Transition(_P.TRACKING, _T.UNMEASURED, _P.FAILSAFE, (_E.FAILSAFE,)),
+        Transition(_P.TRACKING, _T.UNPOSITIONED, _P.FAILSAFE, (_E.FAILSAFE,)),
         Transition(_P.TRACKING, _T.SILENT, _P.VEHICLE_LOST, (_E.LOST,)),
         Transition(_P.TRACKING, _T.RESTARTED, _P.CONFIGURING, (_E.RESTART,)),
         Transition(_P.FAILSAFE, _T.FRESH, _P.TRACKING, (_E.RESUME,)),
@@ -148,18 +150,28 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Transition] = {
 
 
 def tick_trigger(
-    phase: Phase, *, fresh: bool, stale: bool, ready: bool, unmeasured: bool = False
+    phase: Phase,
+    *,
+    fresh: bool,
+    stale: bool,
+    ready: bool,
+    unmeasured: bool = False,
+    unpositioned: bool = False,
 ) -> Trigger | None:
     """What a tick fires in ``phase``: ``ready`` (a valid state while the vehicle is armed, or
-    arming is left to others) starts tracking; ``stale`` (no fresh state for the state timeout)
-    or ``unmeasured`` (with an estimator: no reading accepted for its gap limit) fails tracking
-    safe; ``fresh`` (a state newer than the last tick's, and measured) resumes it."""
+    arming is left to others) starts tracking; ``stale`` (no fresh state for the state timeout),
+    ``unmeasured`` (with an estimator: no reading accepted for its gap limit) or
+    ``unpositioned`` (the vehicle says its position source is unhealthy, for the position
+    timeout) fails tracking safe; ``fresh`` (a state newer than the last tick's, measured, and
+    positioned) resumes it."""
     if phase is Phase.CONFIGURING and ready:
         return Trigger.READY
     if phase is Phase.TRACKING and stale:
         return Trigger.STALE
     if phase is Phase.TRACKING and unmeasured:
         return Trigger.UNMEASURED
-    if phase is Phase.FAILSAFE and fresh and not unmeasured:
+    if phase is Phase.TRACKING and unpositioned:
+        return Trigger.UNPOSITIONED
+    if phase is Phase.FAILSAFE and fresh and not unmeasured and not unpositioned:
         return Trigger.FRESH
     return None

@@ -45,6 +45,7 @@ from service.events import (
     OriginReceived,
     Output,
     PeerReport,
+    PositionHealth,
     ReadingReceived,
     Rejected,
     StateReceived,
@@ -163,6 +164,7 @@ class GuidanceSession:
         self._handlers: dict[type, Callable[[Any, float], list[Output] | None]] = {
             VehicleHeartbeat: self._on_heartbeat, StateReceived: self._on_state,
             ReadingReceived: self._on_reading,
+            PositionHealth: self._on_position_health,
             OriginReceived: self._on_origin, CommandAck: self.configurator.on_ack,
             TimesyncReceived: self.clock_watch.on_timesync, Rejected: self._on_rejected,
             Ignored: self.configurator.on_ignored, VehicleText: self.configurator.on_text,
@@ -261,6 +263,9 @@ class GuidanceSession:
         self.counters.failsafe_events += 1
         if self._trigger is Trigger.UNMEASURED and self.config.estimator is not None:
             why = f"no sensor reading for {self.config.estimator.gap_limit:g} s"
+        elif self._trigger is Trigger.UNPOSITIONED:
+            why = (f"the vehicle's position source ({self.vehicle.unhealthy}) unhealthy for "
+                   f"{self.options.position_timeout:g} s")  # fmt: skip
         else:
             why = f"no new state for {self.options.state_timeout_ticks} ticks"
         self._announce(Severity.WARNING, f"failsafe, {why}", "failsafe")
@@ -307,6 +312,15 @@ class GuidanceSession:
         elif changed:
             state = "armed" if hb.armed else "disarmed"
             self.log.info("vehicle %s", state, extra=milestone(f"vehicle_{state}"))
+
+    def _on_position_health(self, event: PositionHealth, now: float) -> None:
+        if self.vehicle.position_health(event.unhealthy):
+            if event.unhealthy:
+                text = f"vehicle says its position source is unhealthy: {event.unhealthy}"
+                self.log.warning("%s", text, extra=milestone("position_unhealthy"))
+            else:
+                text = "vehicle says its position source is healthy again"
+                self.log.info("%s", text, extra=milestone("position_healthy"))
 
     def _on_state(self, event: StateReceived, now: float) -> None:
         vehicle, realtime = self.vehicle, self.schedule.realtime

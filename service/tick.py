@@ -93,6 +93,7 @@ class Ticker:
             and (estimation is None or estimation.ready),  # something measured to start from
             stale=vehicle.without_state >= self.options.state_timeout_ticks,
             unmeasured=estimation is not None and estimation.unmeasured(due.node_now),
+            unpositioned=vehicle.unpositioned(self.options.position_timeout),
         )
 
     def send(self, due: TickDue, phase: Phase) -> list[Output]:

@@ -108,7 +108,7 @@ class _Retry:
 class _StreamRequests:
     """The state streams still to be asked for, head first, with the head's tries."""
 
-    queue: list[tuple[MsgId, str]] = field(default_factory=list)
+    queue: list[tuple[MsgId, str, float]] = field(default_factory=list)  # id, name, [s]
     tries: int = 0
     next_at: float = -math.inf
 
@@ -144,8 +144,10 @@ class Configurator:
         self.mode.restart(self.traits.mode is not None and self.vehicle_mode != self.traits.mode)
         self.arm.restart(self.options.arm)
         self.origin.restart(self._origin_wanted)
+        queue = [(i, name, 1.0 / rate) for i, name, rate in self.traits.health_streams]
         if self._streams_wanted:
-            self.streams = _StreamRequests(list(self.traits.state_streams))
+            queue = [(i, name, self.period) for i, name in self.traits.state_streams] + queue
+        self.streams = _StreamRequests(queue)
 
     def origin_known(self) -> None:
         self._origin_wanted = False
@@ -231,9 +233,9 @@ class Configurator:
         return f" ({self.last_text})" if self.last_text else ""
 
     def _stream_answered(self, accepted: bool, result: str) -> None:
-        _, stream = self.streams.queue.pop(0)
+        _, stream, interval = self.streams.queue.pop(0)
         self.streams.tries, self.streams.next_at = 0, -math.inf
-        rate = 1.0 / self.period
+        rate = 1.0 / interval
         if accepted:
             self.log.info("vehicle streams %s at %g Hz", stream, rate)
         else:
@@ -243,10 +245,10 @@ class Configurator:
             )
 
     def _request_stream(self, now: float) -> list[Output]:
-        """Ask for the head state stream at the control rate, so that one state comes per tick
-        and the phase lock can put the tick just after it."""
+        """Ask for the head stream at its interval: a state stream at the control rate, so that
+        one state comes per tick and the phase lock can put the tick just after it."""
         streams = self.streams
-        msg_id, name = streams.queue[0]
+        msg_id, name, interval = streams.queue[0]
         if streams.tries >= INTERVAL_TRIES:
             streams.queue.pop(0)
             streams.tries, streams.next_at = 0, -math.inf
@@ -257,7 +259,7 @@ class Configurator:
             )
             return []
         streams.next_at = now + INTERVAL_RETRY_PERIOD
-        params = (float(msg_id), 1e6 * self.period, *NO_PARAMS)  # [us] interval
+        params = (float(msg_id), 1e6 * interval, *NO_PARAMS)  # [us] interval
         confirmation = min(streams.tries, 255)  # 0 first, then retransmissions
         streams.tries += 1
         return [Command(MavCmd.SET_MESSAGE_INTERVAL, params, confirmation, "state rate request")]

@@ -93,6 +93,8 @@ class VehicleView:
         self.without_state = 0  # ticks in a row without a fresh state
         self.restart = RestartDetector()
         self.restarted_from = (math.nan, math.nan)  # [s] its clock before and after
+        self.unhealthy = ""  # its position sources it says are unhealthy ("" none)
+        self.unhealthy_since = math.nan  # [s, vehicle] its latest state's time when they became
 
     def heard(self, armed: bool, now: float) -> bool:
         """Its HEARTBEAT at ``now``; True if its arming changed."""
@@ -154,6 +156,24 @@ class VehicleView:
             return Arrival.REPEATED
         self.state, self.received = state, now
         return Arrival.NEW
+
+    def position_health(self, unhealthy: str) -> bool:
+        """The vehicle says which position sources are unhealthy (""); True on a change."""
+        if unhealthy == self.unhealthy:
+            return False
+        if unhealthy and not self.unhealthy:
+            latest = self.latest_time
+            self.unhealthy_since = latest if latest is not None else math.nan
+        self.unhealthy = unhealthy
+        return True
+
+    def unpositioned(self, timeout: float) -> bool:
+        """Whether its position source has been unhealthy for ``timeout`` [s] of its clock."""
+        latest = self.latest_time
+        if not self.unhealthy or latest is None:
+            return False
+        since = self.unhealthy_since if not math.isnan(self.unhealthy_since) else latest
+        return latest - since >= timeout
 
     def tick(self) -> bool:
         """A tick on the latest state: whether it is fresh (newer than the one the latest

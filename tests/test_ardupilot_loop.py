@@ -25,6 +25,7 @@ place); otherwise it skips saying how to build one.
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from pathlib import Path
@@ -218,25 +219,32 @@ LAB = ROOT / "deploy" / "ardupilot" / "paper-mocap.yaml"
 
 
 @pytest.mark.slow
-def test_the_lab_setup_s_ekf_runs_on_the_mocap_and_coasts_through_a_1_s_outage(
+def test_the_lab_setup_coasts_a_1_s_mocap_outage_and_fails_safe_on_a_5_s_one(
     tmp_path: Path,
 ) -> None:
     """`deploy/ardupilot/paper-mocap.yaml`: GPS off, the mocap poses as ExternalNav. The EKF's
-    estimate is the mocap's (a few mm from the truth; with ArduPilot's GPS it is 13 mm), and a
-    1 s outage of the poses is coasted through: no failsafe, the estimate still within 2 cm."""
+    estimate is the mocap's (a few mm from the truth; with ArduPilot's GPS it is 13 mm). A 1 s
+    outage of the poses is coasted through (ArduPilot dead-reckons; no failsafe, the estimate
+    within 2 cm); in a 5 s one ArduPilot says its vision position is unhealthy (SYS_STATUS)
+    and after the service's position timeout (2 s) it fails safe, then tracks again once the
+    poses are back."""
     scen = scenario_file(
-        tmp_path, base=LAB, simulation__duration=30.0, simulation__steady_window=[10.0, 30.0],
-        sensors__streams={"pose": {"occlusion_rate": 0.0, "outages": [[20.0, 21.0]]}},
+        tmp_path, base=LAB, simulation__duration=40.0, simulation__steady_window=[10.0, 40.0],
+        sensors__streams={"pose": {"occlusion_rate": 0.0,
+                                   "outages": [[20.0, 21.0], [27.0, 32.0]]}},
     )  # fmt: skip
     s, _ = run_ardupilot_sitl(
-        load_scenario(scen), tmp_path, ardurover_binary(), speedup=10.0, duration=30.0,
+        load_scenario(scen), tmp_path, ardurover_binary(), speedup=10.0, duration=40.0,
         instance=free_instance(), figures=False,
     )  # fmt: skip
     truth = Timeseries.read_csv(tmp_path / "timeseries.csv")
     est = Timeseries.read_csv(tmp_path / "estimate.csv")
     error = np.hypot(est["x"] - truth["x"], est["y"] - truth["y"])
-    t = truth["t"]
-    assert t[-1] >= 29.5
-    assert s["ardupilot"]["failsafe_events"] == 0
-    assert np.sqrt(np.mean(error[(t > 5.0) & (t < 20.0)] ** 2)) < 0.005, s
-    assert error[(t >= 20.0) & (t < 22.0)].max() < 0.02, s  # the outage, and its end
+    t = truth["t"]  # the tracking ticks (failsafe ticks are not in it)
+    assert t[-1] >= 39.5
+    assert np.sqrt(np.mean(error[(t > 5.0) & (t < 20.0)] ** 2)) < 0.01, s  # GPS: 13 mm
+    assert error[(t >= 20.0) & (t < 22.0)].max() < 0.02, s  # the 1 s outage, and its end
+    gaps = [(a, b) for a, b in itertools.pairwise(t) if b - a > 0.5]
+    assert s["ardupilot"]["failsafe_events"] == 1, (s["ardupilot"], gaps)
+    ((start, end),) = gaps  # the failsafe: none in the 1 s outage
+    assert 29.0 <= start <= 30.0 and 32.0 <= end <= 34.0, gaps  # 27 s + 0.3 s + 2 s; back

@@ -205,14 +205,16 @@ def test_sensors_that_miss_velocity_need_an_estimator_in_one_line(tmp_path):
     )
 
 
-def test_what_does_not_run_the_estimator_yet_says_so_in_one_line(capsys):
-    """The ArduPilot runners, which simulate ArduPilot's own sensors: one line and status 2,
-    before any process starts. The service reads the estimator's settings (it runs it)."""
-    args = ["sitl", "--scenario", str(MOCAP), "--out", "/nonexistent", "--autopilot", "ardupilot"]
+def test_what_does_not_run_through_arduPilot_yet_says_so_in_one_line(capsys):
+    """The ArduPilot runners take mocap (the lab's poses as ExternalNav) but not the field's
+    GNSS profile yet: one line and status 2, before any process starts. The service reads the
+    estimator's settings (it runs it)."""
+    gnss = ROOT / "deploy" / "scenarios" / "paper-gnss.yaml"
+    args = ["sitl", "--scenario", str(gnss), "--out", "/nonexistent", "--autopilot", "ardupilot"]
     assert plant_sim.__main__.main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1
-    assert "sensors.profile: mocap: the ArduPilot runners simulate ArduPilot's own sensors" in err
+    assert "sensors.profile: gnss_imu: through ArduPilot, ideal" in err
     settings = load_guidance(MOCAP).estimator
     assert settings is not None and settings.accel_noise == (0.003, 0.003, 0.006)
 

@@ -187,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
             writer=writer,
             log_period=None if args.rate is None else 1.0 / args.rate,
         )
+        extnav = _extnav(args, scenario)
         try:
             server = PhysicsServer(
                 physics,
@@ -195,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
                 duration=None if math.isinf(args.duration) else args.duration,
                 quaternion=args.quaternion,
                 gate=_gate(args, scenario),
-                extnav=_extnav(args, scenario),
+                extnav=extnav,
             )
         except OSError as exc:
             raise UsageError(f"cannot bind {args.host}:{args.port}: {exc.strerror}") from None
@@ -204,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
             ready_signal(args.ready_fd)()
         previous = signal.signal(signal.SIGTERM, lambda *_: server.stop())
         if args.disturbance_start == SIGNAL:
-            signal.signal(signal.SIGUSR1, lambda *_: _start_disturbance(physics))
+            signal.signal(signal.SIGUSR1, lambda *_: _start_disturbance(physics, extnav))
         try:
             report = server.serve()
         except KeyboardInterrupt:
@@ -233,7 +234,10 @@ def _extnav(args: argparse.Namespace, scenario: Scenario) -> ExternalNav | None:
     if sensors is None or sensors.profile != "mocap":
         raise UsageError("--extnav-port: the scenario has no sensors: {profile: mocap}")
     lat, lon = scenario.origin
-    bridge = ExternalNavBridge(sensors.suite(), GeodeticOrigin(lat, lon))
+    suite = sensors.suite()
+    start = args.disturbance_start  # the scenario's time 0: a physics time, or the signal
+    suite.outage_origin = math.inf if start == SIGNAL else float(start)
+    bridge = ExternalNavBridge(suite, GeodeticOrigin(lat, lon))
     return ExternalNav(bridge, args.extnav_port)
 
 
@@ -254,12 +258,15 @@ def _gate(args: argparse.Namespace, scenario: Scenario) -> TickGate | None:
     return TickGate(args.tick_fd, horizon)
 
 
-def _start_disturbance(physics: OmniBoatPhysics) -> None:
-    """SIGUSR1: the scenario's disturbance begins now (the first signal only)."""
+def _start_disturbance(physics: OmniBoatPhysics, extnav: ExternalNav | None = None) -> None:
+    """SIGUSR1: the scenario's disturbance begins now (the first signal only), and its time
+    (the mocap's scheduled outages are in it)."""
     d = physics.disturbance
     if isinstance(d, DelayedDisturbance) and math.isinf(d.start):
         d.start = physics.t
         log.info("disturbance from %.3f s of physics time", d.start)
+        if extnav is not None:
+            extnav.bridge.suite.outage_origin = physics.t
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -46,6 +46,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from protocol.constants import MS_PER_S, MsgId
+from protocol.mavlink import dialect
 from protocol.types import SensorReading, VesselState, wrap_angle
 from service.config.guidance import GuidanceConfig
 from service.core.actuation import (
@@ -57,7 +58,14 @@ from service.core.actuation import (
 from service.core.allocation import Allocator
 from service.core.geodesy import DEG_TO_E7
 from service.core.passthrough import channel_count, pwm_for_commands
-from service.events import Actuate, Event, OriginReceived, ReadingReceived, StateReceived
+from service.events import (
+    Actuate,
+    Event,
+    OriginReceived,
+    PositionHealth,
+    ReadingReceived,
+    StateReceived,
+)
 from service.options import VehicleTraits
 from service.vehicles.codec import NO_EVENTS, Decoder, VehicleCodec
 
@@ -66,6 +74,11 @@ PAIR_WINDOW = 5  # [ms] LOCAL_POSITION_NED and ATTITUDE this close in time_boot_
 PAIR_HOLD = 20  # [ms] at most this far apart they still pair, the heading carried by the yaw rate
 RC_IGNORE = 65535  # [-] RC_CHANNELS_OVERRIDE: leave this channel as it is
 RC_RELEASE = 0  # [-] RC_CHANNELS_OVERRIDE ch1-8: back to the RC radio
+SYS_STATUS_RATE = 5.0  # [Hz] the position sources' health, asked for once configuring
+POSITION_SENSORS = (  # SYS_STATUS bits of the sources an EKF position comes from
+    (dialect.MAV_SYS_STATUS_SENSOR_GPS, "GPS"),
+    (dialect.MAV_SYS_STATUS_SENSOR_VISION_POSITION, "vision position"),
+)
 RC_RELEASE_9_16 = 65534  # [-] RC_CHANNELS_OVERRIDE ch9-16: back to the RC radio (0: ignore)
 UNSAID = (math.nan,) * 6  # the EKF's messages carry no covariance: the noise is not said
 
@@ -79,6 +92,7 @@ ARDUPILOT_TRAITS = VehicleTraits(
     mode=ROVER_MANUAL,
     mode_name="MANUAL",
     needs_origin=True,
+    health_streams=((MsgId.SYS_STATUS, "SYS_STATUS", SYS_STATUS_RATE),),
 )
 
 
@@ -123,7 +137,15 @@ class ArduPilotRoverCodec(VehicleCodec):
             ),
             "LOCAL_POSITION_NED": self._decode_position,
             "ATTITUDE": self._decode_attitude,
+            "SYS_STATUS": self._decode_health,
         }
+
+    def _decode_health(self, msg: Any) -> Sequence[Event]:
+        """The position sources ArduPilot uses and says are unhealthy (SYS_STATUS: GPS, vision
+        position; its VisOdom is unhealthy 0.3 s after the poses stop)."""
+        enabled, healthy = msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health
+        unhealthy = [name for bit, name in POSITION_SENSORS if enabled & bit and not healthy & bit]
+        return (PositionHealth(", ".join(unhealthy)),)
 
     def _decode_position(self, msg: Any) -> Sequence[Event]:
         self._position = msg
