@@ -38,6 +38,7 @@ from service.link import (
     LinkSettings,
 )
 from service.node import DEFAULT_STATE_TIMEOUT_TICKS
+from service.options import DEFAULT_POSITION_TIMEOUT
 from service.telemetry.session import SessionSettings, add_session_arguments, build_config
 from service.vehicles import PROFILES
 
@@ -123,6 +124,14 @@ def _add_loop_arguments(g: ArgumentContainer) -> None:
         metavar="S",
         help="vehicle lost after this long without its HEARTBEAT [s] (default %(default)s)",
     )
+    g.add_argument(
+        "--position-timeout",
+        type=number(strict=True),
+        default=DEFAULT_POSITION_TIMEOUT,
+        metavar="S",
+        help="failsafe once the autopilot says its position source is unhealthy this long [s, "
+        "its clock] (ArduPilot's SYS_STATUS; default %(default)s)",
+    )
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -151,6 +160,7 @@ def _main(argv: Sequence[str] | None) -> int:
         state_timeout_ticks=args.state_timeout_ticks,
         status_rate=args.status_rate,
         heartbeat_timeout=args.heartbeat_timeout,
+        position_timeout=args.position_timeout,
     )
     telemetry = None
     if not args.no_telemetry:
