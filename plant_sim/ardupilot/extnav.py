@@ -170,3 +170,5 @@ class ExternalNav:
             with contextlib.suppress(OSError):
                 self.sock.close()
             self.sock = None
+            log.info("ExternalNav: %d poses sent, %d taken before ArduPilot listened",
+                     self.bridge.sent, self.dropped)  # fmt: skip
