@@ -13,6 +13,10 @@ the estimation error (estimate against truth), the observer's RMS error after
 failsafes. The in-process run of the scenario is timed first, as the machine's yardstick.
 
 Usage: ``python bench/bench_ardupilot.py [--scenario FILE] [--ardurover PATH] [--speedup X]``.
+
+``--loop-rates 200,300,400 [--duration S]`` instead runs the scenario through ArduPilot once per
+SCHED_LOOP_RATE (SIM_RATE_HZ twice it) and prints the trade-off: speed end to end, ArduPilot's
+CPU time per second of its time, the delay from a tick's state to its thrust, the steady RMS.
 Needs an ``ardurover`` binary (``ARDUROVER``, else the build script's default place); without
 one it says how to build it and exits 2. Targets (issue 12): at least 20x real time, steady RMS
 within a few cm, no failsafe.
@@ -21,6 +25,7 @@ within a few cm, no failsafe.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 import time
@@ -72,12 +77,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", type=Path, default=PAPER)
     p.add_argument("--ardurover", type=Path)
     p.add_argument("--speedup", type=float, default=10.0, help="ArduPilot's --speedup")
+    p.add_argument("--loop-rates", help="SCHED_LOOP_RATE values [Hz], comma-separated")
+    p.add_argument("--duration", type=float, help="[s] of the scenario (default its own)")
     a = p.parse_args(argv)
     binary = ardurover_binary(a.ardurover)
     if binary is None:
         print(build_hint(a.ardurover), file=sys.stderr)
         return 2
     scenario = load_scenario(a.scenario)
+    if a.loop_rates:
+        return _loop_rates(scenario, binary, a)
     t0 = time.perf_counter()
     simulate(scenario)
     in_process = time.perf_counter() - t0
@@ -97,6 +106,27 @@ def main(argv: list[str] | None = None) -> int:
           f"{'PASS' if speed >= SPEED_TARGET else 'MISS'}); failsafes "
           f"{through['ardupilot']['failsafe_events']} (target 0)")  # fmt: skip
     return 0 if ok else 1
+
+
+def _loop_rates(scenario: Any, binary: Path, a: argparse.Namespace) -> int:
+    """One run through ArduPilot per SCHED_LOOP_RATE; the trade-off table."""
+    duration = a.duration if a.duration is not None else scenario.duration
+    print(f"{scenario.name}, {duration:g} s through ArduPilot, lockstep x{a.speedup:g}")
+    print(f"{'SCHED_LOOP_RATE':>15}  {'speed':>7}  {'ArduPilot CPU':>14}  {'tick to thrust':>16}  "
+          f"{'steady RMS':>10}  failsafes")  # fmt: skip
+    for rate in (float(r) for r in a.loop_rates.split(",")):
+        with tempfile.TemporaryDirectory(prefix="bench-ardupilot-") as tmp:
+            s, _ = run_ardupilot_sitl(scenario, Path(tmp), binary, speedup=a.speedup,
+                                      duration=duration, figures=False, loop_rate=rate)  # fmt: skip
+        ap = s["ardupilot"]
+        delay = ap.get("tick_to_thrust") or {}
+        span = s["ardupilot"]["armed_and_tracking_at_s"] + duration  # ArduPilot's time, boot on
+        cpu = ap.get("cpu_s")
+        cpu_s = "-" if cpu is None else f"{1e3 * cpu / span:.0f} ms/s"
+        print(f"{rate:>15g}  {s['speed_x_realtime']:6.1f}x  {cpu_s:>14}  "
+              f"{delay.get('p50_ms', math.nan):.1f} / {delay.get('p99_ms', math.nan):.1f} ms  "
+              f"{_mm(s['steady_rms']['position_m']):>10}  {ap['failsafe_events']}")  # fmt: skip
+    return 0
 
 
 if __name__ == "__main__":

@@ -178,9 +178,14 @@ def run_ardupilot_sitl(
     duration: float | None = None,
     instance: int | None = None,
     figures: bool = True,
+    loop_rate: float | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Run the scenario through ArduPilot and write its outputs (``figures``: the PNG figures
     too); returns the summary and notes.
+
+    ``loop_rate``: ArduPilot's SCHED_LOOP_RATE [Hz] instead of the parameter file's (with
+    SIM_RATE_HZ twice it: arming wants a gyro rate of 1.8x the loop's), for the trade-off of
+    latency against ArduPilot's CPU (`bench/bench_ardupilot.py --loop-rates`).
 
     ``instance``: ArduPilot's ``-I`` (its ports; default the first free one from 3), so that a
     caller knows where a ground station attaches (`GCS_PORT` + 10 instance).
@@ -199,7 +204,7 @@ def run_ardupilot_sitl(
         raise SitlError("no free ArduPilot instance ports (-I 3..39)")
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="ardurover-"))
-    run_parm = _write_run_parameters(work, scenario, speedup)
+    run_parm = _write_run_parameters(work, scenario, speedup, loop_rate)
     run = _Run(
         scenario=scenario,
         out_dir=out_dir,
@@ -231,7 +236,9 @@ def _rover_defaults(binary: Path) -> Path:
     return defaults
 
 
-def _write_run_parameters(work: Path, scenario: Scenario, speedup: float) -> Path:
+def _write_run_parameters(
+    work: Path, scenario: Scenario, speedup: float, loop_rate: float | None = None
+) -> Path:
     """The scenario's parameter file (the omni frame's, or passthrough's with
     ``guidance.actuators``; the lab's appended with mocap sensors) with this run's additions at
     the end, in ``work``.
@@ -244,7 +251,10 @@ def _write_run_parameters(work: Path, scenario: Scenario, speedup: float) -> Pat
     if lab_setup(scenario):
         text += "#\n" + LAB_PARM.read_text() + lab_parameters(scenario)
     run_parm = work / parm.name
-    run_parm.write_text(text + "#\n# This run:\n" + extra_parameters(speedup))
+    extra = extra_parameters(speedup)
+    if loop_rate is not None:
+        extra += f"SCHED_LOOP_RATE {loop_rate:g}\nSIM_RATE_HZ {2.0 * loop_rate:g}\n"
+    run_parm.write_text(text + "#\n# This run:\n" + extra)
     return run_parm
 
 
@@ -309,6 +319,7 @@ class _Run:
     logs: dict[str, IO[bytes]]  # each process's output, by name
     pipe: _TickPipe
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    ardupilot_cpu: float | None = None  # [s] ardurover's CPU time (user + system), at its end
 
     @property
     def port(self) -> int:
@@ -389,6 +400,8 @@ class _Run:
     def close(self) -> None:
         """Stop the processes (ardurover first), close the logs and the pipe, and remove the
         working directory."""
+        if "ardurover" in self.procs:
+            self.ardupilot_cpu = _cpu_time(self.procs["ardurover"].pid)
         for name in ("ardurover", "physics"):
             if name in self.procs:
                 first = signal.SIGTERM if name == "ardurover" else signal.SIGINT
@@ -397,6 +410,15 @@ class _Run:
             fh.close()
         self.pipe.close()
         shutil.rmtree(self.work, ignore_errors=True)
+
+
+def _cpu_time(pid: int) -> float | None:
+    """[s] user + system CPU time of process ``pid`` so far (Linux ``/proc``; None elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
 def _run_until_stopped(service: GuidanceService, recorder: Recorder, stop: threading.Event) -> None:
@@ -517,6 +539,7 @@ def _ardupilot_figures(run: _Run, service: GuidanceService, recorder: Recorder) 
     return {
         "instance": run.instance,
         "speedup": run.speedup,
+        "cpu_s": run.ardupilot_cpu,  # ardurover's CPU time over the whole run, start-up too
         "armed_and_tracking_at_s": recorder.t0,
         "failsafe_ticks": recorder.failsafe_ticks,
         "tick_reports_lost": recorder.tick_reports_lost,
