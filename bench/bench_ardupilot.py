@@ -25,6 +25,7 @@ within a few cm, no failsafe.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import tempfile
@@ -111,7 +112,10 @@ def main(argv: list[str] | None = None) -> int:
 def _loop_rates(scenario: Any, binary: Path, a: argparse.Namespace) -> int:
     """One run through ArduPilot per SCHED_LOOP_RATE; the trade-off table."""
     duration = a.duration if a.duration is not None else scenario.duration
-    print(f"{scenario.name}, {duration:g} s through ArduPilot, lockstep x{a.speedup:g}")
+    if a.duration is not None:  # the steady window: the second half
+        scenario = dataclasses.replace(scenario, steady_window=(duration / 2, duration))
+    print(f"{scenario.name}, {duration:g} s through ArduPilot, lockstep x{a.speedup:g}; steady "
+          f"{scenario.steady_window[0]:g}-{scenario.steady_window[1]:g} s")  # fmt: skip
     print(f"{'SCHED_LOOP_RATE':>15}  {'speed':>7}  {'ArduPilot CPU':>14}  {'tick to thrust':>16}  "
           f"{'steady RMS':>10}  failsafes")  # fmt: skip
     for rate in (float(r) for r in a.loop_rates.split(",")):
