@@ -20,8 +20,8 @@ from __future__ import annotations
 
 from typing import NamedTuple, Protocol
 
-from protocol.types import ActuatorSetpoint, Vec3
-from service.core.actuators import ActuatorCommand, ActuatorSet, speed_for_thrust, wrap_pi
+from protocol.types import ActuatorSetpoint, Vec3, wrap_angle
+from service.core.actuators import ActuatorCommand, ActuatorSet, speed_for_thrust
 from service.core.allocation import Allocated, Allocator
 from service.core.passthrough import commands_for_pwm, pwm_for_commands
 from service.core.thrusters import RcOverride, ThrusterFrame, rc_override_for_force
@@ -52,7 +52,7 @@ class AllocatedCommands(NamedTuple):
             speeds=tuple(
                 speed_for_thrust(a, c.thrust) for a, c in zip(acts, self.commands, strict=True)
             ),
-            angles=tuple(wrap_pi(c.angle) for c in self.commands),
+            angles=tuple(wrap_angle(c.angle) for c in self.commands),
         )
 
 

@@ -31,7 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from protocol.types import Vec3
+from protocol.types import Vec3, wrap_angle
 from service.core.errors import ParameterError
 
 __all__ = [
@@ -42,7 +42,6 @@ __all__ = [
     "in_sector",
     "speed_for_thrust",
     "thrust_for_speed",
-    "wrap_pi",
 ]
 
 
@@ -53,11 +52,6 @@ class ActuatorKind(enum.Enum):
     PROPELLER_RUDDER = "propeller_rudder"
     TUNNEL = "tunnel"
     AZIMUTH = "azimuth"
-
-
-def wrap_pi(a: float) -> float:
-    """``a`` [rad] in (-pi, pi]."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -126,7 +120,7 @@ class Actuator:
         step = self.thrust_rate * dt
         thrust = state.thrust + min(max(target.thrust - state.thrust, -step), step)
         if self.kind is ActuatorKind.AZIMUTH:
-            turn = wrap_pi(target.angle - state.angle)
+            turn = wrap_angle(target.angle - state.angle)
         else:
             turn = target.angle - state.angle
         step = self.angle_rate * dt

@@ -40,14 +40,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from protocol.types import Vec3
+from protocol.types import Vec3, wrap_angle
 from service.core.actuators import (
     Actuator,
     ActuatorCommand,
     ActuatorKind,
     ActuatorSet,
     in_sector,
-    wrap_pi,
 )
 
 __all__ = [
@@ -408,15 +407,14 @@ class Allocator:
                 delta = min(max(last.angle, d_lo), d_hi)
             return ActuatorCommand(fx, delta)
         thrust = math.hypot(fx, fy)
-        a_lo, a_hi = reach.angle_lo, reach.angle_hi
+        a = last.angle
+        lo, hi = reach.angle_lo - a, reach.angle_hi - a  # the turns it can make this tick
         if thrust < _TINY_THRUST:
             if math.hypot(wanted[0], wanted[1]) < _WANTED:
-                return ActuatorCommand(0.0, last.angle)
-            turn = _turn(act, last.angle, math.atan2(wanted[1], wanted[0]))
-            return ActuatorCommand(0.0, last.angle + min(max(turn, a_lo - last.angle),
-                                                         a_hi - last.angle))  # fmt: skip
-        angle = last.angle + min(max(wrap_pi(math.atan2(fy, fx) - last.angle), a_lo - last.angle),
-                                 a_hi - last.angle)  # fmt: skip
+                return ActuatorCommand(0.0, a)
+            turn = _turn(act, a, math.atan2(wanted[1], wanted[0]))
+            return ActuatorCommand(0.0, a + min(max(turn, lo), hi))
+        angle = a + min(max(wrap_angle(math.atan2(fy, fx) - a), lo), hi)
         return ActuatorCommand(min(max(thrust, reach.thrust_lo, 0.0), reach.thrust_hi), angle)
 
 
@@ -425,7 +423,7 @@ def _turn(act: Actuator, angle: float, target: float) -> float:
     nearer edge): the short way, unless a forbidden sector lies on it (then the long way; none
     if both are blocked)."""
     target = _allowed(act, target)
-    short = wrap_pi(target - angle)
+    short = wrap_angle(target - angle)
     for turn in (short, short - math.copysign(2.0 * math.pi, short)):
         if not any(_crosses(angle, turn, lo, hi) for lo, hi in act.forbidden):
             return turn

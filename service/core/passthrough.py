@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import math
 
+from protocol.types import wrap_angle
 from service.core.actuators import (
     ActuatorCommand,
     ActuatorKind,
     ActuatorSet,
     speed_for_thrust,
     thrust_for_speed,
-    wrap_pi,
 )
 from service.core.errors import ParameterError
 
@@ -94,7 +94,7 @@ def pwm_for_commands(
     for act, c in zip(actuators.actuators, commands, strict=True):
         out.append(_pwm(speed_for_thrust(act, c.thrust)))
         if _angled(act.kind):
-            angle = c.angle if act.kind is ActuatorKind.PROPELLER_RUDDER else wrap_pi(c.angle)
+            angle = c.angle if act.kind is ActuatorKind.PROPELLER_RUDDER else wrap_angle(c.angle)
             out.append(_pwm(angle / _angle_scale(act.kind, act.angle_limit)))
     return tuple(out)
 
