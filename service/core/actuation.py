@@ -92,8 +92,16 @@ class AllocatedActuation:
 
     def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
         self.last = out = self.allocator.allocate(tau, surge_speed)
-        commands = AllocatedCommands(self.allocator.actuators, out.commands)
-        return Applied(out.achieved, any(s != 0.0 for s in out.shortfall), commands)
+        acts = self.allocator.actuators
+        sent = self.as_sent(out.commands)
+        # What the commands make: the allocation's own figure unless the wire changed them
+        achieved = out.achieved if sent is out.commands else acts.force(sent, surge_speed)
+        scaled = any(s != 0.0 for s in out.shortfall)
+        return Applied(achieved, scaled, AllocatedCommands(acts, sent))
+
+    def as_sent(self, commands: tuple[ActuatorCommand, ...]) -> tuple[ActuatorCommand, ...]:
+        """The commands as the vehicle gets them (ours: as they are)."""
+        return commands
 
 
 class OmniFrameActuation:
@@ -114,12 +122,8 @@ class PassthroughActuation(AllocatedActuation):
     commands as whole-microsecond PWM, one channel each; what it applies is what the rounded
     commands make."""
 
-    def apply(self, tau: Vec3, surge_speed: float = 0.0) -> Applied:
-        self.last = out = self.allocator.allocate(tau, surge_speed)
+    def as_sent(self, commands: tuple[ActuatorCommand, ...]) -> tuple[ActuatorCommand, ...]:
+        """The commands rounded to the PWM's microsecond, as ArduPilot passes them on."""
         acts = self.allocator.actuators
-        sent = commands_for_pwm(acts, pwm_for_commands(acts, out.commands))
-        rounded = tuple(c if c is not None else ActuatorCommand(0.0) for c in sent)
-        achieved = acts.force(rounded, surge_speed)
-        return Applied(
-            achieved, any(s != 0.0 for s in out.shortfall), AllocatedCommands(acts, rounded)
-        )
+        sent = commands_for_pwm(acts, pwm_for_commands(acts, commands))
+        return tuple(c if c is not None else ActuatorCommand(0.0) for c in sent)
