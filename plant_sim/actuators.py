@@ -50,12 +50,11 @@ def faults_from_list(
         return ()
     if not isinstance(spec, list):
         raise ConfigError(field, "expected a list of {actuator, start, end}")
-    items = spec
-    if items and actuators is None:
+    if spec and actuators is None:
         raise ConfigError(field, "needs guidance.actuators (the actuators that can fail)")
     names = {a.name for a in actuators.actuators} if actuators is not None else set()
     out = []
-    for i, item in enumerate(items):
+    for i, item in enumerate(spec):
         where = f"{field}[{i}]"
         entry: Mapping[str, Any] = val.mapping(item, where)
         val.check_keys(entry, where, ("actuator", "start"), ("end",))
@@ -130,13 +129,10 @@ class ActuatorPlant:
         )
         return self._force(middle, failed, surge_speed)
 
-    def force(self, state: Sequence[ActuatorCommand], t: float, surge_speed: float) -> Vec3:
-        """What actuators at ``state`` make at time ``t`` [s] (the failed ones nothing)."""
-        return self._force(state, self.failed(t) if self.faults else frozenset(), surge_speed)
-
     def _force(
         self, state: Sequence[ActuatorCommand], failed: frozenset[str], surge_speed: float
     ) -> Vec3:
+        """What actuators at ``state`` make, the ``failed`` ones nothing."""
         if failed:
             state = [
                 ActuatorCommand(0.0, s.angle) if a.name in failed else s
