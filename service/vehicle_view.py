@@ -155,6 +155,8 @@ class VehicleView:
         if latest is not None and state.time_s == latest:
             return Arrival.REPEATED
         self.state, self.received = state, now
+        if self.unhealthy and math.isnan(self.unhealthy_since):  # said before any state
+            self.unhealthy_since = state.time_s
         return Arrival.NEW
 
     def position_health(self, unhealthy: str) -> bool:
@@ -168,12 +170,12 @@ class VehicleView:
         return True
 
     def unpositioned(self, timeout: float) -> bool:
-        """Whether its position source has been unhealthy for ``timeout`` [s] of its clock."""
+        """Whether its position source has been unhealthy for ``timeout`` [s] of its clock
+        (counted from the first state after it said so, if it had none then)."""
         latest = self.latest_time
-        if not self.unhealthy or latest is None:
+        if not self.unhealthy or latest is None or math.isnan(self.unhealthy_since):
             return False
-        since = self.unhealthy_since if not math.isnan(self.unhealthy_since) else latest
-        return latest - since >= timeout
+        return latest - self.unhealthy_since >= timeout
 
     def tick(self) -> bool:
         """A tick on the latest state: whether it is fresh (newer than the one the latest

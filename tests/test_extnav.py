@@ -85,3 +85,34 @@ def test_a_scheduled_outage_takes_nothing_and_a_bad_one_is_one_line():
         sensors_from_mapping(
             {"profile": "mocap", "streams": {"pose": {"outages": [[5.0, 2.0]]}}}, "sensors", 1e3
         )
+
+
+def _state(t: float):
+    from protocol.types import VesselState
+
+    return VesselState(time_s=t, x=0.0, y=0.0, psi=0.0, u=0.0, v=0.0, r=0.0)
+
+
+def test_an_unhealthy_position_source_is_timed_on_the_vehicle_s_clock():
+    from service.vehicle_view import VehicleView
+
+    view = VehicleView(origin=None, needs_origin=False)
+    view.accept(_state(10.0), 0.0, realtime=False)
+    assert view.position_health("vision position")
+    view.accept(_state(11.9), 0.0, realtime=False)
+    assert not view.unpositioned(2.0)
+    view.accept(_state(12.0), 0.0, realtime=False)
+    assert view.unpositioned(2.0)
+    assert view.position_health("") and not view.unpositioned(2.0)  # healthy again
+
+
+def test_a_source_unhealthy_before_the_first_state_is_timed_from_that_state():
+    from service.vehicle_view import VehicleView
+
+    view = VehicleView(origin=None, needs_origin=False)
+    view.position_health("GPS")  # before any state
+    view.accept(_state(5.0), 0.0, realtime=False)
+    view.accept(_state(6.9), 0.0, realtime=False)
+    assert not view.unpositioned(2.0)
+    view.accept(_state(7.0), 0.0, realtime=False)
+    assert view.unpositioned(2.0)  # counted from the first state after it said so
